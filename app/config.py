@@ -1,0 +1,95 @@
+"""Settings from ``BCSERVE_*`` environment variables, with embedded defaults under ./var."""
+
+from __future__ import annotations
+
+import ipaddress
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+Role = Literal["admin", "read"]
+
+
+@dataclass(frozen=True)
+class ApiKey:
+    key: str
+    role: Role
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Every setting the API, the worker and the CLI read. Empty means "derive from data_dir"."""
+
+    model_config = SettingsConfigDict(env_prefix="BCSERVE_", extra="ignore")
+
+    data_dir: Path = Path("./var")
+    database_url: str = ""
+    broker_url: str = ""
+    result_backend_url: str = ""
+    artifact_url: str = ""
+    api_keys: str = Field(
+        default="",
+        description="Comma-separated KEY or KEY:admin / KEY:read. Empty: no auth, loopback only.",
+    )
+    host: str = "127.0.0.1"
+    port: int = 8000
+    max_upload_mb: float = 512.0
+    max_predict_batch: int = 8192
+    max_eval_episodes: int = 1000
+    max_job_attempts: int = 3
+    policy_cache_size: int = 32
+    torch_threads: int = 1
+    job_visibility_timeout_s: int = 6 * 3600
+    stale_job_after_s: float = 120.0
+
+    @model_validator(mode="after")
+    def _fill_defaults_and_refuse_unsafe(self) -> Settings:
+        data = self.data_dir.resolve()
+        if not self.database_url:
+            self.database_url = f"sqlite:///{data / 'bcserve.db'}"
+        if not self.broker_url:
+            self.broker_url = f"sqla+sqlite:///{data / 'broker.db'}"
+        if not self.result_backend_url:
+            self.result_backend_url = f"db+sqlite:///{data / 'results.db'}"
+        if not self.artifact_url:
+            self.artifact_url = f"file://{data / 'artifacts'}"
+        if not self.parsed_api_keys() and not is_loopback(self.host):
+            raise ValueError(
+                f"refusing to bind {self.host!r} without API keys: set BCSERVE_API_KEYS "
+                "or bind a loopback address such as 127.0.0.1"
+            )
+        return self
+
+    def parsed_api_keys(self) -> list[ApiKey]:
+        keys = []
+        for item in filter(None, (p.strip() for p in self.api_keys.split(","))):
+            key, _, role = item.partition(":")
+            role = role or "admin"
+            if role not in ("admin", "read"):
+                raise ValueError(f"BCSERVE_API_KEYS: role {role!r} must be 'admin' or 'read'")
+            keys.append(ApiKey(key=key, role=role))  # type: ignore[arg-type]
+        return keys
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * 1024 * 1024)
+
+    def ensure_dirs(self) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,53 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, Depends, FastAPI
+
+from app.api import health, jobs
+from app.auth import require_key
+from app.config import Settings, get_settings
+from app.db.session import make_engine, make_sessionmaker
+from app.errors import install_handlers
+from app.observability import install_metrics
+from app.queue import make_celery
+from app.storage import open_store
+
+log = logging.getLogger("bcserve")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    settings.ensure_dirs()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if not app.state.auth_enabled:
+            log.warning("BCSERVE_API_KEYS is not set: no authentication, loopback only")
+        yield
+        app.state.engine.dispose()
+
+    app = FastAPI(
+        title="bcserve",
+        version="0.1.0",
+        description="Behavioral Cloning as a service: demonstrations in, evaluated policies out.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.auth_enabled = bool(settings.parsed_api_keys())
+    app.state.engine = make_engine(settings.database_url)
+    app.state.sessionmaker = make_sessionmaker(app.state.engine)
+    app.state.store = open_store(settings.artifact_url)
+    app.state.celery = make_celery(settings)
+
+    install_handlers(app)
+    install_metrics(app)
+    app.include_router(health.router)
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)])
+    v1.include_router(jobs.router)
+    app.include_router(v1)
+    return app
