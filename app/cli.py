@@ -13,8 +13,11 @@ from typing import Annotated, Any
 
 import typer
 
-cli = typer.Typer(help="bcserve: Behavioral Cloning training and inference service.",
-                  no_args_is_help=True, add_completion=False)
+cli = typer.Typer(
+    help="bcserve: Behavioral Cloning training and inference service.",
+    no_args_is_help=True,
+    add_completion=False,
+)
 
 UrlOpt = Annotated[str, typer.Option("--url", envvar="BCSERVE_URL", help="Server URL.")]
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -43,9 +46,24 @@ def _settings(env: dict):  # type: ignore[no-untyped-def]
 
 
 def worker_command(concurrency: int) -> list[str]:
-    return [sys.executable, "-m", "celery", "-A", "worker.celery_app:celery_app", "worker",
-            "--loglevel", "INFO", "--pool", "prefork", "--concurrency", str(concurrency),
-            "-Q", "bcserve", "--without-gossip", "--without-mingle"]
+    return [
+        sys.executable,
+        "-m",
+        "celery",
+        "-A",
+        "worker.celery_app:celery_app",
+        "worker",
+        "--loglevel",
+        "INFO",
+        "--pool",
+        "prefork",
+        "--concurrency",
+        str(concurrency),
+        "-Q",
+        "bcserve",
+        "--without-gossip",
+        "--without-mingle",
+    ]
 
 
 @cli.command()
@@ -69,12 +87,20 @@ def api(
     """Start the HTTP API only."""
     settings = _settings(_env(data_dir, host, port))
     if not settings.parsed_api_keys():
-        typer.echo(f"bcserve: no BCSERVE_API_KEYS: no authentication, bound to {host} only",
-                   err=True)
+        typer.echo(
+            f"bcserve: no BCSERVE_API_KEYS: no authentication, bound to {host} only", err=True
+        )
     import uvicorn
 
-    uvicorn.run("app.main:create_app", factory=True, host=host, port=port, workers=processes,
-                log_level="info", access_log=False)
+    uvicorn.run(
+        "app.main:create_app",
+        factory=True,
+        host=host,
+        port=port,
+        workers=processes,
+        log_level="info",
+        access_log=False,
+    )
 
 
 @cli.command()
@@ -171,8 +197,11 @@ def upload(
     url: UrlOpt = DEFAULT_URL,
 ) -> None:
     """Upload a demonstrations file (.npz, Minari/robomimic HDF5, JSON Lines)."""
-    data = {"name": name, **({"env_id": env_id} if env_id else {}),
-            **({"goal_dims": goal_dims} if goal_dims else {})}
+    data = {
+        "name": name,
+        **({"env_id": env_id} if env_id else {}),
+        **({"goal_dims": goal_dims} if goal_dims else {}),
+    }
     with file.open("rb") as f:
         _print(_call(url, "POST", "/v1/datasets", data=data, files={"file": (file.name, f)}))
 
@@ -188,8 +217,12 @@ def train(
     url: UrlOpt = DEFAULT_URL,
 ) -> None:
     """Start a training job."""
-    body = {"dataset_id": dataset_id, "policy_name": policy, "algorithm": algorithm,
-            "config": json.loads(config)}
+    body = {
+        "dataset_id": dataset_id,
+        "policy_name": policy,
+        "algorithm": algorithm,
+        "config": json.loads(config),
+    }
     if preset:
         body["preset"] = preset
     if env_id:
@@ -219,7 +252,9 @@ def wait(job_id: str, url: UrlOpt = DEFAULT_URL) -> None:
             job = _call(url, "GET", f"/v1/jobs/{job_id}")
             bar.n = round(job["progress"] * 100)
             losses = job["metrics"].get("val_loss") or []
-            bar.set_postfix(status=job["status"], **({"val_loss": f"{losses[-1]:.4g}"} if losses else {}))
+            bar.set_postfix(
+                status=job["status"], **({"val_loss": f"{losses[-1]:.4g}"} if losses else {})
+            )
             bar.refresh()
             if job["status"] in ("succeeded", "failed", "cancelled"):
                 break
@@ -239,7 +274,10 @@ def predict(
     """Ask a served policy for actions."""
     observation = json.loads(obs)
     batched = bool(observation) and isinstance(observation[0], list)
-    body: dict[str, Any] = {"policy": policy, ("observations" if batched else "observation"): observation}
+    body: dict[str, Any] = {
+        "policy": policy,
+        ("observations" if batched else "observation"): observation,
+    }
     if version is not None:
         body["version"] = int(version) if version.isdigit() else version
     if goal is not None:

@@ -53,6 +53,7 @@ class Settings(BaseSettings):
     torch_threads: int = 1
     job_visibility_timeout_s: int = 6 * 3600
     stale_job_after_s: float = 120.0
+    checkpoint_every_s: float = 10.0
 
     @model_validator(mode="after")
     def _fill_defaults_and_refuse_unsafe(self) -> Settings:

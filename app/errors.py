@@ -47,6 +47,10 @@ class PayloadTooLarge(ServiceError):
     status, title = 413, "Payload too large"
 
 
+class UnsupportedMediaType(ServiceError):
+    status, title = 415, "Unsupported media type"
+
+
 class Unauthorized(ServiceError):
     status, title = 401, "Unauthorized"
 
@@ -94,9 +98,7 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         errors = _json_safe(list(exc.errors()))
-        where = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors[:5]
-        )
+        where = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors[:5])
         return problem(422, "Invalid request", where or "the request is invalid", errors=errors)
 
     @app.exception_handler(StarletteHTTPException)

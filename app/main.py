@@ -6,15 +6,17 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import torch
 from fastapi import APIRouter, Depends, FastAPI
 
-from app.api import health, jobs
+from app.api import datasets, evaluations, health, jobs, policies, predict, training
 from app.auth import require_key
 from app.config import Settings, get_settings
 from app.db.session import make_engine, make_sessionmaker
 from app.errors import install_handlers
 from app.observability import install_metrics
 from app.queue import make_celery
+from app.services.policies import PolicyCache
 from app.storage import open_store
 
 log = logging.getLogger("bcserve")
@@ -23,6 +25,7 @@ log = logging.getLogger("bcserve")
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_dirs()
+    torch.set_num_threads(settings.torch_threads)  # predict shares the cores with workers
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -43,11 +46,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
     app.state.store = open_store(settings.artifact_url)
     app.state.celery = make_celery(settings)
+    app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)
 
     install_handlers(app)
     install_metrics(app)
     app.include_router(health.router)
     v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)])
+    v1.include_router(evaluations.router)  # before datasets: /datasets/collect
+    v1.include_router(datasets.router)
     v1.include_router(jobs.router)
+    v1.include_router(training.router)
+    v1.include_router(policies.router)
+    v1.include_router(predict.router)
     app.include_router(v1)
     return app

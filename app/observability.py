@@ -5,8 +5,13 @@ from __future__ import annotations
 import time
 
 from fastapi import FastAPI, Request, Response
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram
-from prometheus_client import generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Histogram,
+    generate_latest,
+)
 
 
 def route_template(scope: dict) -> str:
@@ -18,11 +23,15 @@ def route_template(scope: dict) -> str:
 def install_metrics(app: FastAPI) -> None:
     registry = CollectorRegistry()
     requests = Counter(
-        "bcserve_http_requests_total", "HTTP requests", ["method", "route", "status"],
+        "bcserve_http_requests_total",
+        "HTTP requests",
+        ["method", "route", "status"],
         registry=registry,
     )
     latency = Histogram(
-        "bcserve_http_request_duration_seconds", "HTTP request latency", ["method", "route"],
+        "bcserve_http_request_duration_seconds",
+        "HTTP request latency",
+        ["method", "route"],
         buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
         registry=registry,
     )

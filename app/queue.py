@@ -16,8 +16,6 @@ def celery_config(settings: Settings) -> dict[str, Any]:
     if settings.broker_url.startswith(("redis://", "rediss://")):
         # Longer than the longest job, or Redis re-delivers a job that is still running.
         transport_options["visibility_timeout"] = settings.job_visibility_timeout_s
-    elif settings.broker_url.startswith("sqla+"):
-        transport_options["polling_interval"] = 0.25
     return {
         "broker_url": settings.broker_url,
         "result_backend": settings.result_backend_url,

@@ -46,6 +46,8 @@ class JobContext:
     store: LocalArtifactStore
     settings: Settings
     checkpoint_sha256: str | None
+    metrics: dict[str, Any] = field(default_factory=dict)
+    """The metrics stored so far (a resumed job continues them)."""
     report_every_s: float = 0.5
     _last_report: float = field(default=0.0, repr=False)
 
@@ -69,7 +71,10 @@ class JobContext:
         if not force and now - self._last_report < self.report_every_s:
             return
         self._last_report = now
-        values: dict[str, Any] = {"progress": min(max(progress, 0.0), 1.0), "heartbeat_at": utcnow()}
+        values: dict[str, Any] = {
+            "progress": min(max(progress, 0.0), 1.0),
+            "heartbeat_at": utcnow(),
+        }
         if metrics is not None:
             values["metrics"] = metrics
         with self.factory.begin() as session:
@@ -134,6 +139,7 @@ def _claim(factory: sessionmaker[Session], job_id: str, settings: Settings) -> J
             store=None,  # type: ignore[arg-type]  # filled by run_job
             settings=settings,
             checkpoint_sha256=job.checkpoint_sha256,
+            metrics=dict(job.metrics or {}),
         )
 
 

@@ -17,6 +17,7 @@ from sqlalchemy import (
     MetaData,
     String,
     Text,
+    TypeDecorator,
     UniqueConstraint,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -43,7 +44,19 @@ class Base(DeclarativeBase):
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
 
 
-Timestamp = DateTime(timezone=True)
+class UTCDateTime(TypeDecorator):
+    """Timezone-aware UTC datetimes on every backend (SQLite stores them naive)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_result_value(self, value, dialect):  # type: ignore[no-untyped-def]
+        if value is not None and value.tzinfo is None:
+            value = value.replace(tzinfo=UTC)
+        return value
+
+
+Timestamp = UTCDateTime()
 
 
 class Dataset(Base):
@@ -66,6 +79,19 @@ class Dataset(Base):
     arrays_sha256: Mapped[str] = mapped_column(String(64))
     """The canonical .npz the trainers read (the upload itself is kept for download)."""
     created_at: Mapped[datetime] = mapped_column(Timestamp, default=utcnow)
+
+    @classmethod
+    def from_description(cls, description: dict[str, Any], **fields: Any) -> Dataset:
+        """A row from ``learning.data.describe`` output plus the storage fields."""
+        return cls(
+            num_episodes=description["num_episodes"],
+            num_transitions=description["num_transitions"],
+            observation_dim=description["observation_dim"],
+            action=description["action"],
+            episode_return=description["episode_return"],
+            stats={k: v for k, v in description.items() if k.startswith("episode_length")},
+            **fields,
+        )
 
 
 class Job(Base):

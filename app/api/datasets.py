@@ -1,0 +1,141 @@
+"""Datasets: upload (multipart or JSON), list, get, download, delete."""
+
+from __future__ import annotations
+
+import json
+import re
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import FileResponse
+from pydantic import ValidationError
+from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
+
+from app.db.models import Dataset
+from app.deps import SessionDep, SettingsDep, StoreDep
+from app.errors import InvalidInput, UnsupportedMediaType
+from app.schemas.datasets import DatasetCreate, DatasetDeleted, DatasetPublic, DatasetsPublic
+from app.services import datasets as service
+from app.storage import hash_file
+from app.uploads import read_limited_body, stage_multipart
+
+router = APIRouter(prefix="/datasets", tags=["datasets"])
+
+UPLOAD_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file", "name"],
+                    "properties": {
+                        "file": {"type": "string", "format": "binary"},
+                        "name": {"type": "string"},
+                        "env_id": {"type": "string"},
+                        "goal_dims": {"type": "string", "description": "e.g. 4,5"},
+                    },
+                }
+            },
+            "application/json": {"schema": DatasetCreate.model_json_schema()},
+        },
+    }
+}
+
+
+async def _stage_json(request: Request, store, limit: int) -> service.Upload:  # type: ignore[no-untyped-def]
+    body = await read_limited_body(request, limit)
+    try:
+        payload = DatasetCreate.model_validate_json(body)
+    except ValidationError as exc:
+        errors = [{"loc": list(e["loc"]), "msg": e["msg"]} for e in exc.errors()[:20]]
+        where = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors[:3])
+        raise InvalidInput(where, errors=errors) from None
+    lines = "\n".join(json.dumps(e.model_dump(exclude_none=True)) for e in payload.episodes)
+    staged = store.temp_file()
+    staged.write_text(lines + "\n")
+    sha = hash_file(staged)
+    return service.Upload(
+        staged, sha, staged.stat().st_size, payload.name, payload.env_id, payload.goal_dims
+    )
+
+
+async def _stage_form(request: Request, store, limit: int) -> service.Upload:  # type: ignore[no-untyped-def]
+    staged = await stage_multipart(request, store, limit)
+    problems = []
+    if staged.path is None or staged.file_field != "file":
+        problems.append({"loc": ["body", "file"], "msg": "a file part named 'file' is required"})
+    name = staged.fields.get("name", "").strip()
+    if not name:
+        problems.append({"loc": ["body", "name"], "msg": "a non-empty 'name' field is required"})
+    if problems:
+        staged.discard()
+        raise InvalidInput("; ".join(p["msg"] for p in problems), errors=problems)
+    assert staged.path is not None
+    return service.Upload(
+        staged.path,
+        staged.sha256,
+        staged.size,
+        name[:200],
+        staged.fields.get("env_id") or None,
+        staged.fields.get("goal_dims"),
+    )
+
+
+@router.post("", status_code=201, response_model=DatasetPublic, openapi_extra=UPLOAD_DOC)
+async def upload_dataset(
+    request: Request, session: SessionDep, store: StoreDep, settings: SettingsDep
+) -> Dataset:
+    """Upload demonstrations: multipart ``file`` + ``name``, or a JSON body of episodes."""
+    content_type = request.headers.get("content-type", "")
+    limit = settings.max_upload_bytes
+    if content_type.startswith("multipart/form-data"):
+        upload = await _stage_form(request, store, limit)
+    elif re.match(r"application/(.+\+)?json", content_type):
+        upload = await _stage_json(request, store, limit)
+    else:
+        raise UnsupportedMediaType(
+            f"Content-Type {content_type or '(none)'!r} is not accepted: send "
+            "multipart/form-data with a 'file' part, or application/json episodes"
+        )
+    try:
+        demos, fmt = await run_in_threadpool(service.parse_upload, upload)
+        return await run_in_threadpool(
+            lambda: service.create_dataset(
+                session=session, store=store, upload=upload, demos=demos, fmt=fmt
+            )
+        )
+    finally:
+        upload.path.unlink(missing_ok=True)  # moved into the store on success
+
+
+@router.get("", response_model=DatasetsPublic)
+def list_datasets(
+    session: SessionDep,
+    limit: int = Query(50, ge=1, le=500),
+    offset: int = Query(0, ge=0),
+) -> DatasetsPublic:
+    count = session.scalar(select(func.count()).select_from(Dataset)) or 0
+    rows = session.scalars(
+        select(Dataset).order_by(Dataset.created_at.desc(), Dataset.id).limit(limit).offset(offset)
+    )
+    return DatasetsPublic(data=[DatasetPublic.model_validate(d) for d in rows], count=count)
+
+
+@router.get("/{dataset_id}", response_model=DatasetPublic)
+def get_dataset(dataset_id: str, session: SessionDep) -> Dataset:
+    return service.get_dataset(session, dataset_id)
+
+
+@router.get("/{dataset_id}/download", response_class=FileResponse)
+def download_dataset(dataset_id: str, session: SessionDep, store: StoreDep) -> FileResponse:
+    """The file exactly as uploaded (JSON bodies come back as JSON Lines)."""
+    dataset = service.get_dataset(session, dataset_id)
+    media_type, ext = service.FORMAT_FILES[dataset.format]
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", dataset.name) or dataset.id
+    return FileResponse(store.path(dataset.sha256), media_type=media_type, filename=f"{safe}.{ext}")
+
+
+@router.delete("/{dataset_id}", response_model=DatasetDeleted)
+def delete_dataset(dataset_id: str, session: SessionDep, store: StoreDep) -> dict:
+    return service.delete_dataset(session=session, store=store, dataset_id=dataset_id)

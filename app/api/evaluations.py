@@ -1,0 +1,70 @@
+"""Environments, evaluation rollouts of policy versions, and expert demonstration collection."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from starlette.concurrency import run_in_threadpool
+
+from app.db.models import Dataset, Job
+from app.deps import CeleryDep, SessionDep, SettingsDep
+from app.errors import InvalidInput
+from app.schemas.evaluations import CollectCreate, EvaluationCreate
+from app.schemas.jobs import JobPublic
+from app.services.envs import require_env, require_expert
+from app.services.jobs import submit_job
+from app.services.policies import get_version
+from learning.envs import list_envs
+
+router = APIRouter(tags=["evaluation"])
+
+
+@router.get("/envs")
+async def get_envs() -> list[dict]:
+    """Supported environments, their spaces, and whether a built-in expert exists."""
+    return await run_in_threadpool(list_envs)
+
+
+def _check_episodes(episodes: int, limit: int) -> None:
+    if episodes > limit:
+        raise InvalidInput(
+            f"episodes={episodes} is above the limit of {limit} (BCSERVE_MAX_EVAL_EPISODES)",
+            errors=[{"loc": ["body", "episodes"], "msg": f"at most {limit}"}],
+        )
+
+
+@router.post("/evaluations", status_code=202, response_model=JobPublic)
+def create_evaluation(
+    body: EvaluationCreate, session: SessionDep, celery: CeleryDep, settings: SettingsDep
+) -> Job:
+    """Roll a policy version out in its environment; the result lands in the job."""
+    _check_episodes(body.episodes, settings.max_eval_episodes)
+    version = get_version(session, body.policy, body.version)
+    dataset = session.get(Dataset, version.dataset_id) if version.dataset_id else None
+    env_id = body.env_id or version.env_id or (dataset.env_id if dataset else None)
+    if not env_id:
+        raise InvalidInput(
+            f"policy {version.policy_name!r} v{version.version} has no environment: send env_id",
+            errors=[{"loc": ["body", "env_id"], "msg": "required for this policy"}],
+        )
+    require_env(env_id, observation_dim=version.observation_dim, action=version.action)
+    params = {
+        "policy": version.policy_name,
+        "version": version.version,
+        "policy_version_id": version.id,
+        "env_id": env_id,
+        "episodes": body.episodes,
+        "seed": body.seed,
+        "max_steps": body.max_steps,
+    }
+    return submit_job(session=session, celery=celery, kind="evaluate", params=params)
+
+
+@router.post("/datasets/collect", status_code=202, response_model=JobPublic, tags=["datasets"])
+def collect_dataset(
+    body: CollectCreate, session: SessionDep, celery: CeleryDep, settings: SettingsDep
+) -> Job:
+    """Record built-in expert demonstrations (with rewards) as a new dataset."""
+    _check_episodes(body.episodes, settings.max_eval_episodes)
+    require_env(body.env_id)
+    require_expert(body.env_id)
+    return submit_job(session=session, celery=celery, kind="collect", params=body.model_dump())

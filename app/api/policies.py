@@ -1,0 +1,110 @@
+"""Policies, their immutable versions, aliases and artifacts."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fastapi import APIRouter, Path, Request
+from fastapi.responses import Response
+from learning.export import to_onnx
+from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
+
+from app.db.models import Policy, PolicyAlias, PolicyVersion, utcnow
+from app.deps import SessionDep
+from app.errors import NotFound
+from app.schemas.policies import ALIAS, AliasPublic, AliasUpdate, PolicyPublic, PolicyVersionPublic
+from app.services.policies import get_policy, get_version, version_public
+
+router = APIRouter(prefix="/policies", tags=["policies"])
+
+
+def _public(session, policy: Policy) -> PolicyPublic:  # type: ignore[no-untyped-def]
+    latest = session.scalar(
+        select(func.max(PolicyVersion.version)).where(PolicyVersion.policy_name == policy.name)
+    )
+    aliases = session.scalars(select(PolicyAlias).where(PolicyAlias.policy_name == policy.name))
+    return PolicyPublic(
+        name=policy.name, latest_version=latest, aliases={a.alias: a.version for a in aliases}
+    )
+
+
+@router.get("", response_model=list[PolicyPublic])
+def list_policies(session: SessionDep) -> list[PolicyPublic]:
+    return [_public(session, p) for p in session.scalars(select(Policy).order_by(Policy.name))]
+
+
+@router.get("/{name}", response_model=PolicyPublic)
+def get_policy_route(name: str, session: SessionDep) -> PolicyPublic:
+    return _public(session, get_policy(session, name))
+
+
+@router.get("/{name}/versions", response_model=list[PolicyVersionPublic])
+def list_versions(name: str, session: SessionDep) -> list[dict]:
+    get_policy(session, name)
+    rows = session.scalars(
+        select(PolicyVersion)
+        .where(PolicyVersion.policy_name == name)
+        .order_by(PolicyVersion.version)
+    )
+    return [version_public(session, v) for v in rows]
+
+
+@router.get("/{name}/versions/{version}", response_model=PolicyVersionPublic)
+def get_version_route(name: str, version: str, session: SessionDep) -> dict:
+    """``version`` is a number or an alias."""
+    return version_public(session, get_version(session, name, version))
+
+
+@router.put("/{name}/aliases/{alias}", response_model=AliasPublic)
+def put_alias(
+    name: str, body: AliasUpdate, session: SessionDep, alias: str = Path(pattern=ALIAS)
+) -> AliasPublic:
+    """Point an alias at a version (promotion, rollback); the next predict call sees it."""
+    get_version(session, name, body.version)
+    row = session.get(PolicyAlias, (name, alias))
+    if row is None:
+        session.add(PolicyAlias(policy_name=name, alias=alias, version=body.version))
+    else:
+        row.version, row.updated_at = body.version, utcnow()
+    session.flush()
+    return AliasPublic(policy=name, alias=alias, version=body.version)
+
+
+@router.delete("/{name}/aliases/{alias}", status_code=204)
+def delete_alias(name: str, alias: str, session: SessionDep) -> Response:
+    get_policy(session, name)
+    row = session.get(PolicyAlias, (name, alias))
+    if row is None:
+        raise NotFound(f"policy {name!r} has no alias {alias!r}")
+    session.delete(row)
+    return Response(status_code=204)
+
+
+@router.get("/{name}/versions/{version}/artifact", response_class=Response)
+async def get_artifact(
+    name: str,
+    version: str,
+    session: SessionDep,
+    request: Request,
+    format: Literal["safetensors", "onnx", "config"] = "safetensors",
+) -> Response:
+    """The weights (safetensors), their JSON config, or an ONNX export of the served policy."""
+    row = get_version(session, name, version)
+    store = request.app.state.store
+    filename = f"{name}-v{row.version}"
+    if format == "config":
+        return Response(store.read_bytes(row.config_sha256), media_type="application/json")
+    if format == "safetensors":
+        return Response(
+            store.read_bytes(row.weights_sha256),
+            media_type="application/octet-stream",
+            headers={"Content-Disposition": f'attachment; filename="{filename}.safetensors"'},
+        )
+    policy = request.app.state.policy_cache.get(row)
+    onnx_bytes = await run_in_threadpool(to_onnx, policy)
+    return Response(
+        onnx_bytes,
+        media_type="application/octet-stream",
+        headers={"Content-Disposition": f'attachment; filename="{filename}.onnx"'},
+    )

@@ -1,0 +1,68 @@
+"""POST /v1/training-jobs: validate everything up front, then queue the job."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from learning.config import TrainConfig
+
+from app.db.models import Dataset, Job
+from app.deps import CeleryDep, SessionDep
+from app.errors import InvalidInput
+from app.schemas.jobs import JobPublic
+from app.schemas.training import TrainingJobCreate
+from app.services.datasets import get_dataset
+from app.services.envs import require_env, require_expert
+from app.services.jobs import submit_job
+
+router = APIRouter(tags=["jobs"])
+
+
+def _check_algorithm(body: TrainingJobCreate, dataset: Dataset) -> str | None:
+    """The env the job will use (if any), after checking it fits algorithm and data."""
+    action_type = dataset.action["type"]
+    env_id = body.env_id or dataset.env_id
+    if body.algorithm == "bc" and action_type == "none":
+        raise InvalidInput(
+            f"dataset {dataset.id} has no actions: use algorithm 'bco' with an env_id",
+            errors=[{"loc": ["body", "algorithm"], "msg": "bc needs actions"}],
+        )
+    if body.algorithm in ("bco", "dagger") and not env_id:
+        raise InvalidInput(
+            f"algorithm {body.algorithm!r} needs an env_id to interact with",
+            errors=[{"loc": ["body", "env_id"], "msg": "required"}],
+        )
+    if body.algorithm == "dagger":
+        require_expert(env_id)
+    if env_id:
+        require_env(
+            env_id,
+            observation_dim=dataset.observation_dim,
+            action=None if action_type == "none" else dataset.action,
+        )
+    return env_id
+
+
+@router.post("/training-jobs", status_code=202, response_model=JobPublic)
+def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: CeleryDep) -> Job:
+    """Train a policy version from a dataset; watch it at /v1/jobs/{id}."""
+    dataset = get_dataset(session, body.dataset_id)
+    try:
+        config = TrainConfig.from_dict(body.config, preset=body.preset)
+    except ValueError as exc:
+        raise InvalidInput(
+            str(exc), errors=[{"loc": ["body", "config"], "msg": str(exc)}]
+        ) from None
+    if dataset.goal_dims and set(config.observation_mask) & set(dataset.goal_dims):
+        raise InvalidInput("observation_mask must not drop the dataset's goal_dims")
+    env_id = _check_algorithm(body, dataset)
+    params = {
+        "dataset_id": dataset.id,
+        "policy_name": body.policy_name,
+        "algorithm": body.algorithm,
+        "preset": body.preset,
+        "env_id": env_id,
+        "config": config.to_dict(),
+        "dagger": body.dagger,
+    }
+    kind = "dagger" if body.algorithm == "dagger" else "train"
+    return submit_job(session=session, celery=celery, kind=kind, params=params)

@@ -1,0 +1,70 @@
+"""Dataset schemas."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ActionPublic(BaseModel):
+    type: str
+    dim: int
+    num_actions: int | None = None
+    low: list[float] | None = None
+    high: list[float] | None = None
+
+
+class ReturnStats(BaseModel):
+    mean: float
+    std: float
+    min: float
+    max: float
+
+
+class DatasetPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    name: str
+    env_id: str | None
+    format: str
+    num_episodes: int
+    num_transitions: int
+    observation_dim: int
+    action: ActionPublic
+    goal_dims: list[int]
+    episode_return: ReturnStats | None
+    sha256: str
+    size_bytes: int
+    created_at: datetime
+    warnings: list[str]
+    stats: dict[str, Any] = Field(default_factory=dict)
+
+
+class DatasetsPublic(BaseModel):
+    data: list[DatasetPublic]
+    count: int
+
+
+class EpisodeIn(BaseModel):
+    observations: list[Any]
+    actions: list[Any] | None = None
+    rewards: list[float] | None = None
+
+
+class DatasetCreate(BaseModel):
+    """The JSON form of an upload: episodes as in JSON Lines."""
+
+    name: str = Field(min_length=1, max_length=200)
+    env_id: str | None = None
+    goal_dims: list[int] | str | None = None
+    episodes: list[EpisodeIn] = Field(min_length=1)
+
+
+class DatasetDeleted(BaseModel):
+    id: str
+    deleted: bool
+    artifact_kept: bool
+    detail: str

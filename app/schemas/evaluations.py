@@ -1,0 +1,22 @@
+"""Evaluation and collection request schemas."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+
+class EvaluationCreate(BaseModel):
+    policy: str
+    version: int | str | None = None
+    env_id: str | None = None
+    episodes: int = Field(20, ge=1)
+    seed: int = Field(0, ge=0)
+    max_steps: int | None = Field(None, ge=1)
+
+
+class CollectCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200)
+    env_id: str
+    episodes: int = Field(20, ge=1)
+    seed: int = Field(0, ge=0)
+    max_steps: int | None = Field(None, ge=1)

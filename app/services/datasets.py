@@ -1,0 +1,143 @@
+"""Datasets: validate staged demonstrations, store them, describe them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.db.models import Dataset, PolicyVersion
+from app.errors import InvalidInput, NotFound
+from app.storage import LocalArtifactStore
+from learning import data
+from learning.demos import ActionSpec, Demonstrations
+
+FORMAT_FILES = {
+    "npz": ("application/octet-stream", "npz"),
+    "minari": ("application/x-hdf5", "hdf5"),
+    "robomimic": ("application/x-hdf5", "hdf5"),
+    "jsonl": ("application/x-ndjson", "jsonl"),
+}
+
+
+@dataclass(frozen=True)
+class Upload:
+    """Bytes received and staged in the store's temp area, with the form's fields."""
+
+    path: Path
+    sha256: str
+    size: int
+    name: str
+    env_id: str | None
+    goal_dims: object
+
+
+def _invalid(exc: data.DataError) -> InvalidInput:
+    return InvalidInput(str(exc), errors=[{"loc": [exc.field], "msg": exc.detail}])
+
+
+def parse_upload(upload: Upload) -> tuple[Demonstrations, str]:
+    try:
+        return data.load_demonstrations(upload.path)
+    except data.DataError as exc:
+        raise _invalid(exc) from None
+
+
+def create_dataset(
+    *,
+    session: Session,
+    store: LocalArtifactStore,
+    upload: Upload,
+    demos: Demonstrations,
+    fmt: str,
+) -> Dataset:
+    """Validate against env and goal dims, store upload + canonical arrays, add the row.
+
+    Everything that can reject runs before anything is stored, so a rejected upload
+    leaves neither a row nor an artifact.
+    """
+    try:
+        goal_dims = data.validate_goal_dims(upload.goal_dims, demos.observation_dim)
+        if upload.env_id:
+            demos = replace(demos, action_spec=data.validate_against_env(demos, upload.env_id))
+    except data.DataError as exc:
+        raise _invalid(exc) from None
+    stats = data.describe(demos)
+    warnings = data.warnings(demos, upload.env_id)
+    twin = session.scalar(select(Dataset.id).where(Dataset.sha256 == upload.sha256).limit(1))
+    if twin:
+        warnings.append(f"identical content to dataset {twin}: the stored file is shared")
+
+    canonical = store.temp_file()
+    try:
+        data.save_canonical(demos, canonical)
+        arrays_sha = store.put_file(canonical)
+    finally:
+        canonical.unlink(missing_ok=True)
+    store.put_file(upload.path, upload.sha256)
+    dataset = Dataset.from_description(
+        stats,
+        name=upload.name,
+        env_id=upload.env_id,
+        format=fmt,
+        goal_dims=goal_dims,
+        warnings=warnings,
+        sha256=upload.sha256,
+        size_bytes=upload.size,
+        arrays_sha256=arrays_sha,
+    )
+    session.add(dataset)
+    session.flush()
+    return dataset
+
+
+def get_dataset(session: Session, dataset_id: str) -> Dataset:
+    dataset = session.get(Dataset, dataset_id)
+    if dataset is None:
+        raise NotFound(f"dataset {dataset_id!r} does not exist")
+    return dataset
+
+
+def load_dataset_demos(store: LocalArtifactStore, dataset: Dataset) -> Demonstrations:
+    """The canonical arrays of a dataset, with the action spec stored at upload."""
+    demos, _ = data.load_demonstrations(store.path(dataset.arrays_sha256))
+    return replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
+
+
+def delete_dataset(*, session: Session, store: LocalArtifactStore, dataset_id: str) -> dict:
+    """Delete the row; keep the files while a policy version or another dataset needs them."""
+    dataset = get_dataset(session, dataset_id)
+    trained_on = session.scalar(select(func.count()).where(PolicyVersion.dataset_id == dataset_id))
+    session.delete(dataset)
+    session.flush()
+    if trained_on:
+        return {
+            "id": dataset_id,
+            "deleted": True,
+            "artifact_kept": True,
+            "detail": f"dataset deleted; its files are kept because {trained_on} policy "
+            "version(s) were trained on it and must stay reproducible",
+        }
+    shared = session.scalar(
+        select(func.count()).where(
+            (Dataset.sha256 == dataset.sha256) | (Dataset.arrays_sha256 == dataset.arrays_sha256)
+        )
+    )
+    if shared:
+        return {
+            "id": dataset_id,
+            "deleted": True,
+            "artifact_kept": True,
+            "detail": "dataset deleted; its files are kept because another dataset has the "
+            "same content",
+        }
+    store.delete(dataset.sha256)
+    store.delete(dataset.arrays_sha256)
+    return {
+        "id": dataset_id,
+        "deleted": True,
+        "artifact_kept": False,
+        "detail": "dataset and its files deleted",
+    }

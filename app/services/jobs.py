@@ -1,0 +1,31 @@
+"""Creating jobs: the row is committed first, then its task is sent by name."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from celery import Celery
+from sqlalchemy.orm import Session
+
+from app.db.models import Job, utcnow
+from app.errors import Unavailable
+from app.queue import send_job
+
+log = logging.getLogger(__name__)
+
+
+def submit_job(*, session: Session, celery: Celery, kind: str, params: dict[str, Any]) -> Job:
+    """Commit a queued job, then send its task. If the broker refuses, the job fails visibly."""
+    job = Job(kind=kind, status="queued", params=params)
+    session.add(job)
+    session.commit()
+    try:
+        send_job(celery, kind, job.id)
+    except Exception as exc:  # any broker/transport error
+        log.error("could not send job %s to the broker: %s", job.id, exc)
+        job.status, job.finished_at = "failed", utcnow()
+        job.error = f"the broker could not be reached: {exc}"
+        session.commit()
+        raise Unavailable(f"job {job.id} could not be queued: the broker is unreachable") from None
+    return job

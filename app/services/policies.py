@@ -1,0 +1,123 @@
+"""Policy versions: lookup by number or alias, and a bounded cache of loaded policies."""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+from learning.policy import Policy as LoadedPolicy
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.db.models import Evaluation, Policy, PolicyAlias, PolicyVersion
+from app.errors import NotFound, ServiceError
+from app.storage import ArtifactNotFound, LocalArtifactStore
+
+DEFAULT_ALIAS = "production"
+
+
+class PolicyUnavailable(ServiceError):
+    status, title = 503, "Policy unavailable"
+
+
+def get_policy(session: Session, name: str) -> Policy:
+    policy = session.get(Policy, name)
+    if policy is None:
+        raise NotFound(f"policy {name!r} does not exist")
+    return policy
+
+
+def get_version(session: Session, name: str, version: int | str | None) -> PolicyVersion:
+    """A version by number, by alias, or (None) the ``production`` alias else the latest."""
+    get_policy(session, name)
+    if isinstance(version, str) and version.isdigit():
+        version = int(version)
+    if isinstance(version, str) or version is None:
+        alias = session.get(PolicyAlias, (name, version or DEFAULT_ALIAS))
+        if alias is None and version is not None:
+            raise NotFound(f"policy {name!r} has no alias {version!r}")
+        number = (
+            alias.version
+            if alias
+            else session.scalar(
+                select(func.max(PolicyVersion.version)).where(PolicyVersion.policy_name == name)
+            )
+        )
+    else:
+        number = version
+    row = session.scalar(
+        select(PolicyVersion).where(
+            PolicyVersion.policy_name == name, PolicyVersion.version == number
+        )
+    )
+    if row is None:
+        raise NotFound(f"policy {name!r} has no version {number}")
+    return row
+
+
+def evaluations_of(session: Session, version: PolicyVersion) -> list[dict]:
+    rows = session.scalars(
+        select(Evaluation)
+        .where(Evaluation.policy_version_id == version.id)
+        .order_by(Evaluation.created_at)
+    )
+    return [{"job_id": e.job_id, "created_at": e.created_at.isoformat(), **e.result} for e in rows]
+
+
+def version_public(session: Session, version: PolicyVersion) -> dict:
+    return {
+        "policy": version.policy_name,
+        **{
+            c: getattr(version, c)
+            for c in (
+                "version",
+                "created_at",
+                "job_id",
+                "dataset_id",
+                "algorithm",
+                "config",
+                "observation_dim",
+                "action",
+                "goal_dims",
+                "ensemble_size",
+                "env_id",
+                "metrics",
+            )
+        },
+        "evaluations": evaluations_of(session, version),
+    }
+
+
+class PolicyCache:
+    """Loaded policies by version id (versions are immutable), least recently used first out."""
+
+    def __init__(self, store: LocalArtifactStore, capacity: int) -> None:
+        self.store, self.capacity = store, capacity
+        self._items: OrderedDict[int, LoadedPolicy] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, version: PolicyVersion) -> LoadedPolicy:
+        with self._lock:
+            if version.id in self._items:
+                self._items.move_to_end(version.id)
+                return self._items[version.id]
+        policy = self._load(version)
+        with self._lock:
+            self._items[version.id] = policy
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+        return policy
+
+    def _load(self, version: PolicyVersion) -> LoadedPolicy:
+        where = f"policy {version.policy_name!r} version {version.version}"
+        try:
+            weights = self.store.read_bytes(version.weights_sha256)
+            config = self.store.read_bytes(version.config_sha256).decode()
+            return LoadedPolicy.from_files(weights, config)
+        except ArtifactNotFound:
+            raise PolicyUnavailable(f"the artifact of {where} is missing from the store") from None
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise PolicyUnavailable(f"the artifact of {where} is corrupted: {exc}") from None
+
+    def __len__(self) -> int:
+        return len(self._items)

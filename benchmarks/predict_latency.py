@@ -1,0 +1,180 @@
+"""Predict latency and throughput of a running bcserve API on loopback.
+
+Starts an API process on a temporary SQLite database, registers two policies trained
+in-process (a single network and a 5-member ensemble, obs 17 -> 6 actions, [256, 256]),
+then prints, in one run: p50/p99 latency of single-observation predict for both,
+requests/s with 32 concurrent clients, observations/s for batches of 1024, and the
+in-process forward time of the same networks, so the service's overhead is a ratio.
+
+    python benchmarks/predict_latency.py [--requests 2000] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from app.db.migrate import upgrade  # noqa: E402
+from app.db.registry import add_policy_version  # noqa: E402
+from app.db.session import make_engine, make_sessionmaker  # noqa: E402
+from app.storage import LocalArtifactStore  # noqa: E402
+from learning.bc import train_bc  # noqa: E402
+from learning.config import TrainConfig  # noqa: E402
+from learning.demos import ActionSpec, Demonstrations  # noqa: E402
+
+OBS_DIM, ACT_DIM = 17, 6
+
+
+def trained_policy(ensemble_size: int):
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(2000, OBS_DIM)).astype(np.float32)
+    actions = np.tanh(obs[:, :ACT_DIM]).astype(np.float32)
+    demos = Demonstrations(obs, actions, np.repeat(np.arange(20), 100),
+                           action_spec=ActionSpec("continuous", ACT_DIM, None, [-1] * ACT_DIM, [1] * ACT_DIM))
+    config = TrainConfig(hidden_dims=(256, 256), epochs=1, ensemble_size=ensemble_size)
+    return train_bc(config, demos).policy
+
+
+def register(database_url: str, store: LocalArtifactStore, name: str, policy) -> None:
+    weights, config_json = policy.to_files()
+    engine = make_engine(database_url)
+    with make_sessionmaker(engine).begin() as session:
+        add_policy_version(
+            session, policy_name=name, algorithm="bc", config={}, observation_dim=OBS_DIM,
+            action=policy.spec.action.to_dict(), goal_dims=[],
+            ensemble_size=policy.spec.ensemble_size, metrics={},
+            weights_sha256=store.put_bytes(weights),
+            config_sha256=store.put_bytes(config_json.encode()),
+        )
+    engine.dispose()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_api(directory: Path, database_url: str, threads: int) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    env = {**os.environ, "BCSERVE_DATA_DIR": str(directory), "BCSERVE_DATABASE_URL": database_url,
+           "BCSERVE_TORCH_THREADS": str(threads), "OMP_NUM_THREADS": str(threads)}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "api", "--port", str(port)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(300):
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError("the API did not start")
+
+
+def latencies(client: httpx.Client, body: dict, n: int) -> np.ndarray:
+    for _ in range(100):
+        client.post("/v1/predict", json=body).raise_for_status()
+    out = np.empty(n)
+    for i in range(n):
+        start = time.perf_counter()
+        client.post("/v1/predict", json=body).raise_for_status()
+        out[i] = time.perf_counter() - start
+    return out
+
+
+async def concurrent_rps(url: str, body: dict, clients: int, seconds: float) -> float:
+    done = 0
+    deadline = time.perf_counter() + seconds
+
+    async def one(client: httpx.AsyncClient) -> None:
+        nonlocal done
+        while time.perf_counter() < deadline:
+            (await client.post("/v1/predict", json=body)).raise_for_status()
+            done += 1
+
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
+        start = time.perf_counter()
+        await asyncio.gather(*(one(client) for _ in range(clients)))
+        return done / (time.perf_counter() - start)
+
+
+def in_process_seconds(policy, batch: np.ndarray, repeats: int) -> float:
+    for _ in range(20):
+        policy.predict(batch)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        policy.predict(batch)
+    return (time.perf_counter() - start) / repeats
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--requests", type=int, default=2000)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"predict latency: obs {OBS_DIM} -> {ACT_DIM} actions, [256, 256], torch threads {args.threads}")
+    policies = {"single": trained_policy(1), "ensemble5": trained_policy(5)}
+    with tempfile.TemporaryDirectory() as tmp:
+        directory = Path(tmp)
+        database_url = f"sqlite:///{directory / 'bench.db'}"
+        upgrade(database_url)
+        store = LocalArtifactStore(directory / "artifacts")
+        for name, policy in policies.items():
+            register(database_url, store, name, policy)
+        api, url = start_api(directory, database_url, args.threads)
+        try:
+            run(url, policies, args.requests)
+        finally:
+            api.terminate()
+            api.wait(10)
+
+
+def run(url: str, policies: dict, requests: int) -> None:
+    rng = np.random.default_rng(1)
+    one = rng.normal(size=(1, OBS_DIM)).astype(np.float32)
+    batch = rng.normal(size=(1024, OBS_DIM)).astype(np.float32)
+    with httpx.Client(base_url=url, timeout=30) as client:
+        p50 = {}
+        for name, policy in policies.items():
+            lat = latencies(client, {"policy": name, "observation": one[0].tolist()}, requests)
+            forward = in_process_seconds(policy, one, 2000)
+            p50[name] = np.percentile(lat, 50)
+            print(f"  {name:<9} single obs: p50 {p50[name] * 1e3:6.3f} ms  p99 "
+                  f"{np.percentile(lat, 99) * 1e3:6.3f} ms   in-process forward "
+                  f"{forward * 1e3:6.3f} ms   service/in-process {p50[name] / forward:5.1f}x")
+        print(f"  ensemble5 p50 / single p50: {p50['ensemble5'] / p50['single']:.2f}x")
+        rps = asyncio.run(concurrent_rps(url, {"policy": "single", "observation": one[0].tolist()},
+                                         32, 5.0))
+        print(f"  32 concurrent clients, single policy: {rps:,.0f} requests/s")
+        body = {"policy": "single", "observations": batch.tolist()}
+        for _ in range(5):
+            client.post("/v1/predict", json=body).raise_for_status()
+        n = 50
+        start = time.perf_counter()
+        for _ in range(n):
+            client.post("/v1/predict", json=body).raise_for_status()
+        served = n * len(batch) / (time.perf_counter() - start)
+        forward = len(batch) / in_process_seconds(policies["single"], batch, 200)
+        print(f"  batches of 1024: service {served:,.0f} obs/s   in-process forward "
+              f"{forward:,.0f} obs/s   in-process/service {forward / served:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

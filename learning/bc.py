@@ -1,0 +1,590 @@
+"""Behavioural cloning: supervised training of an (ensemble) policy on demonstrations.
+
+``train_bc`` prepares the data once (episode split, hindsight goals, normalisation,
+augmentation) as whole-dataset tensors, then runs ``_Trainer``: batches are slices of a
+per-epoch gathered permutation (or one bootstrap draw per member), the backward pass is
+``EnsembleMLP.backward`` (no autograd) and the update is one fused AdamW call.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+import safetensors.torch
+import torch
+from torch import Tensor
+
+from learning.config import TrainConfig
+from learning.demos import ActionSpec, Demonstrations
+from learning.networks import PolicyNetwork
+from learning.policy import Policy, PolicySpec, load_safetensors, safetensors_metadata
+
+CHECKPOINT_FORMAT = "bcserve-train-checkpoint"
+CHECKPOINT_VERSION = 1
+GATHER_BLOCK_FLOATS = 1 << 23
+"""Training rows are gathered in blocks of at most this many floats (32 MiB) per member set."""
+EVAL_CHUNK = 8192
+"""Validation rows per forward pass."""
+
+
+@dataclass(frozen=True)
+class EpochMetrics:
+    """Plain numbers after one epoch, ready to store (``to_dict``)."""
+
+    epoch: int
+    """1-based epoch number."""
+    step: int
+    """Gradient steps taken so far."""
+    train_loss: float
+    """Mean training loss over the epoch's steps and members (MSE on standardised actions, or
+    cross-entropy in nats), without the action regulariser."""
+    val_loss: float | None
+    """Same loss on the validation split, averaged over members; None without validation."""
+    best_val_loss: float | None
+    """Lowest val_loss so far (the kept weights)."""
+    samples_per_s: float
+    """Training transitions per second of the epoch's gradient steps (per member)."""
+    train_accuracy: float | None = None
+    """Discrete only: fraction of training batch actions predicted, averaged over members."""
+    val_accuracy: float | None = None
+    """Discrete only: the same on the validation split."""
+
+    def to_dict(self) -> dict[str, float | int | None]:
+        d = asdict(self)
+        for key in ("train_accuracy", "val_accuracy"):
+            if d[key] is None:
+                del d[key]
+        return d
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """The outcome of ``train_bc``."""
+
+    policy: Policy
+    """The policy with the best-validation-loss weights (the last ones without validation)."""
+    history: list[dict]
+    """``EpochMetrics.to_dict()`` of every epoch, in order."""
+    best_val_loss: float | None
+    """Validation loss of the kept weights; None without validation."""
+    best_epoch: int
+    """Epoch (1-based) whose weights were kept."""
+    steps: int
+    """Gradient steps taken."""
+    notes: tuple[str, ...]
+    """Decisions worth telling the user (split fallback, constant features, early stop...)."""
+
+
+class TrainState:
+    """Where training stands, handed to ``on_epoch``; ``to_bytes()`` snapshots it.
+
+    Call ``to_bytes`` inside the callback (it reads the live trainer). ``checkpoint_due`` is
+    True every ``checkpoint_every`` epochs and on the final epoch.
+    """
+
+    def __init__(self, trainer: _Trainer, *, checkpoint_due: bool, finished: bool) -> None:
+        self._trainer = trainer
+        self.epoch = trainer.epoch
+        self.step = trainer.step
+        self.best_val_loss = trainer.best_val_loss
+        self.checkpoint_due = checkpoint_due
+        self.finished = finished
+
+    def to_bytes(self) -> bytes:
+        """Checkpoint: safetensors (weights, optimiser, best weights, RNG) + JSON metadata."""
+        return self._trainer.checkpoint()
+
+
+def train_bc(
+    config: TrainConfig,
+    demos: Demonstrations,
+    *,
+    goal_dims: Sequence[int] = (),
+    on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
+    resume: bytes | None = None,
+    checkpoint_every: int = 1,
+) -> TrainResult:
+    """Train a BC policy on ``demos``; see the module docstring for how.
+
+    ``goal_dims`` makes the policy goal-conditioned by hindsight relabelling: the goal of
+    every transition is the observation at the LAST step of its episode, at ``goal_dims``
+    (deterministic, so validation losses compare across epochs). ``on_epoch`` is called
+    after every epoch; an exception it raises stops training and propagates. ``resume``
+    takes ``TrainState.to_bytes()`` output of the same config and data and continues
+    exactly where it stopped.
+    """
+    if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every: must be an integer >= 1, got {checkpoint_every!r}")
+    goal_dims = _check_inputs(config, demos, goal_dims)
+    generator = torch.Generator().manual_seed(config.seed)
+    spec, network, data = _prepare(config, demos, goal_dims, generator)
+    trainer = _Trainer(config, network, data, generator, _fingerprint(config, demos, goal_dims))
+    if resume is not None:
+        trainer.restore(resume)
+    with torch.no_grad():
+        trainer.run(on_epoch, checkpoint_every)
+    trainer.load_best()
+    notes = data.notes + tuple(trainer.notes)
+    return TrainResult(
+        policy=Policy(replace(spec, extra={"train_config": config.to_dict()}), network),
+        history=list(trainer.history),
+        best_val_loss=trainer.best_val_loss,
+        best_epoch=trainer.best_epoch,
+        steps=trainer.step,
+        notes=notes,
+    )
+
+
+# ---------------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class _Data:
+    """Training-ready tensors: normalised network inputs and (standardised) targets."""
+
+    train_x: Tensor  # (N, input_dim)
+    train_y: Tensor  # (N, act_dim) float32 standardised, or (N,) int64
+    val_x: Tensor | None  # (V, input_dim)
+    val_y: Tensor | None
+    observation_features: int  # the first columns of x that come from observations
+    notes: tuple[str, ...]
+
+
+def _check_inputs(config: TrainConfig, demos: Demonstrations, goal_dims: Sequence[int]) -> tuple:
+    spec = demos.action_spec
+    if spec.type == "none" or demos.actions is None:
+        raise ValueError("demos: observation-only data has no actions to clone (use bco)")
+    if demos.num_transitions == 0:
+        raise ValueError("demos: no transitions")
+    dims = tuple(goal_dims)
+    obs_dim = demos.observation_dim
+    if not all(isinstance(i, int | np.integer) and 0 <= i < obs_dim for i in dims) or len(
+        set(dims)
+    ) != len(dims):
+        raise ValueError(f"goal_dims: must be distinct indices in [0, {obs_dim}), got {list(dims)}")
+    if any(i >= obs_dim for i in config.observation_mask):
+        raise ValueError(
+            f"observation_mask: indices must be < observation_dim {obs_dim}, "
+            f"got {list(config.observation_mask)}"
+        )
+    if len(config.observation_mask) == obs_dim:
+        raise ValueError("observation_mask: masks every observation feature")
+    return tuple(int(i) for i in dims)
+
+
+def _split(demos: Demonstrations, val_split: float, seed: int) -> tuple[np.ndarray, np.ndarray,
+                                                                         list[str]]:
+    """Row indices (train, val): whole episodes go to validation; one episode splits rows."""
+    rng = np.random.default_rng(seed)
+    rows = np.arange(demos.num_transitions)
+    n_ep = demos.num_episodes
+    if val_split == 0:
+        return rows, rows[:0], ["val_split is 0: no validation, the last weights are kept"]
+    if n_ep >= 2:
+        n_val = min(n_ep - 1, max(1, round(val_split * n_ep)))
+        val_eps = rng.choice(n_ep, size=n_val, replace=False)
+        is_val = np.isin(demos.episode_ids, val_eps)
+        return rows[~is_val], rows[is_val], [f"validation: {n_val} of {n_ep} episodes held out"]
+    if demos.num_transitions < 2:
+        return rows, rows[:0], ["a single transition: no validation, the last weights are kept"]
+    n_val = min(demos.num_transitions - 1, max(1, round(val_split * demos.num_transitions)))
+    perm = rng.permutation(demos.num_transitions)
+    return (np.sort(perm[n_val:]), np.sort(perm[:n_val]),
+            [f"only one episode: validation uses {n_val} random transitions, not episodes"])
+
+
+def _final_step_goals(demos: Demonstrations, goal_dims: tuple[int, ...]) -> np.ndarray:
+    """(T, goal_dim): each transition's goal is its episode's last observation at goal_dims."""
+    last_rows = np.array([s.stop - 1 for s in demos.episode_slices()])
+    return demos.observations[last_rows[demos.episode_ids]][:, list(goal_dims)]
+
+
+def _standardization(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Column (mean, std, constant-column indices) in float64.
+
+    A column whose std is below float32 resolution of its magnitude
+    (1e-6 * max(|mean|, 1e-2)) is treated as constant: centred but not scaled (std 1),
+    so a feature that never moved in the demos cannot blow up inputs at predict time.
+    Narrow but real variation (e.g. 1e-3 around upright) is standardised normally.
+    """
+    x = x.astype(np.float64)
+    mean, std = x.mean(axis=0), x.std(axis=0)
+    constant = std <= 1e-6 * np.maximum(np.abs(mean), 1e-2)
+    return mean, np.where(constant, 1.0, std), np.flatnonzero(constant)
+
+
+def _action_spec(config: TrainConfig, demos: Demonstrations, train_rows: np.ndarray,
+                 notes: list[str]) -> ActionSpec:
+    spec, actions = demos.action_spec, demos.actions
+    assert actions is not None
+    if spec.type == "discrete":
+        ids = actions.reshape(-1)
+        if not np.issubdtype(ids.dtype, np.integer):
+            raise ValueError("demos: discrete actions must be integers")
+        n = int(spec.num_actions or int(ids.max()) + 1)
+        if ids.min() < 0 or ids.max() >= n:
+            raise ValueError(f"demos: discrete actions must be in [0, {n})")
+        return replace(spec, dim=1, num_actions=n)
+    dim = actions.reshape(len(actions), -1).shape[1]
+    if spec.dim and spec.dim != dim:
+        raise ValueError(f"demos: actions have {dim} columns, action_spec.dim is {spec.dim}")
+    spec = replace(spec, dim=dim)
+    if config.bound_actions:
+        low, high = spec.low, spec.high
+        if low is None or high is None:
+            acts = actions.reshape(len(actions), -1)[train_rows]
+            low, high = acts.min(axis=0).tolist(), acts.max(axis=0).tolist()
+            notes.append("bound_actions: the action spec has no bounds, using the data range")
+        if len(low) != dim or len(high) != dim or not np.isfinite(low + high).all():
+            raise ValueError("bound_actions: needs finite action bounds for every dimension")
+        spec = replace(spec, low=[float(v) for v in low], high=[float(v) for v in high])
+    return spec
+
+
+def _prepare(config: TrainConfig, demos: Demonstrations, goal_dims: tuple[int, ...],
+             generator: torch.Generator) -> tuple[PolicySpec, PolicyNetwork, _Data]:
+    train_rows, val_rows, notes = _split(demos, config.val_split, config.seed)
+    action = _action_spec(config, demos, train_rows, notes)
+    spec = PolicySpec(
+        observation_dim=demos.observation_dim,
+        action=action,
+        hidden_dims=config.hidden_dims,
+        activation=config.activation,
+        ensemble_size=config.ensemble_size,
+        goal_dims=goal_dims,
+        observation_mask=config.observation_mask,
+        bound_actions=config.bound_actions and action.type == "continuous",
+    )
+    network = spec.build_network(generator)
+    obs = torch.from_numpy(np.ascontiguousarray(demos.observations, dtype=np.float32))
+    goals = torch.from_numpy(_final_step_goals(demos, goal_dims).astype(np.float32))
+    raw = torch.cat([obs.index_select(1, network.observation_index), goals], 1).numpy()
+    if config.normalize_observations:
+        mean, std, constant = _standardization(raw[train_rows])
+        network.input_mean.copy_(torch.from_numpy(mean))
+        network.input_std.copy_(torch.from_numpy(std))
+        if len(constant):
+            notes.append(f"constant input features (not scaled): {constant.tolist()}")
+    x = network.normalize_inputs(obs, goals if goal_dims else None)  # (T, input_dim)
+    assert demos.actions is not None
+    if network.discrete:
+        y = torch.from_numpy(demos.actions.reshape(-1).astype(np.int64))
+    else:
+        acts = demos.actions.reshape(len(demos.actions), -1).astype(np.float32)
+        if config.normalize_observations:
+            mean, std, _ = _standardization(acts[train_rows])
+            network.action_mean.copy_(torch.from_numpy(mean))
+            network.action_std.copy_(torch.from_numpy(std))
+        y = (torch.from_numpy(acts) - network.action_mean) / network.action_std
+    kept = int(network.observation_index.numel())
+    train_x, train_y = _augment(config, x[train_rows], y[train_rows], kept, notes)
+    has_val = len(val_rows) > 0
+    data = _Data(
+        train_x=train_x.contiguous(),
+        train_y=train_y.contiguous(),
+        val_x=x[val_rows].contiguous() if has_val else None,
+        val_y=y[val_rows].contiguous() if has_val else None,
+        observation_features=kept,
+        notes=tuple(notes),
+    )
+    return spec, network, data
+
+
+def _augment(config: TrainConfig, x: Tensor, y: Tensor, kept: int,
+             notes: list[str]) -> tuple[Tensor, Tensor]:
+    """Append ``copies`` noisy copies (noise on the normalised observation columns only)."""
+    aug = config.augmentation
+    if aug.copies == 0:
+        return x, y
+    gen = torch.Generator().manual_seed(config.seed + 1)  # independent of the training stream
+    copies = x.repeat(aug.copies, 1)  # (copies * N, input_dim)
+    copies[:, :kept] += aug.noise_std * torch.randn(copies.shape[0], kept, generator=gen)
+    notes.append(f"augmentation: {aug.copies} noisy copies of {len(x)} training transitions")
+    return torch.cat([x, copies]), torch.cat([y, y.repeat(aug.copies, *([1] * (y.dim() - 1)))])
+
+
+def _fingerprint(config: TrainConfig, demos: Demonstrations, goal_dims: tuple) -> str:
+    h = hashlib.sha256(json.dumps([config.to_dict(), list(goal_dims)], sort_keys=True).encode())
+    for arr in (demos.observations, demos.actions, demos.episode_ids):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------- trainer
+
+
+class _Trainer:
+    """The optimisation loop over prepared tensors, with its resumable state."""
+
+    def __init__(self, config: TrainConfig, network: PolicyNetwork, data: _Data,
+                 generator: torch.Generator, fingerprint: str) -> None:
+        self.config, self.network, self.data = config, network, data
+        self.mlp = network.mlp
+        self.generator = generator
+        self.fingerprint = fingerprint
+        self.members = config.ensemble_size
+        n = data.train_x.shape[0]
+        self.batch = min(config.batch_size, n)
+        self.steps_per_epoch = n // self.batch
+        self.total_steps = config.max_steps or config.epochs * self.steps_per_epoch
+        self.total_epochs = math.ceil(self.total_steps / self.steps_per_epoch)
+        self.names = [f"weights.{k}" for k in range(self.mlp.num_layers)] + [
+            f"biases.{k}" for k in range(self.mlp.num_layers)
+        ]
+        self.params = [*self.mlp.weights, *self.mlp.biases]
+        self.grads = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.adam_step = torch.zeros(())
+        self.best = [p.detach().clone() for p in self.params]
+        self.epoch = 0  # epochs completed
+        self.step = 0
+        self.best_val_loss: float | None = None
+        self.best_epoch = 0
+        self.epochs_since_best = 0
+        self.history: list[dict] = []
+        self.notes: list[str] = []
+        if self.batch < config.batch_size:
+            self.notes.append(f"batch_size capped at the {n} training transitions")
+        if data.val_x is None and config.early_stopping_patience is not None:
+            self.notes.append("no validation data: early stopping is off")
+
+    # -- loop ---------------------------------------------------------------------------
+
+    def run(self, on_epoch: Callable[[EpochMetrics, TrainState], None] | None,
+            checkpoint_every: int) -> None:
+        while not self._done():
+            started = time.perf_counter()
+            steps = min(self.steps_per_epoch, self.total_steps - self.step)
+            loss_sum = torch.zeros(())
+            correct = torch.zeros((), dtype=torch.int64)
+            for x, y in self._batches(steps):
+                self._train_step(x, y, loss_sum, correct)
+            elapsed = time.perf_counter() - started
+            self.step += steps
+            self.epoch += 1
+            metrics = self._end_epoch(steps, loss_sum, correct, elapsed)
+            self.history.append(metrics.to_dict())
+            finished = self._done()
+            if finished and self._early_stopped():
+                self.notes.append(f"early stopping after epoch {self.epoch} "
+                                  f"(best epoch {self.best_epoch})")
+            if on_epoch is not None:
+                due = finished or self.epoch % checkpoint_every == 0
+                on_epoch(metrics, TrainState(self, checkpoint_due=due, finished=finished))
+
+    def _done(self) -> bool:
+        return self.step >= self.total_steps or self._early_stopped()
+
+    def _early_stopped(self) -> bool:
+        patience = self.config.early_stopping_patience
+        return (patience is not None and self.data.val_x is not None
+                and self.epochs_since_best >= patience)
+
+    def _batches(self, steps: int) -> Iterator[tuple[Tensor, Tensor]]:
+        """(E, B, in) inputs and (E, B[, A]) targets: contiguous slices of gathered blocks.
+
+        One member: a permutation (each transition once per epoch). Several: every member
+        draws its own bootstrap resample; both are one gather per block of steps.
+        """
+        n, batch, members = self.data.train_x.shape[0], self.batch, self.members
+        if members == 1:
+            index = torch.randperm(n, generator=self.generator)[None, : steps * batch]  # (1, S*B)
+        else:
+            index = torch.randint(n, (members, steps * batch), generator=self.generator)
+        width = self.data.train_x.shape[1]
+        rows = max(batch, GATHER_BLOCK_FLOATS // (members * width) // batch * batch)
+        for start in range(0, steps * batch, rows):
+            block = index[:, start : start + rows]  # (E, rows)
+            xs, ys = self.data.train_x[block], self.data.train_y[block]  # (E, rows, in), ...
+            for s in range(0, block.shape[1], batch):
+                yield xs[:, s : s + batch], ys[:, s : s + batch]
+
+    def _train_step(self, x: Tensor, y: Tensor, loss_sum: Tensor, correct: Tensor) -> None:
+        x = self._inject_noise(x)
+        masks = self._dropout_masks(x.shape[1])
+        cache: tuple[list[Tensor], list[Tensor]] = ([], [])
+        z = self.mlp(x, dropout_masks=masks, cache=cache)  # (E, B, out)
+        grad = self._loss_and_grad(z, y, loss_sum, correct)
+        n_layers = self.mlp.num_layers
+        self.mlp.backward(grad, cache, self.grads[:n_layers], self.grads[n_layers:], masks)
+        self._adamw_step()
+
+    def _adamw_step(self) -> None:
+        """One fused AdamW update of all parameters.
+
+        Calls the kernel behind ``torch.optim.AdamW(fused=True)`` directly, with one shared
+        step counter: ``Optimizer.step`` and the per-parameter counters cost more than the
+        kernel itself on a small network.
+        """
+        self.adam_step.add_(1)
+        torch._fused_adamw_(
+            self.params, self.grads, self.exp_avg, self.exp_avg_sq, [],
+            [self.adam_step] * len(self.params), lr=self.config.lr, beta1=0.9, beta2=0.999,
+            weight_decay=self.config.weight_decay, eps=1e-8, amsgrad=False, maximize=False,
+        )
+
+    def _inject_noise(self, x: Tensor) -> Tensor:
+        std = self.config.noise_injection_std
+        if std == 0:
+            return x
+        k = self.data.observation_features
+        noise = torch.randn((*x.shape[:2], k), generator=self.generator).mul_(std)
+        if k == x.shape[2]:
+            return x + noise
+        return torch.cat([x[..., :k] + noise, x[..., k:]], dim=-1)
+
+    def _dropout_masks(self, batch: int) -> list[Tensor] | None:
+        p = self.config.dropout
+        if p == 0:
+            return None
+        return [
+            torch.empty(self.members, batch, h).bernoulli_(1 - p, generator=self.generator)
+            .div_(1 - p)
+            for h in self.config.hidden_dims
+        ]
+
+    def _loss_and_grad(self, z: Tensor, y: Tensor, loss_sum: Tensor, correct: Tensor) -> Tensor:
+        """Gradient w.r.t. z (E, B, out) of the members' summed mean losses.
+
+        Adds the batch's un-normalised loss (summed squared error, or summed negative
+        log-likelihood) to ``loss_sum`` and, for discrete actions, the hits to ``correct``.
+        ``action_reg_coef`` adds coef * mean(prediction^2) (standardised actions, or logits).
+        """
+        batch, width, reg = z.shape[1], z.shape[2], self.config.action_reg_coef
+        if self.network.discrete:
+            target = y.unsqueeze(-1)  # (E, B, 1)
+            logp = torch.log_softmax(z, dim=-1)  # (E, B, K)
+            loss_sum.sub_(logp.gather(-1, target).sum())
+            correct.add_((z.argmax(dim=-1) == y).sum())
+            grad = logp.exp_().scatter_add_(-1, target, self._minus_ones(target))  # p - onehot
+            if reg:
+                grad.add_(z, alpha=2 * reg / width)
+            return grad.mul_(1.0 / batch)
+        s, ds_dz = self.network.standardized_actions(z)
+        err = s - y  # (E, B, A)
+        flat = err.view(-1)
+        loss_sum.add_(torch.dot(flat, flat))
+        if reg:
+            err.add_(s, alpha=reg)
+        grad = err.mul_(2.0 / (batch * width))
+        return grad if ds_dz is None else grad.mul_(ds_dz)
+
+    def _minus_ones(self, like: Tensor) -> Tensor:
+        cached = getattr(self, "_neg", None)
+        if cached is None or cached.shape != like.shape:
+            self._neg = cached = torch.full(like.shape, -1.0)
+        return cached
+
+    # -- evaluation and bookkeeping -----------------------------------------------------
+
+    def _evaluate(self) -> tuple[Tensor, Tensor]:
+        """(summed loss, summed correct) over validation rows and members."""
+        x, y = self.data.val_x, self.data.val_y
+        assert x is not None and y is not None
+        loss, correct = torch.zeros((), dtype=torch.float64), torch.zeros((), dtype=torch.int64)
+        for start in range(0, x.shape[0], EVAL_CHUNK):
+            xb, yb = x[start : start + EVAL_CHUNK], y[start : start + EVAL_CHUNK]
+            z = self.mlp(xb)  # (E, b, out)
+            if self.network.discrete:
+                logp = torch.log_softmax(z, dim=-1)
+                target = yb.expand(self.members, -1).unsqueeze(-1)  # (E, b, 1)
+                loss -= logp.gather(-1, target).sum(dtype=torch.float64)
+                correct += (z.argmax(dim=-1) == yb).sum()
+            else:
+                s, _ = self.network.standardized_actions(z)
+                loss += (s - yb).square().sum(dtype=torch.float64) / z.shape[2]
+        return loss, correct
+
+    def _end_epoch(self, steps: int, loss_sum: Tensor, correct: Tensor,
+                   elapsed: float) -> EpochMetrics:
+        members, discrete = self.members, self.network.discrete
+        stats = [loss_sum.double(), correct.double()]
+        has_val = self.data.val_x is not None
+        if has_val:
+            stats.extend(t.double() for t in self._evaluate())
+        values = torch.stack(stats).tolist()  # the epoch's single sync
+        train_rows = steps * self.batch * members
+        val_loss = val_acc = None
+        if has_val:
+            n_val = self.data.val_x.shape[0] * members  # type: ignore[union-attr]
+            val_loss, val_acc = values[2] / n_val, values[3] / n_val
+            if not math.isfinite(val_loss):
+                raise FloatingPointError(f"validation loss is {val_loss} at epoch {self.epoch}")
+        if val_loss is None or self.best_val_loss is None or val_loss < self.best_val_loss:
+            self.best_val_loss, self.best_epoch, self.epochs_since_best = val_loss, self.epoch, 0
+            for b, p in zip(self.best, self.params, strict=True):
+                b.copy_(p)
+        else:
+            self.epochs_since_best += 1
+        return EpochMetrics(
+            epoch=self.epoch,
+            step=self.step,
+            train_loss=values[0] / (train_rows * (1 if discrete else self.network.output_dim)),
+            val_loss=val_loss,
+            best_val_loss=self.best_val_loss,
+            samples_per_s=steps * self.batch / max(elapsed, 1e-9),
+            train_accuracy=values[1] / train_rows if discrete else None,
+            val_accuracy=val_acc if discrete else None,
+        )
+
+    def load_best(self) -> None:
+        with torch.no_grad():
+            for p, b in zip(self.params, self.best, strict=True):
+                p.copy_(b)
+
+    # -- checkpoints --------------------------------------------------------------------
+
+    def checkpoint(self) -> bytes:
+        tensors: dict[str, Tensor] = {"rng": self.generator.get_state(),
+                                      "adam.step": self.adam_step.reshape(1).clone()}
+        for name, p, b, m, v in zip(self.names, self.params, self.best, self.exp_avg,
+                                    self.exp_avg_sq, strict=True):
+            tensors[f"model.{name}"] = p.detach().clone()
+            tensors[f"best.{name}"] = b.clone()
+            tensors[f"adam.exp_avg.{name}"] = m.clone()
+            tensors[f"adam.exp_avg_sq.{name}"] = v.clone()
+        state = {
+            "epoch": self.epoch, "step": self.step, "best_val_loss": self.best_val_loss,
+            "best_epoch": self.best_epoch, "epochs_since_best": self.epochs_since_best,
+            "history": self.history, "notes": self.notes, "fingerprint": self.fingerprint,
+        }
+        meta = {"format": CHECKPOINT_FORMAT, "version": str(CHECKPOINT_VERSION),
+                "state": json.dumps(state)}
+        return safetensors.torch.save(tensors, metadata=meta)
+
+    def restore(self, data: bytes) -> None:
+        meta = safetensors_metadata(data, "resume")
+        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("version") != str(
+            CHECKPOINT_VERSION
+        ):
+            raise ValueError("resume: not a bcserve training checkpoint of this version")
+        try:
+            state = json.loads(meta["state"])
+        except (KeyError, ValueError):
+            raise ValueError("resume: checkpoint metadata is unreadable") from None
+        if state.get("fingerprint") != self.fingerprint:
+            raise ValueError("resume: the checkpoint belongs to a different config or dataset")
+        tensors = load_safetensors(data, "resume")
+        try:
+            with torch.no_grad():
+                for name, p, b, m, v in zip(self.names, self.params, self.best, self.exp_avg,
+                                            self.exp_avg_sq, strict=True):
+                    p.copy_(tensors[f"model.{name}"])
+                    b.copy_(tensors[f"best.{name}"])
+                    m.copy_(tensors[f"adam.exp_avg.{name}"])
+                    v.copy_(tensors[f"adam.exp_avg_sq.{name}"])
+                self.adam_step.copy_(tensors["adam.step"][0])
+            self.generator.set_state(tensors["rng"])
+            self.epoch, self.step = int(state["epoch"]), int(state["step"])
+            self.best_val_loss, self.best_epoch = state["best_val_loss"], int(state["best_epoch"])
+            self.epochs_since_best = int(state["epochs_since_best"])
+            self.history, self.notes = list(state["history"]), list(state["notes"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            raise ValueError(f"resume: checkpoint is incomplete or mismatched ({e!r})") from None

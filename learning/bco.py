@@ -1,0 +1,261 @@
+"""Behavioural cloning from observation, BCO(alpha) (Torabi, Warnell & Stone, 2018).
+
+The demonstrations have observations but no actions. A random policy explores the env
+and records (s, a, s'); an inverse dynamics model (IDM) a = f(s, s' - s) is trained on
+them; it labels consecutive demonstration pairs with inferred actions; ``train_bc`` then
+clones those. With ``iterations`` > 1 (the alpha variant) the current policy is rolled out to
+gather (s, a, s') nearer the demonstrations' states, and IDM, labels and policy are redone.
+
+The IDM is trained by ``train_bc`` itself on [s, s' - s] features: it gets the same
+standardised inputs, cross-entropy (discrete) or MSE on standardised targets
+(continuous), episode validation split and best-validation weights as a BC policy,
+without a second training loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from learning.bc import EpochMetrics, TrainResult, TrainState, train_bc
+from learning.config import Augmentation, TrainConfig
+from learning.demos import ActionSpec, Demonstrations
+from learning.envs import action_spec, check_env_id, describe_env
+from learning.policy import Policy
+from learning.rollout import collect
+
+IDM_STEPS = 2000
+"""Gradient steps of the default inverse-dynamics training (exploration data is small)."""
+IDM_VAL_SPLIT = 0.2
+"""Fraction of exploration episodes the default IDM training holds out."""
+EXPLORATION_SEED_OFFSET = 10_000
+"""Exploration episodes reset with seeds from ``seed + EXPLORATION_SEED_OFFSET`` on, so they
+do not replay the episodes an evaluation with a small seed measures."""
+_NO_PAIRS = (
+    "observations: no consecutive pairs to label (every episode has one step and there "
+    "are no next_observations)"
+)
+NUM_ENVS = 8
+"""Lock-step envs per exploration rollout (fixed: the random draws depend on the batching)."""
+
+
+@dataclass(frozen=True)
+class InverseDynamics:
+    """An inverse dynamics model a = f(s, s' - s) and how well it did on held-out data."""
+
+    model: Policy
+    """A policy over the 2·obs_dim features [s, s' - s] whose actions are the env's."""
+    val_loss: float | None
+    """Validation loss of the kept weights (cross-entropy in nats, or MSE on standardised
+    actions); None without validation."""
+    val_accuracy: float | None
+    """Discrete only: fraction of held-out transitions whose action it recovers."""
+    transitions: int
+    """(s, a, s') transitions it was trained and validated on."""
+
+    def infer(self, observations: np.ndarray, next_observations: np.ndarray) -> np.ndarray:
+        """(N, obs_dim) s and s' -> (N,) int64 or (N, act_dim) float32 inferred actions."""
+        return self.model.predict(idm_features(observations, next_observations)).actions
+
+
+def idm_features(observations: np.ndarray, next_observations: np.ndarray) -> np.ndarray:
+    """(N, obs_dim) s and s' -> (N, 2·obs_dim) float32 [s, s' - s]."""
+    s = np.asarray(observations, dtype=np.float32)
+    return np.concatenate([s, np.asarray(next_observations, dtype=np.float32) - s], axis=1)
+
+
+def inverse_dynamics_config(config: TrainConfig) -> TrainConfig:
+    """The IDM's training config derived from the policy's.
+
+    Same network and optimiser settings and seed; one member; the BC regularisers
+    (augmentation, noise, dropout, action penalty, observation mask) off, as they target
+    compounding errors of a policy, not a one-step model; a fixed step budget with a
+    held-out split, because exploration data is a few hundred transitions.
+    """
+    return replace(
+        config,
+        ensemble_size=1,
+        augmentation=Augmentation(),
+        noise_injection_std=0.0,
+        action_reg_coef=0.0,
+        dropout=0.0,
+        observation_mask=(),
+        normalize_observations=True,
+        max_steps=IDM_STEPS,
+        val_split=IDM_VAL_SPLIT,
+        early_stopping_patience=None,
+    )
+
+
+def train_inverse_dynamics(config: TrainConfig, transitions: Demonstrations) -> InverseDynamics:
+    """Fit a = f(s, s' - s) on ``transitions`` (with actions and next_observations) by ``config``."""
+    if transitions.actions is None or transitions.next_observations is None:
+        raise ValueError("transitions: inverse dynamics needs actions and next_observations")
+    features = Demonstrations(
+        observations=idm_features(transitions.observations, transitions.next_observations),
+        actions=transitions.actions,
+        episode_ids=transitions.episode_ids,
+        action_spec=transitions.action_spec,
+    )
+    result = train_bc(config, features)
+    best = result.history[result.best_epoch - 1]
+    return InverseDynamics(
+        model=result.policy,
+        val_loss=result.best_val_loss,
+        val_accuracy=best.get("val_accuracy"),
+        transitions=transitions.num_transitions,
+    )
+
+
+def consecutive_pairs(demos: Demonstrations) -> tuple[np.ndarray, np.ndarray]:
+    """Rows with a known successor and those successors: ((N,) int64, (N, obs_dim) float32).
+
+    ``next_observations`` when the data has them; otherwise the next row of the same
+    episode, so each episode's last step is dropped.
+    """
+    if demos.next_observations is not None:
+        return np.arange(demos.num_transitions), demos.next_observations
+    last_rows = np.array([s.stop - 1 for s in demos.episode_slices()], dtype=np.int64)
+    rows = np.setdiff1d(np.arange(demos.num_transitions), last_rows)  # (N,)
+    return rows, demos.observations[rows + 1]
+
+
+def label_demonstrations(demos: Demonstrations, idm: InverseDynamics, spec: ActionSpec) -> Demonstrations:
+    """Observation-only ``demos`` -> demonstrations with IDM-inferred actions of kind ``spec``.
+
+    Episodes left empty (one step, no next observation) disappear; ids are renumbered.
+    """
+    rows, next_obs = consecutive_pairs(demos)
+    if len(rows) == 0:
+        raise ValueError(_NO_PAIRS)
+    actions = idm.infer(demos.observations[rows], next_obs)
+    _, episode_ids = np.unique(demos.episode_ids[rows], return_inverse=True)
+    kept_ends = demos.next_observations is not None  # else the rows with end flags were dropped
+    return Demonstrations(
+        observations=demos.observations[rows],
+        actions=actions,
+        episode_ids=episode_ids.astype(np.int64),
+        rewards=None if demos.rewards is None else demos.rewards[rows],
+        terminals=demos.terminals[rows] if kept_ends and demos.terminals is not None else None,
+        truncations=demos.truncations[rows] if kept_ends and demos.truncations is not None else None,
+        next_observations=np.asarray(next_obs, dtype=np.float32),
+        action_spec=spec,
+    )
+
+
+def explore(
+    act: Callable[[np.ndarray], np.ndarray], env_id: str, *, episodes: int, seed: int
+) -> Demonstrations:
+    """(s, a, s') of ``episodes`` episodes of ``act``; episode i resets with seed + i."""
+    return collect(act, env_id, episodes=episodes, seed=seed, num_envs=NUM_ENVS)
+
+
+def random_actions(spec: ActionSpec, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
+    """A batched uniform random policy over the env's action space, drawing from ``rng``."""
+
+    def act(observations: np.ndarray) -> np.ndarray:
+        n = len(observations)
+        if spec.type == "discrete":
+            assert spec.num_actions is not None
+            return rng.integers(spec.num_actions, size=n)  # (n,)
+        assert spec.low is not None and spec.high is not None
+        return rng.uniform(spec.low, spec.high, size=(n, spec.dim)).astype(np.float32)  # (n, dim)
+
+    return act
+
+
+def train_bco(
+    config: TrainConfig,
+    demos: Demonstrations,
+    env_id: str,
+    *,
+    exploration_episodes: int = 20,
+    iterations: int = 1,
+    seed: int = 0,
+    on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
+    resume: bytes | None = None,
+    idm_config: TrainConfig | None = None,
+) -> TrainResult:
+    """BCO(alpha): a BC policy for ``env_id`` from observation-only ``demos``.
+
+    Iteration 0 explores with a uniform random policy; iteration k ≥ 1 rolls out the
+    policy of iteration k - 1. Each explores ``exploration_episodes`` episodes (resets
+    ``seed + EXPLORATION_SEED_OFFSET + k·exploration_episodes + i``), adds them to the
+    IDM's data, retrains the IDM from scratch (``idm_config``, default
+    ``inverse_dynamics_config(config)``), relabels the demos and retrains the policy.
+    ``iterations`` = 1 is plain BCO(0). ``on_epoch`` and ``resume`` go to the final
+    policy training only (every step before it is deterministic in the seeds, so a resumed
+    run relabels the same actions). The IDM's figures are appended to ``notes``.
+    """
+    spec = _check_inputs(demos, env_id, exploration_episodes=exploration_episodes, iterations=iterations)
+    idm_config = idm_config or inverse_dynamics_config(config)
+    rng = np.random.default_rng([seed, 0])
+    act: Callable[[np.ndarray], np.ndarray] = random_actions(spec, rng)
+    explored: Demonstrations | None = None
+    for k in range(iterations):
+        start = seed + EXPLORATION_SEED_OFFSET + k * exploration_episodes
+        batch = explore(act, env_id, episodes=exploration_episodes, seed=start)
+        explored = batch if explored is None else _concatenate(explored, batch)
+        idm = train_inverse_dynamics(idm_config, explored)
+        labelled = label_demonstrations(demos, idm, spec)
+        final = k == iterations - 1
+        result = train_bc(
+            config, labelled, on_epoch=on_epoch if final else None, resume=resume if final else None
+        )
+        act = _policy_act(result.policy)
+    return replace(result, notes=(*result.notes, _idm_note(idm, iterations, exploration_episodes)))
+
+
+def _check_inputs(
+    demos: Demonstrations, env_id: str, *, exploration_episodes: int, iterations: int
+) -> ActionSpec:
+    """The env's action spec, after checking that the call makes sense."""
+    check_env_id(env_id)
+    for name, value in (("exploration_episodes", exploration_episodes), ("iterations", iterations)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+    if demos.actions is not None or demos.action_spec.type != "none":
+        raise ValueError(
+            f"actions: BCO takes observation-only demonstrations (action type 'none'), got "
+            f"{demos.action_spec.type!r} actions; train those with bc or dagger"
+        )
+    if demos.num_transitions == 0:
+        raise ValueError("observations: the demonstrations are empty")
+    env_dim = describe_env(env_id)["observation"]["dim"]
+    if demos.observation_dim != env_dim:
+        raise ValueError(
+            f"observations: the demonstrations have {demos.observation_dim} features, "
+            f"{env_id} observations have {env_dim}"
+        )
+    if len(consecutive_pairs(demos)[0]) == 0:
+        raise ValueError(_NO_PAIRS)
+    return action_spec(env_id)
+
+
+def _policy_act(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:
+    return lambda observations: policy.predict(observations).actions
+
+
+def _concatenate(a: Demonstrations, b: Demonstrations) -> Demonstrations:
+    """Episodes of ``b`` after those of ``a`` (both from ``collect``, so every field is set)."""
+    assert a.actions is not None and b.actions is not None
+    assert a.next_observations is not None and b.next_observations is not None
+    return Demonstrations(
+        observations=np.concatenate([a.observations, b.observations]),
+        actions=np.concatenate([a.actions, b.actions]),
+        episode_ids=np.concatenate([a.episode_ids, b.episode_ids + a.num_episodes]),
+        next_observations=np.concatenate([a.next_observations, b.next_observations]),
+        action_spec=a.action_spec,
+    )
+
+
+def _idm_note(idm: InverseDynamics, iterations: int, exploration_episodes: int) -> str:
+    figures = f"val_loss {idm.val_loss:.4g}" if idm.val_loss is not None else "no validation"
+    if idm.val_accuracy is not None:
+        figures += f", val_accuracy {idm.val_accuracy:.3f}"
+    return (
+        f"bco: inverse dynamics model {figures} on held-out exploration episodes; trained on "
+        f"{idm.transitions} transitions from {iterations} x {exploration_episodes} episodes"
+    )

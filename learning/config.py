@@ -1,0 +1,206 @@
+"""Training configuration for behavioural cloning: one frozen dataclass plus the presets."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Literal
+
+Activation = Literal["relu", "tanh", "elu"]
+ACTIVATIONS: tuple[str, ...] = ("relu", "tanh", "elu")
+MAX_ENSEMBLE_SIZE = 64
+MAX_LAYER_WIDTH = 8192
+MAX_LAYERS = 16
+
+
+def _fail(name: str, allowed: str, value: Any) -> None:
+    raise ValueError(f"{name}: must be {allowed}, got {value!r}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None = None) -> None:
+    if not _is_int(value) or value < low or (high is not None and value > high):
+        _fail(name, f"an integer in [{low}, {high}]" if high else f"an integer >= {low}", value)
+
+
+def _check_real(
+    name: str,
+    value: Any,
+    low: float,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = True,
+) -> None:
+    ok = _is_real(value) and (value > low if low_open else value >= low)
+    if ok and high is not None:
+        ok = value < high if high_open else value <= high
+    if not ok:
+        lb, rb = "(" if low_open else "[", ")" if high_open else "]"
+        _fail(name, f"a finite number in {lb}{low}, {high if high is not None else 'inf'}{rb}", value)
+
+
+def _check_bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        _fail(name, "true or false", value)
+
+
+def _int_tuple(name: str, value: Any) -> tuple[int, ...]:
+    if isinstance(value, str | bytes) or not hasattr(value, "__iter__"):
+        _fail(name, "a list of integers", value)
+    items = tuple(value)
+    if not all(_is_int(v) for v in items):
+        _fail(name, "a list of integers", value)
+    return items
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Static data augmentation: noisy copies of the training transitions."""
+
+    copies: int = 0
+    """Extra copies of every training transition (0 turns augmentation off)."""
+    noise_std: float = 0.0
+    """Std of the Gaussian noise added to the copies' normalised observations."""
+
+    def __post_init__(self) -> None:
+        _check_int("augmentation.copies", self.copies, 0, 100)
+        _check_real("augmentation.noise_std", self.noise_std, 0.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"copies": self.copies, "noise_std": self.noise_std}
+
+    @classmethod
+    def from_dict(cls, d: Any, base: Augmentation | None = None) -> Augmentation:
+        if isinstance(d, Augmentation):
+            return d
+        if not isinstance(d, dict):
+            _fail("augmentation", "an object {copies, noise_std}", d)
+        unknown = sorted(set(d) - {"copies", "noise_std"})
+        if unknown:
+            raise ValueError(f"augmentation.{unknown[0]}: unknown key (allowed: copies, noise_std)")
+        return replace(base or cls(), **d)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that decides how a BC policy is trained. Defaults are the `standard` preset."""
+
+    hidden_dims: tuple[int, ...] = (256, 256)
+    """Widths of the hidden layers of every ensemble member; () gives a linear policy."""
+    activation: Activation = "relu"
+    """Hidden-layer non-linearity: relu, tanh or elu."""
+    lr: float = 1e-3
+    """AdamW learning rate."""
+    batch_size: int = 256
+    """Transitions per gradient step (per ensemble member); capped at the training-set size."""
+    epochs: int = 100
+    """Passes over the training split (ignored when max_steps is set)."""
+    max_steps: int | None = None
+    """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial)."""
+    val_split: float = 0.1
+    """Fraction of episodes held out for validation (0 keeps the last weights, no validation)."""
+    dropout: float = 0.0
+    """Dropout probability after every hidden activation, during training only."""
+    weight_decay: float = 0.0
+    """Decoupled (AdamW) weight decay, applied to all weights and biases."""
+    ensemble_size: int = 1
+    """Number of members; >1 trains each on its own bootstrap resample and reports uncertainty."""
+    augmentation: Augmentation = field(default_factory=Augmentation)
+    """Noisy copies of the training transitions, made once before training."""
+    noise_injection_std: float = 0.0
+    """Std of Gaussian noise added to the normalised observations at every step."""
+    action_reg_coef: float = 0.0
+    """Weight of an L2 penalty on predicted (standardised) actions or on logits."""
+    normalize_observations: bool = True
+    """Standardise inputs (and continuous targets; the served policy un-standardises)."""
+    bound_actions: bool = False
+    """Squash continuous actions into the action box [low, high] with tanh."""
+    observation_mask: tuple[int, ...] = ()
+    """Observation indices dropped from the input (against causal confusion)."""
+    early_stopping_patience: int | None = None
+    """Stop after this many epochs without a better validation loss; None trains all epochs."""
+    seed: int = 0
+    """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout."""
+
+    def __post_init__(self) -> None:
+        # Accept lists and dicts (JSON) for the composite fields, store them frozen.
+        dims = _int_tuple("hidden_dims", self.hidden_dims)
+        object.__setattr__(self, "hidden_dims", dims)
+        object.__setattr__(self, "observation_mask", _int_tuple("observation_mask", self.observation_mask))
+        object.__setattr__(self, "augmentation", Augmentation.from_dict(self.augmentation))
+        self._validate()
+
+    def _validate(self) -> None:
+        if len(self.hidden_dims) > MAX_LAYERS or any(not 1 <= d <= MAX_LAYER_WIDTH for d in self.hidden_dims):
+            _fail(
+                "hidden_dims",
+                f"at most {MAX_LAYERS} widths in [1, {MAX_LAYER_WIDTH}]",
+                list(self.hidden_dims),
+            )
+        if self.activation not in ACTIVATIONS:
+            _fail("activation", " | ".join(ACTIVATIONS), self.activation)
+        _check_real("lr", self.lr, 0.0, 1.0, low_open=True, high_open=False)
+        _check_int("batch_size", self.batch_size, 1, 1 << 20)
+        _check_int("epochs", self.epochs, 1, 100_000)
+        if self.max_steps is not None:
+            _check_int("max_steps", self.max_steps, 1, 100_000_000)
+        _check_real("val_split", self.val_split, 0.0, 1.0)
+        _check_real("dropout", self.dropout, 0.0, 1.0)
+        _check_real("weight_decay", self.weight_decay, 0.0)
+        _check_int("ensemble_size", self.ensemble_size, 1, MAX_ENSEMBLE_SIZE)
+        _check_real("noise_injection_std", self.noise_injection_std, 0.0)
+        _check_real("action_reg_coef", self.action_reg_coef, 0.0)
+        _check_bool("normalize_observations", self.normalize_observations)
+        _check_bool("bound_actions", self.bound_actions)
+        mask = self.observation_mask
+        if any(i < 0 for i in mask) or len(set(mask)) != len(mask):
+            _fail("observation_mask", "distinct non-negative observation indices", list(mask))
+        if self.early_stopping_patience is not None:
+            _check_int("early_stopping_patience", self.early_stopping_patience, 1)
+            if self.val_split == 0:
+                _fail(
+                    "early_stopping_patience",
+                    "null when val_split is 0 (nothing to watch)",
+                    self.early_stopping_patience,
+                )
+        _check_int("seed", self.seed, 0, 2**63 - 1)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None = None, preset: str | None = None) -> TrainConfig:
+        """Start from `preset` (default `standard`) and apply the overrides in `d`."""
+        if preset is None:
+            preset = "standard"
+        if preset not in PRESETS:
+            _fail("preset", " | ".join(PRESETS), preset)
+        base = PRESETS[preset]
+        d = dict(d or {})
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"{unknown[0]}: unknown config key (allowed: {', '.join(sorted(names))})")
+        if "augmentation" in d:
+            d["augmentation"] = Augmentation.from_dict(d["augmentation"], base.augmentation)
+        return replace(base, **d)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: tuples become lists."""
+        d = asdict(self)
+        d["hidden_dims"] = list(self.hidden_dims)
+        d["observation_mask"] = list(self.observation_mask)
+        d["augmentation"] = self.augmentation.to_dict()
+        return d
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "conservative": TrainConfig(hidden_dims=(128, 128), lr=1e-4, batch_size=128),
+    "standard": TrainConfig(hidden_dims=(256, 256), lr=1e-3, batch_size=256),
+    "aggressive": TrainConfig(hidden_dims=(512, 512, 256), lr=3e-3, batch_size=512),
+}

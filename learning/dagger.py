@@ -1,0 +1,205 @@
+"""DAgger: dataset aggregation with a built-in expert (Ross, Gordon & Bagnell, 2011).
+
+Iteration 0 clones the demonstrations. Iteration i ≥ 1 rolls out a mixture of the
+expert and the policy of iteration i - 1: at every step, for every env independently,
+the expert acts with probability beta**i, else the learner. Every visited state is
+labelled with the expert's action, the episodes are appended to the dataset, and a
+policy is trained on the whole aggregate.
+
+Each iteration trains from scratch rather than warm-starting: that is the algorithm
+Ross et al. analyse (the best policy on all data so far, follow-the-leader), the
+normalisation statistics are recomputed on the grown dataset instead of going stale, and
+``train_bc`` stays the one training loop (it has no warm-start input). On the small
+datasets DAgger is used with, retraining costs little next to the rollouts it replaces.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from learning.bc import EpochMetrics, TrainResult, TrainState, train_bc
+from learning.config import TrainConfig
+from learning.demos import ActionSpec, Demonstrations
+from learning.envs import action_spec, check_env_id, describe_env
+from learning.experts import Expert, get_expert, has_expert
+from learning.policy import Policy
+from learning.rollout import collect
+
+ROLLOUT_SEED_OFFSET = 10_000
+"""Rollout episodes reset with seeds from ``seed + ROLLOUT_SEED_OFFSET`` on, so DAgger does
+not train on the episodes an evaluation with a small seed measures."""
+NUM_ENVS = 8
+"""Lock-step envs per rollout (fixed: the expert-or-learner draws depend on the batching)."""
+
+
+def train_dagger(
+    config: TrainConfig,
+    demos: Demonstrations,
+    env_id: str,
+    *,
+    iterations: int = 5,
+    episodes_per_iteration: int = 10,
+    beta: float = 0.5,
+    seed: int = 0,
+    on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
+    on_iteration: Callable[[dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """Train a policy for ``env_id`` by DAgger, starting from ``demos`` (which have actions).
+
+    ``iterations`` counts every training round, iteration 0 (plain BC on ``demos``)
+    included, so 1 is plain BC. Iteration i ≥ 1 runs ``episodes_per_iteration`` episodes,
+    resetting with seeds ``seed + ROLLOUT_SEED_OFFSET + (i - 1)·episodes_per_iteration + j``.
+    ``on_epoch`` is forwarded to every iteration's ``train_bc`` (epochs restart at 1 each
+    iteration). ``on_iteration`` gets, after each iteration's training, a dict with
+    ``iteration``, ``beta`` (the expert's share, beta**i), ``transitions`` and ``episodes``
+    of the dataset trained on, ``rollout_episodes``, ``mean_return`` of the rollouts and
+    ``expert_step_fraction`` (None for iteration 0, which has no rollouts) and
+    ``best_val_loss``. Returns the last iteration's result.
+    """
+    spec = _check_inputs(demos, env_id, iterations, episodes_per_iteration, beta)
+    expert = get_expert(env_id)
+    dataset = replace(demos, action_spec=spec)
+    result = train_bc(config, dataset, on_epoch=on_epoch)
+    _report(on_iteration, _figures(0, 1.0, dataset, None, None, result))
+    returns: list[float] = []
+    for i in range(1, iterations):
+        mixture = MixturePolicy(expert, result.policy, beta**i, np.random.default_rng([seed, i]))
+        start = seed + ROLLOUT_SEED_OFFSET + (i - 1) * episodes_per_iteration
+        rollouts = collect(mixture, env_id, episodes=episodes_per_iteration, seed=start, num_envs=NUM_ENVS)
+        dataset = aggregate(dataset, relabel(rollouts, expert))
+        result = train_bc(config, dataset, on_epoch=on_epoch)
+        episode_returns = rollouts.episode_returns()
+        assert episode_returns is not None  # collect records rewards
+        returns.append(float(episode_returns.mean()))
+        _report(on_iteration, _figures(i, beta**i, dataset, rollouts, mixture.expert_fraction, result))
+    note = (
+        f"dagger: {iterations} iterations, dataset grew from {demos.num_transitions} to "
+        f"{dataset.num_transitions} transitions; rollout mean returns "
+        f"{[round(r, 1) for r in returns]}"
+    )
+    return replace(result, notes=(*result.notes, note))
+
+
+class MixturePolicy:
+    """Batched per-step mixture: each row gets the expert's action with probability ``p_expert``."""
+
+    def __init__(self, expert: Expert, learner: Policy, p_expert: float, rng: np.random.Generator) -> None:
+        self.expert, self.learner, self.p_expert, self.rng = expert, learner, p_expert, rng
+        self.steps = 0
+        self.expert_steps = 0
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        use_expert = self.rng.random(len(observations)) < self.p_expert  # (B,) bool
+        actions = self.learner.predict(observations).actions  # (B,) or (B, act_dim)
+        if use_expert.any():
+            actions = actions.copy()
+            actions[use_expert] = self.expert.act(observations[use_expert])
+        self.steps += len(observations)
+        self.expert_steps += int(use_expert.sum())
+        return actions
+
+    @property
+    def expert_fraction(self) -> float:
+        """Share of the steps so far on which the expert acted."""
+        return self.expert_steps / self.steps if self.steps else 0.0
+
+
+def relabel(rollouts: Demonstrations, expert: Expert) -> Demonstrations:
+    """The rollouts with every visited state's action replaced by the expert's."""
+    return replace(rollouts, actions=expert.act(rollouts.observations))
+
+
+def aggregate(dataset: Demonstrations, new: Demonstrations) -> Demonstrations:
+    """``new``'s episodes appended after ``dataset``'s, their ids continuing its numbering.
+
+    Optional arrays (rewards, end flags, next observations) survive only where both have them.
+    """
+
+    def joined(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None or b is None else np.concatenate([a, b])
+
+    assert dataset.actions is not None and new.actions is not None
+    return Demonstrations(
+        observations=np.concatenate([dataset.observations, new.observations]),  # (T + N, obs_dim)
+        actions=np.concatenate([dataset.actions, new.actions.astype(dataset.actions.dtype)]),
+        episode_ids=np.concatenate([dataset.episode_ids, new.episode_ids + dataset.num_episodes]),
+        rewards=joined(dataset.rewards, new.rewards),
+        terminals=joined(dataset.terminals, new.terminals),
+        truncations=joined(dataset.truncations, new.truncations),
+        next_observations=joined(dataset.next_observations, new.next_observations),
+        action_spec=dataset.action_spec,
+    )
+
+
+def _check_inputs(
+    demos: Demonstrations, env_id: str, iterations: int, episodes_per_iteration: int, beta: float
+) -> ActionSpec:
+    """The env's action spec, after checking that the call makes sense."""
+    check_env_id(env_id)
+    if not has_expert(env_id):
+        raise ValueError(f"env_id: {env_id!r} has no built-in expert, which DAgger needs")
+    for name, value in (("iterations", iterations), ("episodes_per_iteration", episodes_per_iteration)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+    if isinstance(beta, bool) or not isinstance(beta, int | float) or not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta: must be a number in [0, 1], got {beta!r}")
+    if demos.actions is None or demos.action_spec.type == "none":
+        raise ValueError("actions: DAgger starts from demonstrations with actions (use bco without)")
+    if demos.num_transitions == 0:
+        raise ValueError("observations: the demonstrations are empty")
+    env_dim = describe_env(env_id)["observation"]["dim"]
+    if demos.observation_dim != env_dim:
+        raise ValueError(
+            f"observations: the demonstrations have {demos.observation_dim} features, "
+            f"{env_id} observations have {env_dim}"
+        )
+    spec = action_spec(env_id)
+    _check_actions(demos, spec, env_id)
+    return spec
+
+
+def _check_actions(demos: Demonstrations, spec: ActionSpec, env_id: str) -> None:
+    """The demos' actions are of the env's kind and size (discrete ids within its range)."""
+    got = demos.action_spec
+    assert demos.actions is not None
+    if got.type != spec.type:
+        raise ValueError(f"actions: the demonstrations' are {got.type}, {env_id}'s are {spec.type}")
+    if spec.type == "discrete":
+        assert spec.num_actions is not None
+        ids = demos.actions.reshape(-1)
+        if ids.min() < 0 or ids.max() >= spec.num_actions:
+            raise ValueError(f"actions: ids must be in [0, {spec.num_actions}) for {env_id}")
+        return
+    dim = demos.actions.reshape(len(demos.actions), -1).shape[1]
+    if dim != spec.dim:
+        raise ValueError(f"actions: the demonstrations' have {dim} dimensions, {env_id}'s have {spec.dim}")
+
+
+def _figures(
+    iteration: int,
+    p_expert: float,
+    dataset: Demonstrations,
+    rollouts: Demonstrations | None,
+    expert_fraction: float | None,
+    result: TrainResult,
+) -> dict[str, Any]:
+    returns = None if rollouts is None else rollouts.episode_returns()
+    return {
+        "iteration": iteration,
+        "beta": p_expert,
+        "transitions": dataset.num_transitions,
+        "episodes": dataset.num_episodes,
+        "rollout_episodes": 0 if rollouts is None else rollouts.num_episodes,
+        "mean_return": None if returns is None else float(returns.mean()),
+        "expert_step_fraction": expert_fraction,
+        "best_val_loss": result.best_val_loss,
+    }
+
+
+def _report(on_iteration: Callable[[dict[str, Any]], None] | None, figures: dict[str, Any]) -> None:
+    if on_iteration is not None:
+        on_iteration(figures)

@@ -1,0 +1,201 @@
+"""Policies, aliases, artifacts and /v1/predict over HTTP, on policies trained in-process."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from app.db.models import PolicyVersion
+from app.db.registry import add_policy_version
+from learning.bc import train_bc
+from learning.config import TrainConfig
+from learning.demos import ActionSpec, Demonstrations
+from learning.policy import Policy as LoadedPolicy
+from tests.helpers import assert_problem
+
+
+def demos(kind: str, n=400, obs_dim=4, seed=0) -> Demonstrations:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, obs_dim)).astype(np.float32)
+    ids = np.repeat(np.arange(10), n // 10)
+    if kind == "discrete":
+        return Demonstrations(obs, (obs[:, 0] > 0).astype(np.int64), ids,
+                              action_spec=ActionSpec("discrete", 1, 2))
+    actions = (obs[:, :2] * [1.0, -2.0]).astype(np.float32)
+    return Demonstrations(obs, actions, ids,
+                          action_spec=ActionSpec("continuous", 2, None, [-5, -5], [5, 5]))
+
+
+@pytest.fixture
+def add_version(client):
+    """Train a tiny policy in-process and register it as the next version of ``name``."""
+    store = client.app.state.store
+
+    def add(name: str, kind: str = "continuous", ensemble_size: int = 1, goal_dims=(),
+            seed: int = 0) -> LoadedPolicy:
+        config = TrainConfig(hidden_dims=(16, 16), epochs=3, ensemble_size=ensemble_size, seed=seed)
+        policy = train_bc(config, demos(kind, seed=seed), goal_dims=goal_dims).policy
+        weights, config_json = policy.to_files()
+        with client.app.state.sessionmaker.begin() as session:
+            add_policy_version(
+                session, policy_name=name, algorithm="bc", config=config.to_dict(),
+                observation_dim=4, action=policy.spec.action.to_dict(), goal_dims=list(goal_dims),
+                ensemble_size=ensemble_size, weights_sha256=store.put_bytes(weights),
+                config_sha256=store.put_bytes(config_json.encode()), metrics={},
+            )
+        return policy
+
+    return add
+
+
+OBS = [0.5, -0.2, 0.1, 0.0]
+
+
+class TestVersionsAndAliases:
+    def test_list_and_get(self, client, add_version):
+        add_version("p")
+        add_version("p", seed=1)
+        assert client.get("/v1/policies").json() == [
+            {"name": "p", "latest_version": 2, "aliases": {}}
+        ]
+        versions = client.get("/v1/policies/p/versions").json()
+        assert [v["version"] for v in versions] == [1, 2]
+        one = client.get("/v1/policies/p/versions/1").json()
+        assert one["policy"] == "p" and one["evaluations"] == [] and one["observation_dim"] == 4
+
+    def test_default_is_production_else_latest(self, client, add_version):
+        add_version("p")
+        add_version("p", seed=1)
+        ask = {"policy": "p", "observation": OBS}
+        assert client.post("/v1/predict", json=ask).json()["version"] == 2
+        r = client.put("/v1/policies/p/aliases/production", json={"version": 1})
+        assert r.json() == {"policy": "p", "alias": "production", "version": 1}
+        assert client.post("/v1/predict", json=ask).json()["version"] == 1
+        assert client.post("/v1/predict", json={**ask, "version": "production"}).json()["version"] == 1
+        assert client.post("/v1/predict", json={**ask, "version": 2}).json()["version"] == 2
+        assert client.get("/v1/policies").json()[0]["aliases"] == {"production": 1}
+        assert client.delete("/v1/policies/p/aliases/production").status_code == 204
+        assert client.post("/v1/predict", json=ask).json()["version"] == 2
+
+    def test_alias_errors(self, client, add_version):
+        add_version("p")
+        assert_problem(client.put("/v1/policies/p/aliases/staging", json={"version": 9}), 404, "version 9")
+        assert_problem(client.put("/v1/policies/p/aliases/bad alias!", json={"version": 1}), 422)
+        assert_problem(client.delete("/v1/policies/p/aliases/none"), 404, "alias")
+        assert_problem(client.get("/v1/policies/nope/versions"), 404, "nope")
+
+
+class TestPredict:
+    def test_single_and_batch_match_in_process(self, client, add_version):
+        policy = add_version("p")
+        batch = np.random.default_rng(5).normal(size=(64, 4)).astype(np.float32)
+        single = client.post("/v1/predict", json={"policy": "p", "observation": OBS}).json()
+        assert "uncertainty" not in single
+        np.testing.assert_allclose(single["action"], policy.predict(np.array([OBS], np.float32)).actions[0],
+                                   rtol=1e-5, atol=1e-6)
+        many = client.post("/v1/predict", json={"policy": "p", "observations": batch.tolist()}).json()
+        np.testing.assert_allclose(many["actions"], policy.predict(batch).actions, rtol=1e-5, atol=1e-6)
+
+    def test_continuous_ensemble_std(self, client, add_version):
+        policy = add_version("e", ensemble_size=5)
+        body = client.post("/v1/predict", json={"policy": "e", "observation": OBS}).json()
+        expected = policy.predict(np.array([OBS], np.float32))
+        np.testing.assert_allclose(body["uncertainty"]["std"], expected.std[0], rtol=1e-5, atol=1e-6)
+        assert all(s > 0 for s in body["uncertainty"]["std"])
+
+    def test_discrete_ensemble_probabilities(self, client, add_version):
+        add_version("d", kind="discrete", ensemble_size=3)
+        body = client.post("/v1/predict", json={"policy": "d", "observations": [OBS, OBS]}).json()
+        u = body["uncertainty"]
+        assert len(body["actions"]) == 2 and body["actions"][0] in (0, 1)
+        assert np.allclose(np.sum(u["probabilities"], axis=1), 1.0, atol=1e-5)
+        assert len(u["entropy"]) == 2 and all(0 <= a <= 1 for a in u["agreement"])
+
+    def test_single_member_uncertainty_on_request(self, client, add_version):
+        add_version("p")
+        body = client.post("/v1/predict", json={"policy": "p", "observation": OBS,
+                                                "return_uncertainty": True}).json()
+        assert body["uncertainty"]["std"] == [0.0, 0.0]
+
+    def test_goal_conditioned(self, client, add_version):
+        add_version("g", goal_dims=(2, 3))
+        ok = client.post("/v1/predict", json={"policy": "g", "observation": OBS, "goal": [0.1, 0.2]})
+        assert ok.status_code == 200, ok.text
+        assert_problem(client.post("/v1/predict", json={"policy": "g", "observation": OBS}), 422, "goal")
+
+    @pytest.mark.parametrize(
+        ("body", "status", "fragment"),
+        [
+            ({"policy": "nope", "observation": OBS}, 404, "nope"),
+            ({"policy": "p", "version": 7, "observation": OBS}, 404, "version 7"),
+            ({"policy": "p", "version": "staging", "observation": OBS}, 404, "staging"),
+            ({"policy": "p", "observation": [1.0, 2.0]}, 422, "4"),
+            ({"policy": "p", "observations": [OBS, [1.0]]}, 422, "same length"),
+            ({"policy": "p"}, 422, "observation"),
+            ({"policy": "p", "observation": OBS, "observations": [OBS]}, 422, "not both"),
+        ],
+    )
+    def test_bad_requests(self, client, add_version, body, status, fragment):
+        add_version("p")
+        assert_problem(client.post("/v1/predict", json=body), status, fragment)
+
+    def test_nan_and_inf(self, client, add_version):
+        add_version("p")
+        for bad in ("NaN", "Infinity"):
+            content = '{"policy": "p", "observation": [%s, 0, 0, 0]}' % bad
+            r = client.post("/v1/predict", content=content, headers={"Content-Type": "application/json"})
+            assert_problem(r, 422)
+
+    def test_batch_limit(self, app_factory):
+        from fastapi.testclient import TestClient
+
+        with TestClient(app_factory(max_predict_batch=4)) as c:
+            r = c.post("/v1/predict", json={"policy": "p", "observations": [OBS] * 5})
+            assert_problem(r, 422, "batch limit")
+
+    def test_corrupted_artifact_is_a_clear_error(self, client, add_version):
+        add_version("p")
+        with client.app.state.sessionmaker() as session:
+            sha = session.query(PolicyVersion).one().weights_sha256
+        client.app.state.store.path(sha).write_bytes(b"not safetensors")
+        assert_problem(client.post("/v1/predict", json={"policy": "p", "observation": OBS}), 503,
+                       "corrupted")
+
+
+class TestArtifacts:
+    def test_safetensors_and_config(self, client, add_version):
+        policy = add_version("p")
+        weights = client.get("/v1/policies/p/versions/1/artifact?format=safetensors").content
+        config = client.get("/v1/policies/p/versions/1/artifact?format=config").text
+        again = LoadedPolicy.from_files(weights, config)
+        x = np.random.default_rng(1).normal(size=(8, 4)).astype(np.float32)
+        np.testing.assert_allclose(again.predict(x).actions, policy.predict(x).actions)
+
+    @pytest.mark.parametrize(("kind", "ensemble_size"), [("continuous", 1), ("continuous", 3), ("discrete", 3)])
+    def test_onnx_matches_served_policy(self, client, add_version, kind, ensemble_size):
+        add_version("o", kind=kind, ensemble_size=ensemble_size)
+        onnx_bytes = client.get("/v1/policies/o/versions/1/artifact?format=onnx").content
+        session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+        x = np.random.default_rng(2).normal(size=(16, 4)).astype(np.float32)
+        served = client.post("/v1/predict", json={"policy": "o", "observations": x.tolist()}).json()
+        input_name = session.get_inputs()[0].name
+        outputs = dict(zip([o.name for o in session.get_outputs()],
+                           session.run(None, {input_name: x}), strict=True))
+        actions = next(v for k, v in outputs.items() if "action" in k)
+        np.testing.assert_allclose(actions, served["actions"], rtol=1e-4, atol=1e-5)
+
+    def test_unknown_format(self, client, add_version):
+        add_version("p")
+        assert_problem(client.get("/v1/policies/p/versions/1/artifact?format=pt"), 422, "format")
+
+
+def test_policy_artifacts_are_not_pickles(client, add_version):
+    add_version("p")
+    weights = client.get("/v1/policies/p/versions/1/artifact").content
+    assert not weights.startswith(b"\x80")  # a pickle's PROTO opcode
+    import safetensors.numpy
+
+    assert safetensors.numpy.load(io.BytesIO(weights).getvalue())

@@ -1,0 +1,207 @@
+"""Through the HTTP API and real worker processes: collect, train, evaluate, serve, survive."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.e2e.conftest import Service
+
+pytestmark = pytest.mark.slow
+
+
+def collect(service: Service, env_id: str, episodes: int, seed: int = 0) -> dict:
+    with service.client() as client:
+        r = client.post("/v1/datasets/collect",
+                        json={"name": f"{env_id}-expert", "env_id": env_id, "episodes": episodes,
+                              "seed": seed})
+        assert r.status_code == 202, r.text
+    job = service.wait_job(r.json()["id"])
+    assert job["status"] == "succeeded", job
+    with service.client() as client:
+        return client.get(f"/v1/datasets/{job['result']['dataset_id']}").json()
+
+
+def train(service: Service, dataset_id: str, policy: str, statuses: list | None = None,
+          **config) -> dict:
+    with service.client() as client:
+        r = client.post("/v1/training-jobs",
+                        json={"dataset_id": dataset_id, "policy_name": policy, "config": config})
+        assert r.status_code == 202, r.text
+        if statuses is not None:
+            statuses.append(r.json()["status"])
+    return service.wait_job(r.json()["id"], statuses=statuses)
+
+
+def evaluate(service: Service, policy: str, episodes: int = 20, **extra) -> dict:
+    with service.client() as client:
+        r = client.post("/v1/evaluations", json={"policy": policy, "episodes": episodes, **extra})
+        assert r.status_code == 202, r.text
+    job = service.wait_job(r.json()["id"])
+    assert job["status"] == "succeeded", job
+    return job["result"]
+
+
+def pool_children(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(p) for p in path.read_text().split()] if path.exists() else []
+
+
+def wait_for(predicate, timeout: float = 120, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class TestEmbeddedBroker:
+    def test_job_goes_queued_running_succeeded(self, embedded_service):
+        rng = np.random.default_rng(0)
+        episodes = [{"observations": rng.normal(size=(40, 3)).tolist(),
+                     "actions": rng.integers(0, 3, 40).tolist()} for _ in range(6)]
+        with embedded_service.client() as client:
+            dataset = client.post("/v1/datasets", json={"name": "e", "episodes": episodes}).json()
+        statuses: list = []
+        job = train(embedded_service, dataset["id"], "embedded", statuses, epochs=150,
+                    hidden_dims=[32, 32], batch_size=32)
+        assert job["status"] == "succeeded", job
+        assert statuses == ["queued", "running", "succeeded"], statuses
+        assert job["result"] == {"policy": "embedded", "version": 1}
+        assert len(job["metrics"]["val_accuracy"]) == job["metrics"]["epoch"]
+
+
+class TestRedisBroker:
+    def test_cartpole_collect_train_evaluate(self, redis_service):
+        dataset = collect(redis_service, "CartPole-v1", episodes=10)
+        print(f"\nCartPole expert demos: {dataset['num_episodes']} episodes, "
+              f"mean return {dataset['episode_return']['mean']:.1f}")
+        statuses: list = []
+        job = train(redis_service, dataset["id"], "cartpole", statuses, epochs=40)
+        assert job["status"] == "succeeded", job
+        assert statuses[0] == "queued" and statuses[-2:] == ["running", "succeeded"], statuses
+        result = evaluate(redis_service, "cartpole", episodes=20, seed=100)
+        print(f"CartPole BC (10 demos): mean return {result['mean_return']:.1f} "
+              f"± {result['std_return']:.1f}, normalized {result['normalized_score']:.3f}, "
+              f"success {result['success_rate']:.2f}")
+        assert result["mean_return"] >= 475
+        assert len(result["returns"]) == 20
+        with redis_service.client() as client:
+            version = client.get("/v1/policies/cartpole/versions/1").json()
+            png = client.get(f"/v1/jobs/{job['id']}/curves.png")
+        assert version["evaluations"][0]["mean_return"] == result["mean_return"]
+        assert png.headers["content-type"] == "image/png" and png.content[:4] == b"\x89PNG"
+
+    def test_inverted_pendulum_narrow_lqr_data(self, redis_service):
+        dataset = collect(redis_service, "InvertedPendulum-v5", episodes=10)
+        job = train(redis_service, dataset["id"], "pendulum", epochs=30)
+        assert job["status"] == "succeeded", job
+        result = evaluate(redis_service, "pendulum", episodes=20, seed=100)
+        print(f"\nInvertedPendulum BC (10 LQR demos): mean return {result['mean_return']:.1f}, "
+              f"min {result['min_return']:.1f}")
+        assert result["mean_return"] >= 950
+
+    def test_promote_rollback_predict(self, redis_service):
+        dataset = collect(redis_service, "CartPole-v1", episodes=3, seed=7)
+        for _ in range(2):
+            job = train(redis_service, dataset["id"], "served", epochs=5, ensemble_size=3)
+            assert job["status"] == "succeeded", job
+        obs = {"policy": "served", "observation": [0.01, 0.0, 0.02, 0.0]}
+        with redis_service.client() as client:
+            assert client.post("/v1/predict", json=obs).json()["version"] == 2  # latest
+            client.put("/v1/policies/served/aliases/production", json={"version": 1})
+            answer = client.post("/v1/predict", json=obs).json()
+            assert answer["version"] == 1
+            assert set(answer["uncertainty"]) == {"probabilities", "entropy", "agreement"}
+            client.put("/v1/policies/served/aliases/production", json={"version": 2})
+            assert client.post("/v1/predict", json=obs).json()["version"] == 2
+            assert client.delete("/v1/policies/served/aliases/production").status_code == 204
+            listed = client.get("/v1/policies").json()
+        assert {"name": "served", "latest_version": 2, "aliases": {}} in listed
+
+    def test_cancel_running_job(self, redis_service):
+        dataset = collect(redis_service, "CartPole-v1", episodes=5, seed=3)
+        with redis_service.client() as client:
+            job = client.post("/v1/training-jobs", json={
+                "dataset_id": dataset["id"], "policy_name": "cancelled", "config": {"epochs": 5000},
+            }).json()
+            wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["status"] == "running",
+                     what="running")
+            asked = time.monotonic()
+            assert client.post(f"/v1/jobs/{job['id']}/cancel").status_code == 200
+        final = redis_service.wait_job(job["id"], timeout=30)
+        assert final["status"] == "cancelled"
+        assert time.monotonic() - asked < 10
+        with redis_service.client() as client:
+            assert client.get("/v1/policies/cancelled").status_code == 404
+
+    def test_worker_failure_is_readable(self, redis_service):
+        dataset = collect(redis_service, "CartPole-v1", episodes=2, seed=11)
+        store = Path(redis_service.env["BCSERVE_DATA_DIR"]) / "artifacts"
+        # the canonical arrays vanish (a disk fault): the job must fail, not hang in running
+        from app.db.models import Dataset
+        from app.db.session import make_engine, make_sessionmaker
+
+        engine = make_engine(redis_service.env["BCSERVE_DATABASE_URL"])
+        with make_sessionmaker(engine)() as session:
+            sha = session.get(Dataset, dataset["id"]).arrays_sha256
+        engine.dispose()
+        (store / sha[:2] / sha[2:4] / sha).unlink()
+        job = train(redis_service, dataset["id"], "broken", epochs=2)
+        assert job["status"] == "failed"
+        assert job["error"] and "Traceback" not in job["error"]
+
+    def test_sigkill_mid_training_resumes_and_finishes_once(self, redis_service):
+        dataset = collect(redis_service, "CartPole-v1", episodes=10, seed=20)
+        with redis_service.client() as client:
+            job = client.post("/v1/training-jobs", json={
+                "dataset_id": dataset["id"], "policy_name": "survivor",
+                "config": {"epochs": 60, "hidden_dims": [128, 128]},
+            }).json()
+
+            def checkpointed():
+                j = client.get(f"/v1/jobs/{job['id']}").json()
+                return j if j["status"] == "running" and j["metrics"].get("epoch", 0) >= 8 else None
+
+            before = wait_for(checkpointed, what="a few epochs")
+            worker = redis_service.workers[-1]
+            children = pool_children(worker.pid)
+            assert children, "the prefork worker has a pool process"
+            for pid in children:
+                os.kill(pid, signal.SIGKILL)
+        final = redis_service.wait_job(job["id"], timeout=300)
+        assert final["status"] == "succeeded", (final, redis_service.logs())
+        assert final["attempts"] == 2
+        assert final["metrics"]["epoch"] == 60
+        assert len(final["metrics"]["train_loss"]) == 60
+        print(f"\nkilled at epoch {before['metrics']['epoch']}, resumed, finished at 60")
+        with redis_service.client() as client:
+            versions = client.get("/v1/policies/survivor/versions").json()
+        assert [v["job_id"] for v in versions] == [job["id"]]
+
+    def test_whole_worker_killed_job_is_resent_at_next_start(self, redis_service):
+        dataset = collect(redis_service, "CartPole-v1", episodes=10, seed=40)
+        with redis_service.client() as client:
+            job = client.post("/v1/training-jobs", json={
+                "dataset_id": dataset["id"], "policy_name": "phoenix",
+                "config": {"epochs": 60, "hidden_dims": [128, 128]},
+            }).json()
+            wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["metrics"].get("epoch", 0)
+                     >= 5, what="a few epochs")
+        worker = redis_service.workers[-1]
+        os.killpg(worker.pid, signal.SIGKILL)
+        worker.wait()
+        time.sleep(float(redis_service.env["BCSERVE_STALE_JOB_AFTER_S"]) + 1)
+        redis_service.start_worker()
+        final = redis_service.wait_job(job["id"], timeout=300)
+        assert final["status"] == "succeeded", (final, redis_service.logs())
+        with redis_service.client() as client:
+            versions = client.get("/v1/policies/phoenix/versions").json()
+        assert [v["job_id"] for v in versions] == [job["id"]]

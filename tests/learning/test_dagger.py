@@ -1,0 +1,152 @@
+"""DAgger: mixture rollouts, expert relabelling, aggregation, and beating BC on CartPole."""
+
+import itertools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from learning.bc import train_bc
+from learning.config import TrainConfig
+from learning.dagger import MixturePolicy, aggregate, relabel, train_dagger
+from learning.demos import ActionSpec
+from learning.experts import get_expert
+from learning.rollout import collect, evaluate
+
+CARTPOLE = "CartPole-v1"
+PENDULUM = "Pendulum-v1"
+CONFIG = TrainConfig(hidden_dims=(64, 64), max_steps=400, batch_size=64)
+"""A fixed step budget, so BC on 30 transitions is trained as long as each DAgger round."""
+DAGGER_RETURN_MARK = 475.0
+"""DAgger from one 30-step demonstration should reach (nearly) the expert's 500."""
+
+
+@pytest.fixture(scope="module")
+def few_demos():
+    """One CartPole expert episode cut at 30 steps: too little for BC to generalise."""
+    return collect(get_expert(CARTPOLE), CARTPOLE, episodes=1, seed=100, max_steps=30)
+
+
+def act_of(policy):
+    return lambda obs: policy.predict(obs).actions
+
+
+class TestTrainDagger:
+    def test_beats_plain_bc_from_few_demonstrations(self, few_demos):
+        figures: list[dict] = []
+        epochs: list[int] = []
+        dagger = train_dagger(
+            CONFIG,
+            few_demos,
+            CARTPOLE,
+            iterations=4,
+            episodes_per_iteration=4,
+            on_iteration=figures.append,
+            on_epoch=lambda metrics, state: epochs.append(metrics.epoch),
+        )
+        bc = train_bc(CONFIG, few_demos)
+        bc_scores = evaluate(act_of(bc.policy), CARTPOLE, episodes=10, seed=0)
+        dagger_scores = evaluate(act_of(dagger.policy), CARTPOLE, episodes=10, seed=0)
+        print(f"\nCartPole from {few_demos.num_transitions} expert transitions, seeds 0..9:")
+        print(f"  BC     mean {bc_scores.mean_return:.1f}, returns {bc_scores.returns}")
+        print(f"  DAgger mean {dagger_scores.mean_return:.1f}, returns {dagger_scores.returns}")
+        for f in figures:
+            print("  ", f)
+        assert dagger_scores.mean_return >= bc_scores.mean_return
+        assert dagger_scores.mean_return >= DAGGER_RETURN_MARK
+
+        assert [f["iteration"] for f in figures] == [0, 1, 2, 3]
+        sizes = [f["transitions"] for f in figures]
+        assert sizes[0] == few_demos.num_transitions
+        assert all(a < b for a, b in itertools.pairwise(sizes))  # grows every iteration
+        assert [f["episodes"] for f in figures] == [1, 5, 9, 13]
+        assert figures[0]["mean_return"] is None
+        assert all(f["mean_return"] > 0 for f in figures[1:])
+        assert [f["beta"] for f in figures] == [1.0, 0.5, 0.25, 0.125]
+        assert all(abs(f["expert_step_fraction"] - f["beta"]) < 0.1 for f in figures[1:])
+        assert epochs.count(1) == 4  # on_epoch follows every iteration's training
+
+    def test_one_iteration_is_plain_bc(self, few_demos):
+        dagger = train_dagger(CONFIG, few_demos, CARTPOLE, iterations=1)
+        bc = train_bc(CONFIG, few_demos)
+        for a, b in zip(
+            dagger.policy.network.state_dict().values(), bc.policy.network.state_dict().values(), strict=True
+        ):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+    def test_continuous_env(self):
+        demos = collect(get_expert(PENDULUM), PENDULUM, episodes=1, seed=100, max_steps=20)
+        figures: list[dict] = []
+        result = train_dagger(
+            replace(CONFIG, max_steps=50),
+            demos,
+            PENDULUM,
+            iterations=2,
+            episodes_per_iteration=2,
+            on_iteration=figures.append,
+        )
+        assert [f["transitions"] for f in figures] == [20, 20 + 2 * 200]
+        assert result.policy.predict(demos.observations[:3]).actions.shape == (3, 1)
+
+
+class TestPieces:
+    def test_mixture_extremes_and_share(self, few_demos):
+        learner = train_bc(replace(CONFIG, max_steps=5), few_demos).policy
+        expert = get_expert(CARTPOLE)
+        obs = collect(get_expert(CARTPOLE), CARTPOLE, episodes=2, seed=7).observations  # (1000, 4)
+        always = MixturePolicy(expert, learner, 1.0, np.random.default_rng(0))
+        never = MixturePolicy(expert, learner, 0.0, np.random.default_rng(0))
+        np.testing.assert_array_equal(always(obs), expert.act(obs))
+        np.testing.assert_array_equal(never(obs), learner.predict(obs).actions)
+        half = MixturePolicy(expert, learner, 0.5, np.random.default_rng(0))
+        half(obs)
+        assert always.expert_fraction == 1.0 and never.expert_fraction == 0.0
+        assert 0.45 < half.expert_fraction < 0.55
+
+    def test_relabel_and_aggregate_continue_episode_ids(self, few_demos):
+        expert = get_expert(CARTPOLE)
+        wobbly = collect(lambda obs: (obs[:, 0] > 0).astype(np.int64), CARTPOLE, episodes=3, seed=5)
+        labelled = relabel(wobbly, expert)
+        np.testing.assert_array_equal(labelled.actions, expert.act(wobbly.observations))
+        merged = aggregate(few_demos, labelled)
+        assert merged.num_transitions == few_demos.num_transitions + wobbly.num_transitions
+        assert merged.num_episodes == 4
+        np.testing.assert_array_equal(merged.episode_ids[few_demos.num_transitions :], wobbly.episode_ids + 1)
+        assert merged.next_observations is not None and merged.rewards is not None
+
+
+class TestRejects:
+    def test_env_without_expert(self, few_demos):
+        with pytest.raises(ValueError, match="env_id"):
+            train_dagger(CONFIG, few_demos, "Swimmer-v5")
+
+    def test_observation_only_demonstrations(self, few_demos):
+        demos = replace(few_demos, actions=None, action_spec=ActionSpec("none"))
+        with pytest.raises(ValueError, match="actions"):
+            train_dagger(CONFIG, demos, CARTPOLE)
+
+    def test_observations_of_another_env(self, few_demos):
+        with pytest.raises(ValueError, match="observations"):
+            train_dagger(CONFIG, few_demos, PENDULUM)  # 4 features vs Pendulum's 3
+
+    def test_continuous_actions_for_a_discrete_env(self, few_demos):
+        demos = replace(
+            few_demos,
+            actions=few_demos.actions.astype(np.float32)[:, None],
+            action_spec=ActionSpec("continuous", dim=1),
+        )
+        with pytest.raises(ValueError, match="actions"):
+            train_dagger(CONFIG, demos, CARTPOLE)
+
+    def test_action_ids_out_of_range(self, few_demos):
+        demos = replace(few_demos, actions=few_demos.actions + 2, action_spec=ActionSpec("discrete", 1, 4))
+        with pytest.raises(ValueError, match="actions"):
+            train_dagger(CONFIG, demos, CARTPOLE)
+
+    @pytest.mark.parametrize(
+        ("field", "value"), [("iterations", 0), ("episodes_per_iteration", 0), ("beta", 1.5), ("beta", -0.1)]
+    )
+    def test_bad_options(self, few_demos, field, value):
+        with pytest.raises(ValueError, match=field):
+            train_dagger(CONFIG, few_demos, CARTPOLE, **{field: value})

@@ -1,0 +1,228 @@
+"""Job handlers: what each kind of job does between claim and finish."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+from learning.bc import train_bc
+from learning.config import TrainConfig
+from learning.policy import Policy as LoadedPolicy
+from sqlalchemy.orm import Session
+
+from app.db.models import Dataset, Evaluation, PolicyVersion
+from app.db.registry import add_policy_version
+from app.storage import LocalArtifactStore
+from learning import data, rollout
+from learning.demos import ActionSpec, Demonstrations
+from learning.experts import get_expert
+from worker.runner import JobContext
+
+# --- loading ---------------------------------------------------------------------------
+
+
+def load_dataset(ctx: JobContext, dataset_id: str) -> tuple[Dataset, Demonstrations]:
+    with ctx.factory() as session:
+        dataset = session.get(Dataset, dataset_id)
+    if dataset is None:
+        raise LookupError(f"dataset {dataset_id} was deleted before the job ran")
+    demos, _ = data.load_demonstrations(ctx.store.path(dataset.arrays_sha256))
+    return dataset, dataclasses.replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
+
+
+def load_policy(store: LocalArtifactStore, version: PolicyVersion) -> LoadedPolicy:
+    weights = store.read_bytes(version.weights_sha256)
+    config = store.read_bytes(version.config_sha256).decode()
+    return LoadedPolicy.from_files(weights, config)
+
+
+# --- training --------------------------------------------------------------------------
+
+
+class EpochReporter:
+    """Turns per-epoch numbers into job metrics, progress and periodic checkpoints."""
+
+    def __init__(self, ctx: JobContext, planned: int, by_steps: bool) -> None:
+        self.ctx, self.planned, self.by_steps = ctx, planned, by_steps
+        self.last_checkpoint = time.monotonic()
+        self.metrics: dict[str, Any] = {}
+
+    def __call__(self, epoch_metrics: Any, state: Any) -> None:
+        row = dataclasses.asdict(epoch_metrics)
+        for key, value in row.items():
+            if key in ("epoch", "step", "best_val_loss", "samples_per_s") or value is None:
+                continue
+            series = self.metrics.setdefault(key, [])
+            del series[row["epoch"] - 1 :]  # after a resume, replace the replayed epochs
+            series.append(value)
+        self.metrics.update(
+            epoch=row["epoch"],
+            step=row.get("step"),
+            best_val_loss=row.get("best_val_loss"),
+            samples_per_s=row.get("samples_per_s"),
+        )
+        done = row.get("step", 0) if self.by_steps else row["epoch"]
+        now = time.monotonic()
+        if now - self.last_checkpoint >= self.ctx.settings.checkpoint_every_s:
+            self.ctx.save_checkpoint(state.to_bytes())
+            self.last_checkpoint = now
+        self.ctx.report(0.98 * done / max(self.planned, 1), self.metrics, force=True)
+
+
+def publish_version(
+    session: Session,
+    *,
+    ctx: JobContext,
+    dataset: Dataset,
+    policy: LoadedPolicy,
+    metrics: dict[str, Any],
+) -> dict[str, Any]:
+    """Store the weights and add the next version of the policy named in the job."""
+    params = ctx.params
+    weights, config_json = policy.to_files()
+    version = add_policy_version(
+        session,
+        policy_name=params["policy_name"],
+        job_id=ctx.job_id,
+        dataset_id=dataset.id,
+        dataset_arrays_sha256=dataset.arrays_sha256,
+        algorithm=params["algorithm"],
+        config={**params["config"], "preset": params.get("preset")},
+        observation_dim=dataset.observation_dim,
+        action=policy.spec.action.to_dict(),
+        goal_dims=list(dataset.goal_dims),
+        ensemble_size=policy.spec.ensemble_size,
+        env_id=params.get("env_id"),
+        metrics=metrics,
+        weights_sha256=ctx.store.put_bytes(weights),
+        config_sha256=ctx.store.put_bytes(config_json.encode()),
+    )
+    return {"policy": version.policy_name, "version": version.version}
+
+
+def train_policy(ctx: JobContext) -> dict[str, Any]:
+    params = ctx.params
+    dataset, demos = load_dataset(ctx, params["dataset_id"])
+    config = TrainConfig.from_dict(params["config"])
+    by_steps = config.max_steps is not None
+    reporter = EpochReporter(ctx, config.max_steps if by_steps else config.epochs, by_steps)
+    reporter.metrics = dict(ctx.metrics)
+    result = train_bc(
+        config,
+        demos,
+        goal_dims=tuple(dataset.goal_dims),
+        on_epoch=reporter,
+        resume=ctx.load_checkpoint(),
+    )
+    metrics = {**reporter.metrics, "best_val_loss": result.best_val_loss, "notes": result.notes}
+    ctx.report(0.99, metrics, force=True)
+    return ctx.finish(
+        lambda session: publish_version(
+            session, ctx=ctx, dataset=dataset, policy=result.policy, metrics=metrics
+        )
+    )
+
+
+# --- evaluation and collection -------------------------------------------------------
+
+
+def evaluate_policy(ctx: JobContext) -> dict[str, Any]:
+    params = ctx.params
+    with ctx.factory() as session:
+        version = session.get(PolicyVersion, params["policy_version_id"])
+        dataset = (
+            session.get(Dataset, version.dataset_id) if version and version.dataset_id else None
+        )
+    if version is None:
+        raise LookupError(f"policy version {params['policy_version_id']} no longer exists")
+    policy = load_policy(ctx.store, version)
+    env_id, episodes = params["env_id"], params["episodes"]
+    seed, max_steps = params["seed"], params.get("max_steps")
+
+    def act(observations):  # type: ignore[no-untyped-def]
+        goal_dims = list(policy.spec.goal_dims)
+        goals = observations[:, goal_dims] if goal_dims else None
+        return policy.predict(observations, goals).actions
+
+    result = rollout.evaluate(
+        act,
+        env_id,
+        episodes=episodes,
+        seed=seed,
+        max_steps=max_steps,
+        on_progress=lambda f: ctx.report(0.85 * f),
+    )
+    ctx.report(0.9, force=True)
+    random = rollout.random_baseline(env_id, episodes=episodes, seed=seed, max_steps=max_steps)
+    expert = (dataset.episode_return or {}).get("mean") if dataset else None
+    summary = {
+        **result.to_dict(),
+        "env_id": env_id,
+        "episodes": episodes,
+        "seed": seed,
+        "random_return": random.mean_return,
+        "expert_return": expert,
+        "normalized_score": None
+        if expert is None
+        else rollout.normalized_score(result.mean_return, random.mean_return, expert),
+        "policy": version.policy_name,
+        "version": version.version,
+    }
+
+    def store_evaluation(session: Session) -> dict[str, Any]:
+        session.add(
+            Evaluation(
+                policy_version_id=version.id,
+                job_id=ctx.job_id,
+                env_id=env_id,
+                episodes=episodes,
+                seed=seed,
+                result=summary,
+            )
+        )
+        return summary
+
+    return ctx.finish(store_evaluation)
+
+
+def collect_demos(ctx: JobContext) -> dict[str, Any]:
+    params = ctx.params
+    env_id = params["env_id"]
+    demos = rollout.collect(
+        get_expert(env_id),
+        env_id,
+        episodes=params["episodes"],
+        seed=params["seed"],
+        max_steps=params.get("max_steps"),
+        on_progress=lambda f: ctx.report(0.9 * f),
+    )
+    staged = ctx.store.temp_file()
+    try:
+        data.save_canonical(demos, staged)
+        size = staged.stat().st_size
+        sha = ctx.store.put_file(staged)
+    finally:
+        staged.unlink(missing_ok=True)
+    stats = data.describe(demos)
+
+    def add_dataset(session: Session) -> dict[str, Any]:
+        dataset = Dataset.from_description(
+            stats,
+            name=params["name"],
+            env_id=env_id,
+            format="npz",
+            goal_dims=[],
+            warnings=data.warnings(demos, env_id),
+            sha256=sha,
+            size_bytes=size,
+            arrays_sha256=sha,
+        )
+        session.add(dataset)
+        session.flush()
+        return {
+            "dataset_id": dataset.id,
+            "mean_return": (stats["episode_return"] or {}).get("mean"),
+        }
+
+    return ctx.finish(add_dataset)
