@@ -43,9 +43,5 @@ def require_key(request: Request) -> None:
     if role is None:
         raise Unauthorized("the API key is not valid")
     is_read = request.method in ("GET", "HEAD", "OPTIONS")
-    if (
-        role != "admin"
-        and not is_read
-        and (request.method, request.url.path) not in READ_ONLY_WRITES
-    ):
+    if role != "admin" and not is_read and (request.method, request.url.path) not in READ_ONLY_WRITES:
         raise Forbidden("this API key is read-only; this route needs an admin key")

@@ -87,9 +87,7 @@ def api(
     """Start the HTTP API only."""
     settings = _settings(_env(data_dir, host, port))
     if not settings.parsed_api_keys():
-        typer.echo(
-            f"bcserve: no BCSERVE_API_KEYS: no authentication, bound to {host} only", err=True
-        )
+        typer.echo(f"bcserve: no BCSERVE_API_KEYS: no authentication, bound to {host} only", err=True)
     import uvicorn
 
     uvicorn.run(
@@ -252,9 +250,7 @@ def wait(job_id: str, url: UrlOpt = DEFAULT_URL) -> None:
             job = _call(url, "GET", f"/v1/jobs/{job_id}")
             bar.n = round(job["progress"] * 100)
             losses = job["metrics"].get("val_loss") or []
-            bar.set_postfix(
-                status=job["status"], **({"val_loss": f"{losses[-1]:.4g}"} if losses else {})
-            )
+            bar.set_postfix(status=job["status"], **({"val_loss": f"{losses[-1]:.4g}"} if losses else {}))
             bar.refresh()
             if job["status"] in ("succeeded", "failed", "cancelled"):
                 break

@@ -21,9 +21,7 @@ class ServiceError(Exception):
     status = 400
     title = "Bad request"
 
-    def __init__(
-        self, detail: str, *, title: str | None = None, errors: list[dict] | None = None
-    ) -> None:
+    def __init__(self, detail: str, *, title: str | None = None, errors: list[dict] | None = None) -> None:
         super().__init__(detail)
         self.detail = detail
         if title:

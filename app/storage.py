@@ -113,9 +113,7 @@ def open_store(url: str) -> LocalArtifactStore:
     parsed = urlparse(url)
     if parsed.scheme in ("", "file"):
         return LocalArtifactStore(Path(parsed.netloc + parsed.path if parsed.scheme else url))
-    raise ValueError(
-        f"BCSERVE_ARTIFACT_URL scheme {parsed.scheme!r} is not supported; use file:///path"
-    )
+    raise ValueError(f"BCSERVE_ARTIFACT_URL scheme {parsed.scheme!r} is not supported; use file:///path")
 
 
 def copy_to(store: LocalArtifactStore, sha256: str, dest: Path) -> None:

@@ -6,17 +6,19 @@ import dataclasses
 import time
 from typing import Any
 
-from learning.bc import train_bc
-from learning.config import TrainConfig
-from learning.policy import Policy as LoadedPolicy
 from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, Evaluation, PolicyVersion
 from app.db.registry import add_policy_version
 from app.storage import LocalArtifactStore
 from learning import data, rollout
+from learning.bc import train_bc
+from learning.bco import train_bco
+from learning.config import TrainConfig
+from learning.dagger import train_dagger
 from learning.demos import ActionSpec, Demonstrations
 from learning.experts import get_expert
+from learning.policy import Policy as LoadedPolicy
 from worker.runner import JobContext
 
 # --- loading ---------------------------------------------------------------------------
@@ -47,6 +49,8 @@ class EpochReporter:
         self.ctx, self.planned, self.by_steps = ctx, planned, by_steps
         self.last_checkpoint = time.monotonic()
         self.metrics: dict[str, Any] = {}
+        self.round, self.rounds = 0, 1  # DAgger iterations: each trains all epochs again
+        self.checkpointing = True
 
     def __call__(self, epoch_metrics: Any, state: Any) -> None:
         row = dataclasses.asdict(epoch_metrics)
@@ -64,10 +68,11 @@ class EpochReporter:
         )
         done = row.get("step", 0) if self.by_steps else row["epoch"]
         now = time.monotonic()
-        if now - self.last_checkpoint >= self.ctx.settings.checkpoint_every_s:
+        if self.checkpointing and now - self.last_checkpoint >= self.ctx.settings.checkpoint_every_s:
             self.ctx.save_checkpoint(state.to_bytes())
             self.last_checkpoint = now
-        self.ctx.report(0.98 * done / max(self.planned, 1), self.metrics, force=True)
+        fraction = (self.round + min(done / max(self.planned, 1), 1.0)) / self.rounds
+        self.ctx.report(0.98 * fraction, self.metrics, force=True)
 
 
 def publish_version(
@@ -101,20 +106,42 @@ def publish_version(
     return {"policy": version.policy_name, "version": version.version}
 
 
+def _fit(ctx: JobContext, config: TrainConfig, demos: Demonstrations, goal_dims: tuple, reporter):  # type: ignore[no-untyped-def]
+    """Run the job's algorithm; BC and BCO resume from the checkpoint, DAgger reruns."""
+    params, options = ctx.params, ctx.params.get("options") or {}
+    algorithm, env_id = params["algorithm"], params.get("env_id")
+    if algorithm == "bco":
+        return train_bco(
+            config,
+            demos,
+            env_id,
+            seed=config.seed,
+            on_epoch=reporter,
+            resume=ctx.load_checkpoint(),
+            **options,
+        )
+    if algorithm == "dagger":
+        reporter.rounds, reporter.checkpointing = options.get("iterations", 5), False
+
+        def on_iteration(figures: dict[str, Any]) -> None:
+            reporter.metrics.setdefault("dagger", []).append(figures)
+            reporter.round = figures["iteration"] + 1
+
+        return train_dagger(
+            config, demos, env_id, seed=config.seed, on_epoch=reporter, on_iteration=on_iteration, **options
+        )
+    return train_bc(config, demos, goal_dims=goal_dims, on_epoch=reporter, resume=ctx.load_checkpoint())
+
+
 def train_policy(ctx: JobContext) -> dict[str, Any]:
     params = ctx.params
     dataset, demos = load_dataset(ctx, params["dataset_id"])
     config = TrainConfig.from_dict(params["config"])
     by_steps = config.max_steps is not None
     reporter = EpochReporter(ctx, config.max_steps if by_steps else config.epochs, by_steps)
-    reporter.metrics = dict(ctx.metrics)
-    result = train_bc(
-        config,
-        demos,
-        goal_dims=tuple(dataset.goal_dims),
-        on_epoch=reporter,
-        resume=ctx.load_checkpoint(),
-    )
+    if params["algorithm"] != "dagger":  # a redelivered DAgger job starts over
+        reporter.metrics = dict(ctx.metrics)
+    result = _fit(ctx, config, demos, tuple(dataset.goal_dims), reporter)
     metrics = {**reporter.metrics, "best_val_loss": result.best_val_loss, "notes": result.notes}
     ctx.report(0.99, metrics, force=True)
     return ctx.finish(
@@ -131,9 +158,7 @@ def evaluate_policy(ctx: JobContext) -> dict[str, Any]:
     params = ctx.params
     with ctx.factory() as session:
         version = session.get(PolicyVersion, params["policy_version_id"])
-        dataset = (
-            session.get(Dataset, version.dataset_id) if version and version.dataset_id else None
-        )
+        dataset = session.get(Dataset, version.dataset_id) if version and version.dataset_id else None
     if version is None:
         raise LookupError(f"policy version {params['policy_version_id']} no longer exists")
     policy = load_policy(ctx.store, version)

@@ -63,9 +63,7 @@ class JobContext:
         if result.rowcount == 0:  # type: ignore[attr-defined]
             raise LeaseLost(self.job_id)
 
-    def report(
-        self, progress: float, metrics: dict[str, Any] | None = None, *, force: bool = False
-    ) -> None:
+    def report(self, progress: float, metrics: dict[str, Any] | None = None, *, force: bool = False) -> None:
         """Store progress and metrics (throttled), refresh the heartbeat, honour cancel."""
         now = time.monotonic()
         if not force and now - self._last_report < self.report_every_s:
@@ -96,9 +94,7 @@ class JobContext:
         with self.factory.begin() as session:
             self._update(session, heartbeat_at=utcnow())
             result = write(session)
-            self._update(
-                session, status="succeeded", progress=1.0, result=result, finished_at=utcnow()
-            )
+            self._update(session, status="succeeded", progress=1.0, result=result, finished_at=utcnow())
         if self.checkpoint_sha256:
             self.store.delete(self.checkpoint_sha256)
         return result

@@ -55,9 +55,7 @@ async def _stage_json(request: Request, store, limit: int) -> service.Upload:  #
     staged = store.temp_file()
     staged.write_text(lines + "\n")
     sha = hash_file(staged)
-    return service.Upload(
-        staged, sha, staged.stat().st_size, payload.name, payload.env_id, payload.goal_dims
-    )
+    return service.Upload(staged, sha, staged.stat().st_size, payload.name, payload.env_id, payload.goal_dims)
 
 
 async def _stage_form(request: Request, store, limit: int) -> service.Upload:  # type: ignore[no-untyped-def]
@@ -101,9 +99,7 @@ async def upload_dataset(
     try:
         demos, fmt = await run_in_threadpool(service.parse_upload, upload)
         return await run_in_threadpool(
-            lambda: service.create_dataset(
-                session=session, store=store, upload=upload, demos=demos, fmt=fmt
-            )
+            lambda: service.create_dataset(session=session, store=store, upload=upload, demos=demos, fmt=fmt)
         )
     finally:
         upload.path.unlink(missing_ok=True)  # moved into the store on success

@@ -41,7 +41,5 @@ def readyz(request: Request) -> dict | JSONResponse:
             failed[name] = f"{type(exc).__name__}: {exc}"
     if failed:
         detail = "; ".join(f"{k} unreachable ({v})" for k, v in failed.items())
-        return problem(
-            503, "Not ready", detail, errors=[{"loc": [k], "msg": v} for k, v in failed.items()]
-        )
+        return problem(503, "Not ready", detail, errors=[{"loc": [k], "msg": v} for k, v in failed.items()])
     return {"status": "ready", "checks": {name: "ok" for name in checks}}

@@ -6,7 +6,6 @@ from typing import Literal
 
 from fastapi import APIRouter, Path, Request
 from fastapi.responses import Response
-from learning.export import to_onnx
 from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 
@@ -15,6 +14,7 @@ from app.deps import SessionDep
 from app.errors import NotFound
 from app.schemas.policies import ALIAS, AliasPublic, AliasUpdate, PolicyPublic, PolicyVersionPublic
 from app.services.policies import get_policy, get_version, version_public
+from learning.export import to_onnx
 
 router = APIRouter(prefix="/policies", tags=["policies"])
 
@@ -43,9 +43,7 @@ def get_policy_route(name: str, session: SessionDep) -> PolicyPublic:
 def list_versions(name: str, session: SessionDep) -> list[dict]:
     get_policy(session, name)
     rows = session.scalars(
-        select(PolicyVersion)
-        .where(PolicyVersion.policy_name == name)
-        .order_by(PolicyVersion.version)
+        select(PolicyVersion).where(PolicyVersion.policy_name == name).order_by(PolicyVersion.version)
     )
     return [version_public(session, v) for v in rows]
 

@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
-from learning.config import TrainConfig
+from pydantic import ValidationError
 
 from app.db.models import Dataset, Job
 from app.deps import CeleryDep, SessionDep
 from app.errors import InvalidInput
 from app.schemas.jobs import JobPublic
-from app.schemas.training import TrainingJobCreate
+from app.schemas.training import OPTIONS, TrainingJobCreate
 from app.services.datasets import get_dataset
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
+from learning.config import TrainConfig
 
 router = APIRouter(tags=["jobs"])
 
@@ -31,6 +32,11 @@ def _check_algorithm(body: TrainingJobCreate, dataset: Dataset) -> str | None:
             f"algorithm {body.algorithm!r} needs an env_id to interact with",
             errors=[{"loc": ["body", "env_id"], "msg": "required"}],
         )
+    if body.algorithm != "bc" and dataset.goal_dims:
+        raise InvalidInput(
+            f"goal-conditioned datasets train with algorithm 'bc' only, not {body.algorithm!r}",
+            errors=[{"loc": ["body", "algorithm"], "msg": "goal_dims need bc"}],
+        )
     if body.algorithm == "dagger":
         require_expert(env_id)
     if env_id:
@@ -42,6 +48,23 @@ def _check_algorithm(body: TrainingJobCreate, dataset: Dataset) -> str | None:
     return env_id
 
 
+def _check_mask(mask: tuple[int, ...], dataset: Dataset) -> None:
+    """observation_mask must name existing, non-goal dims and leave some input."""
+    dim = dataset.observation_dim
+    if any(i >= dim for i in mask):
+        problem = f"indices must be < {dim}, the dataset's observation_dim; got {list(mask)}"
+    elif len(mask) == dim:
+        problem = "masks every observation dim; leave some input"
+    elif set(mask) & set(dataset.goal_dims or ()):
+        problem = f"must not drop the dataset's goal_dims {dataset.goal_dims}"
+    else:
+        return
+    raise InvalidInput(
+        f"observation_mask: {problem}",
+        errors=[{"loc": ["body", "config", "observation_mask"], "msg": problem}],
+    )
+
+
 @router.post("/training-jobs", status_code=202, response_model=JobPublic)
 def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: CeleryDep) -> Job:
     """Train a policy version from a dataset; watch it at /v1/jobs/{id}."""
@@ -49,12 +72,15 @@ def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: Ce
     try:
         config = TrainConfig.from_dict(body.config, preset=body.preset)
     except ValueError as exc:
-        raise InvalidInput(
-            str(exc), errors=[{"loc": ["body", "config"], "msg": str(exc)}]
-        ) from None
-    if dataset.goal_dims and set(config.observation_mask) & set(dataset.goal_dims):
-        raise InvalidInput("observation_mask must not drop the dataset's goal_dims")
+        raise InvalidInput(str(exc), errors=[{"loc": ["body", "config"], "msg": str(exc)}]) from None
+    _check_mask(config.observation_mask, dataset)
     env_id = _check_algorithm(body, dataset)
+    try:
+        options = OPTIONS[body.algorithm].model_validate(body.options).model_dump()
+    except ValidationError as exc:
+        errors = [{"loc": ["body", "options", *e["loc"]], "msg": e["msg"]} for e in exc.errors()]
+        where = "; ".join(f"options.{'.'.join(map(str, e['loc'][2:]))}: {e['msg']}" for e in errors)
+        raise InvalidInput(f"invalid {body.algorithm} options: {where}", errors=errors) from None
     params = {
         "dataset_id": dataset.id,
         "policy_name": body.policy_name,
@@ -62,7 +88,7 @@ def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: Ce
         "preset": body.preset,
         "env_id": env_id,
         "config": config.to_dict(),
-        "dagger": body.dagger,
+        "options": options,
     }
     kind = "dagger" if body.algorithm == "dagger" else "train"
     return submit_job(session=session, celery=celery, kind=kind, params=params)

@@ -61,7 +61,9 @@ def create_dataset(
     try:
         goal_dims = data.validate_goal_dims(upload.goal_dims, demos.observation_dim)
         if upload.env_id:
-            demos = replace(demos, action_spec=data.validate_against_env(demos, upload.env_id))
+            env_spec = data.validate_against_env(demos, upload.env_id)
+            if demos.actions is not None:  # observation-only data stays action type "none"
+                demos = replace(demos, action_spec=env_spec)
     except data.DataError as exc:
         raise _invalid(exc) from None
     stats = data.describe(demos)
@@ -130,8 +132,7 @@ def delete_dataset(*, session: Session, store: LocalArtifactStore, dataset_id: s
             "id": dataset_id,
             "deleted": True,
             "artifact_kept": True,
-            "detail": "dataset deleted; its files are kept because another dataset has the "
-            "same content",
+            "detail": "dataset deleted; its files are kept because another dataset has the same content",
         }
     store.delete(dataset.sha256)
     store.delete(dataset.arrays_sha256)

@@ -16,9 +16,7 @@ def require_env(
     try:
         env = describe_env(env_id)
     except UnknownEnvError as exc:
-        raise InvalidInput(
-            str(exc), errors=[{"loc": ["body", "env_id"], "msg": str(exc)}]
-        ) from None
+        raise InvalidInput(str(exc), errors=[{"loc": ["body", "env_id"], "msg": str(exc)}]) from None
     if observation_dim is not None and env["observation"]["dim"] != observation_dim:
         raise InvalidInput(
             f"{env_id} observations have {env['observation']['dim']} dimensions, "

@@ -5,13 +5,13 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-from learning.policy import Policy as LoadedPolicy
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.db.models import Evaluation, Policy, PolicyAlias, PolicyVersion
 from app.errors import NotFound, ServiceError
 from app.storage import ArtifactNotFound, LocalArtifactStore
+from learning.policy import Policy as LoadedPolicy
 
 DEFAULT_ALIAS = "production"
 
@@ -46,9 +46,7 @@ def get_version(session: Session, name: str, version: int | str | None) -> Polic
     else:
         number = version
     row = session.scalar(
-        select(PolicyVersion).where(
-            PolicyVersion.policy_name == name, PolicyVersion.version == number
-        )
+        select(PolicyVersion).where(PolicyVersion.policy_name == name, PolicyVersion.version == number)
     )
     if row is None:
         raise NotFound(f"policy {name!r} has no version {number}")
@@ -57,9 +55,7 @@ def get_version(session: Session, name: str, version: int | str | None) -> Polic
 
 def evaluations_of(session: Session, version: PolicyVersion) -> list[dict]:
     rows = session.scalars(
-        select(Evaluation)
-        .where(Evaluation.policy_version_id == version.id)
-        .order_by(Evaluation.created_at)
+        select(Evaluation).where(Evaluation.policy_version_id == version.id).order_by(Evaluation.created_at)
     )
     return [{"job_id": e.job_id, "created_at": e.created_at.isoformat(), **e.result} for e in rows]
 

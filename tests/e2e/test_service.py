@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import time
@@ -125,6 +126,48 @@ class TestRedisBroker:
             assert client.delete("/v1/policies/served/aliases/production").status_code == 204
             listed = client.get("/v1/policies").json()
         assert {"name": "served", "latest_version": 2, "aliases": {}} in listed
+
+    def test_bco_from_observations_only(self, redis_service):
+        expert = collect(redis_service, "CartPole-v1", episodes=10, seed=50)
+        with redis_service.client() as client:
+            raw = client.get(f"/v1/datasets/{expert['id']}/download").content
+            with np.load(io.BytesIO(raw), allow_pickle=False) as arrays:
+                kept = {k: arrays[k] for k in ("observations", "next_observations", "episode_ids")}
+            buf = io.BytesIO()
+            np.savez(buf, **kept)
+            observed = client.post("/v1/datasets", files={"file": ("obs.npz", buf.getvalue())},
+                                   data={"name": "observed", "env_id": "CartPole-v1"}).json()
+            assert observed["action"]["type"] == "none"
+            r = client.post("/v1/training-jobs", json={
+                "dataset_id": observed["id"], "policy_name": "bco", "algorithm": "bco",
+                "env_id": "CartPole-v1", "config": {"epochs": 20, "hidden_dims": [64, 64]},
+            })
+            assert r.status_code == 202, r.text
+        job = redis_service.wait_job(r.json()["id"])
+        assert job["status"] == "succeeded", job
+        result = evaluate(redis_service, "bco", episodes=10, seed=100)
+        print(f"\nCartPole BCO (10 observation-only demos): mean return {result['mean_return']:.1f}")
+        assert result["mean_return"] >= 450
+
+    def test_dagger_from_one_demonstration(self, redis_service):
+        one = collect(redis_service, "CartPole-v1", episodes=1, seed=60)
+        with redis_service.client() as client:
+            r = client.post("/v1/training-jobs", json={
+                "dataset_id": one["id"], "policy_name": "dagger", "algorithm": "dagger",
+                "env_id": "CartPole-v1", "config": {"max_steps": 400, "hidden_dims": [64, 64]},
+                "options": {"iterations": 4, "episodes_per_iteration": 4},
+            })
+            assert r.status_code == 202, r.text
+            assert r.json()["kind"] == "dagger"
+        job = redis_service.wait_job(r.json()["id"])
+        assert job["status"] == "succeeded", job
+        rounds = job["metrics"]["dagger"]
+        assert [x["iteration"] for x in rounds] == [0, 1, 2, 3]
+        assert rounds[-1]["transitions"] > rounds[0]["transitions"]
+        result = evaluate(redis_service, "dagger", episodes=10, seed=100)
+        print(f"\nCartPole DAgger (1 demo, 4 iterations): mean return {result['mean_return']:.1f}, "
+              f"dataset {rounds[0]['transitions']} -> {rounds[-1]['transitions']} transitions")
+        assert result["mean_return"] >= 475
 
     def test_cancel_running_job(self, redis_service):
         dataset = collect(redis_service, "CartPole-v1", episodes=5, seed=3)
