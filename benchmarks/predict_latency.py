@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import socket
 import subprocess
@@ -69,7 +70,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_api(directory: Path, database_url: str, threads: int) -> tuple[subprocess.Popen, str]:
+def start_api(directory: Path, database_url: str, threads: int) -> tuple[subprocess.Popen, int]:
     port = free_port()
     env = {**os.environ, "BCSERVE_DATA_DIR": str(directory), "BCSERVE_DATABASE_URL": database_url,
            "BCSERVE_TORCH_THREADS": str(threads), "OMP_NUM_THREADS": str(threads)}
@@ -79,39 +80,74 @@ def start_api(directory: Path, database_url: str, threads: int) -> tuple[subproc
     for _ in range(300):
         try:
             if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                return proc, url
+                return proc, port
         except httpx.HTTPError:
             time.sleep(0.1)
     proc.kill()
     raise RuntimeError("the API did not start")
 
 
-def latencies(client: httpx.Client, body: dict, n: int) -> np.ndarray:
-    for _ in range(100):
-        client.post("/v1/predict", json=body).raise_for_status()
+class RawClient:
+    """A minimal keep-alive HTTP/1.1 client, so the load generator costs little of the 2 cores."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+
+    async def __aenter__(self) -> RawClient:
+        self.reader, self.writer = await asyncio.open_connection("127.0.0.1", self.port)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.writer.close()
+
+    async def post(self, path: str, body: bytes) -> bytes:
+        self.writer.write(
+            f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n".encode() + body
+        )
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        if not head.startswith(b"HTTP/1.1 200"):
+            raise RuntimeError(head.decode(errors="replace"))
+        length = int(head.lower().split(b"content-length:")[1].split(b"\r\n")[0])
+        return await self.reader.readexactly(length)
+
+
+async def latencies(port: int, body: bytes, n: int) -> np.ndarray:
     out = np.empty(n)
-    for i in range(n):
-        start = time.perf_counter()
-        client.post("/v1/predict", json=body).raise_for_status()
-        out[i] = time.perf_counter() - start
+    async with RawClient(port) as client:
+        for _ in range(100):
+            await client.post("/v1/predict", body)
+        for i in range(n):
+            start = time.perf_counter()
+            await client.post("/v1/predict", body)
+            out[i] = time.perf_counter() - start
     return out
 
 
-async def concurrent_rps(url: str, body: dict, clients: int, seconds: float) -> float:
+async def concurrent_rps(port: int, body: bytes, clients: int, seconds: float) -> float:
     done = 0
     deadline = time.perf_counter() + seconds
 
-    async def one(client: httpx.AsyncClient) -> None:
+    async def one() -> None:
         nonlocal done
-        while time.perf_counter() < deadline:
-            (await client.post("/v1/predict", json=body)).raise_for_status()
-            done += 1
+        async with RawClient(port) as client:
+            while time.perf_counter() < deadline:
+                await client.post("/v1/predict", body)
+                done += 1
 
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
+    start = time.perf_counter()
+    await asyncio.gather(*(one() for _ in range(clients)))
+    return done / (time.perf_counter() - start)
+
+
+async def batch_throughput(port: int, body: bytes, batch: int, n: int) -> float:
+    async with RawClient(port) as client:
+        for _ in range(5):
+            await client.post("/v1/predict", body)
         start = time.perf_counter()
-        await asyncio.gather(*(one(client) for _ in range(clients)))
-        return done / (time.perf_counter() - start)
+        for _ in range(n):
+            await client.post("/v1/predict", body)
+        return n * batch / (time.perf_counter() - start)
 
 
 def in_process_seconds(policy, batch: np.ndarray, repeats: int) -> float:
@@ -138,42 +174,36 @@ def main() -> None:
         store = LocalArtifactStore(directory / "artifacts")
         for name, policy in policies.items():
             register(database_url, store, name, policy)
-        api, url = start_api(directory, database_url, args.threads)
+        api, port = start_api(directory, database_url, args.threads)
         try:
-            run(url, policies, args.requests)
+            run(port, policies, args.requests)
         finally:
             api.terminate()
             api.wait(10)
 
 
-def run(url: str, policies: dict, requests: int) -> None:
+def run(port: int, policies: dict, requests: int) -> None:
     rng = np.random.default_rng(1)
     one = rng.normal(size=(1, OBS_DIM)).astype(np.float32)
     batch = rng.normal(size=(1024, OBS_DIM)).astype(np.float32)
-    with httpx.Client(base_url=url, timeout=30) as client:
-        p50 = {}
-        for name, policy in policies.items():
-            lat = latencies(client, {"policy": name, "observation": one[0].tolist()}, requests)
-            forward = in_process_seconds(policy, one, 2000)
-            p50[name] = np.percentile(lat, 50)
-            print(f"  {name:<9} single obs: p50 {p50[name] * 1e3:6.3f} ms  p99 "
-                  f"{np.percentile(lat, 99) * 1e3:6.3f} ms   in-process forward "
-                  f"{forward * 1e3:6.3f} ms   service/in-process {p50[name] / forward:5.1f}x")
-        print(f"  ensemble5 p50 / single p50: {p50['ensemble5'] / p50['single']:.2f}x")
-        rps = asyncio.run(concurrent_rps(url, {"policy": "single", "observation": one[0].tolist()},
-                                         32, 5.0))
-        print(f"  32 concurrent clients, single policy: {rps:,.0f} requests/s")
-        body = {"policy": "single", "observations": batch.tolist()}
-        for _ in range(5):
-            client.post("/v1/predict", json=body).raise_for_status()
-        n = 50
-        start = time.perf_counter()
-        for _ in range(n):
-            client.post("/v1/predict", json=body).raise_for_status()
-        served = n * len(batch) / (time.perf_counter() - start)
-        forward = len(batch) / in_process_seconds(policies["single"], batch, 200)
-        print(f"  batches of 1024: service {served:,.0f} obs/s   in-process forward "
-              f"{forward:,.0f} obs/s   in-process/service {forward / served:.2f}x")
+    p50 = {}
+    for name, policy in policies.items():
+        body = json.dumps({"policy": name, "observation": one[0].tolist()}).encode()
+        lat = asyncio.run(latencies(port, body, requests))
+        forward = in_process_seconds(policy, one, 2000)
+        p50[name] = np.percentile(lat, 50)
+        print(f"  {name:<9} single obs: p50 {p50[name] * 1e3:6.3f} ms  p99 "
+              f"{np.percentile(lat, 99) * 1e3:6.3f} ms   in-process forward "
+              f"{forward * 1e3:6.3f} ms   service/in-process {p50[name] / forward:5.1f}x")
+    print(f"  ensemble5 p50 / single p50: {p50['ensemble5'] / p50['single']:.2f}x")
+    body = json.dumps({"policy": "single", "observation": one[0].tolist()}).encode()
+    rps = asyncio.run(concurrent_rps(port, body, 32, 5.0))
+    print(f"  32 concurrent clients, single policy: {rps:,.0f} requests/s")
+    body = json.dumps({"policy": "single", "observations": batch.tolist()}).encode()
+    served = asyncio.run(batch_throughput(port, body, len(batch), 50))
+    forward = len(batch) / in_process_seconds(policies["single"], batch, 200)
+    print(f"  batches of 1024: service {served:,.0f} obs/s   in-process forward "
+          f"{forward:,.0f} obs/s   in-process/service {forward / served:.2f}x")
 
 
 if __name__ == "__main__":

@@ -1,19 +1,26 @@
-"""POST /v1/predict: actions (and ensemble uncertainty) for one or many observations."""
+"""POST /v1/predict: actions (and ensemble uncertainty) for one or many observations.
+
+The hot path: the body is validated by pydantic-core straight from bytes, the version is
+resolved in one query, and resolution + forward + serialisation run in one threadpool hop.
+"""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
+import orjson
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
-from app.deps import SessionDep, SettingsDep
+from app.db.models import PolicyVersion
 from app.errors import InvalidInput
 from app.schemas.policies import PredictRequest
-from app.services.policies import get_version
+from app.services.policies import resolve_version
+from learning.policy import Prediction
 
 router = APIRouter(tags=["predict"])
+DUMPS = orjson.OPT_SERIALIZE_NUMPY
 
 
 def _as_batch(single, batch, field: str) -> tuple[np.ndarray | None, bool]:  # type: ignore[no-untyped-def]
@@ -29,39 +36,59 @@ def _as_batch(single, batch, field: str) -> tuple[np.ndarray | None, bool]:  # t
     return array, single is not None
 
 
-def _uncertainty(prediction, i: int | None) -> dict:  # type: ignore[no-untyped-def]
-    pick = (lambda a: a[0]) if i == 0 else (lambda a: a)
+def _uncertainty(prediction: Prediction, single: bool) -> dict:
+    pick = (lambda a: a[0]) if single else (lambda a: a)
     if prediction.probabilities is not None:
         return {
-            "probabilities": pick(prediction.probabilities).tolist(),
-            "entropy": pick(prediction.entropy).tolist(),
-            "agreement": pick(prediction.agreement).tolist(),
+            "probabilities": pick(prediction.probabilities),
+            "entropy": pick(prediction.entropy),
+            "agreement": pick(prediction.agreement),
         }
-    return {"std": pick(prediction.std).tolist()}
+    return {"std": pick(prediction.std)}
 
 
-@router.post("/predict")
-def predict(body: PredictRequest, request: Request, session: SessionDep, settings: SettingsDep):  # type: ignore[no-untyped-def]
-    """Ensembles answer from one batched forward pass over all members."""
+def _parse(raw: bytes) -> PredictRequest:
+    try:
+        return PredictRequest.model_validate_json(raw)
+    except ValidationError as exc:
+        errors = [{"loc": ["body", *e["loc"]], "msg": e["msg"]} for e in exc.errors()[:20]]
+        where = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors[:3])
+        raise InvalidInput(where, errors=errors) from None
+
+
+def _answer(request: Request, body: PredictRequest) -> bytes:
+    state = request.app.state
     observations, single = _as_batch(body.observation, body.observations, "observation")
     if observations is None:
         raise InvalidInput("send 'observation' (one) or 'observations' (a batch)")
-    if len(observations) > settings.max_predict_batch:
+    limit = state.settings.max_predict_batch
+    if len(observations) > limit:
         raise InvalidInput(
-            f"{len(observations)} observations exceed the batch limit of "
-            f"{settings.max_predict_batch} (BCSERVE_MAX_PREDICT_BATCH)"
+            f"{len(observations)} observations exceed the batch limit of {limit} "
+            "(BCSERVE_MAX_PREDICT_BATCH)"
         )
     goals, _ = _as_batch(body.goal, body.goals, "goal")
-    version = get_version(session, body.policy, body.version)
-    policy = request.app.state.policy_cache.get(version)
+    with state.sessionmaker() as session:
+        version_id, number = resolve_version(session, body.policy, body.version)
+        policy = state.policy_cache.get_by_id(
+            version_id, lambda: session.get_one(PolicyVersion, version_id)
+        )
     try:
         prediction = policy.predict(observations, goals)
     except ValueError as exc:
         raise InvalidInput(str(exc)) from None
-    out: dict = {"policy": version.policy_name, "version": version.version}
-    actions = prediction.actions
-    out["action" if single else "actions"] = (actions[0] if single else actions).tolist()
+    out: dict = {"policy": body.policy, "version": number}
+    out["action" if single else "actions"] = prediction.actions[0] if single else prediction.actions
     wants = body.return_uncertainty
     if wants or (wants is None and policy.spec.ensemble_size > 1):
-        out["uncertainty"] = _uncertainty(prediction, 0 if single else None)
-    return Response(json.dumps(out), media_type="application/json")
+        out["uncertainty"] = _uncertainty(prediction, single)
+    return orjson.dumps(out, option=DUMPS)
+
+
+@router.post("/predict", openapi_extra={"requestBody": {
+    "required": True, "content": {"application/json": {"schema": PredictRequest.model_json_schema()}},
+}})
+async def predict(request: Request) -> Response:
+    """Ensembles answer from one batched forward pass over all members."""
+    body = _parse(await request.body())
+    return Response(await run_in_threadpool(_answer, request, body), media_type="application/json")

@@ -5,7 +5,9 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-from sqlalchemy import func, select
+from collections.abc import Callable
+
+from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session
 
 from app.db.models import Evaluation, Policy, PolicyAlias, PolicyVersion
@@ -84,6 +86,47 @@ def version_public(session: Session, version: PolicyVersion) -> dict:
     }
 
 
+_ALIAS_VERSION = (
+    select(PolicyAlias.version)
+    .where(PolicyAlias.policy_name == bindparam("name"), PolicyAlias.alias == bindparam("alias"))
+    .scalar_subquery()
+)
+_LATEST_VERSION = (
+    select(func.max(PolicyVersion.version))
+    .where(PolicyVersion.policy_name == bindparam("name"))
+    .scalar_subquery()
+)
+_BY_NUMBER = select(PolicyVersion.id, PolicyVersion.version).where(
+    PolicyVersion.policy_name == bindparam("name"), PolicyVersion.version == bindparam("number")
+)
+_BY_ALIAS = select(PolicyVersion.id, PolicyVersion.version).where(
+    PolicyVersion.policy_name == bindparam("name"), PolicyVersion.version == _ALIAS_VERSION
+)
+_BY_DEFAULT = select(PolicyVersion.id, PolicyVersion.version).where(
+    PolicyVersion.policy_name == bindparam("name"),
+    PolicyVersion.version == func.coalesce(_ALIAS_VERSION, _LATEST_VERSION),
+)
+
+
+def resolve_version(session: Session, name: str, version: int | str | None) -> tuple[int, int]:
+    """(row id, number) of the version predict should use, in one query (the hot path).
+
+    Read on every call, so a moved alias is seen by the very next request in every process.
+    """
+    if isinstance(version, str) and version.isdigit():
+        version = int(version)
+    if version is None:
+        row = session.execute(_BY_DEFAULT, {"name": name, "alias": DEFAULT_ALIAS}).first()
+    elif isinstance(version, str):
+        row = session.execute(_BY_ALIAS, {"name": name, "alias": version}).first()
+    else:
+        row = session.execute(_BY_NUMBER, {"name": name, "number": version}).first()
+    if row is None:
+        get_version(session, name, version)  # raises the precise 404
+        raise NotFound(f"policy {name!r} has no version {version!r}")
+    return row[0], row[1]
+
+
 class PolicyCache:
     """Loaded policies by version id (versions are immutable), least recently used first out."""
 
@@ -93,10 +136,15 @@ class PolicyCache:
         self._lock = threading.Lock()
 
     def get(self, version: PolicyVersion) -> LoadedPolicy:
+        return self.get_by_id(version.id, lambda: version)
+
+    def get_by_id(self, version_id: int, row: Callable[[], PolicyVersion]) -> LoadedPolicy:
+        """The loaded policy of a version; ``row`` fetches its database row on a miss."""
         with self._lock:
-            if version.id in self._items:
-                self._items.move_to_end(version.id)
-                return self._items[version.id]
+            if version_id in self._items:
+                self._items.move_to_end(version_id)
+                return self._items[version_id]
+        version = row()
         policy = self._load(version)
         with self._lock:
             self._items[version.id] = policy
