@@ -36,10 +36,17 @@ def _env(data_dir: Path | None, host: str | None = None, port: int | None = None
 
 def _settings(env: dict):  # type: ignore[no-untyped-def]
     os.environ.update({k: v for k, v in env.items() if k.startswith("BCSERVE_")})
+    from pydantic import ValidationError
+
     from app.config import Settings
 
     try:
         return Settings()
+    except ValidationError as exc:  # its str() echoes the input values, API keys included
+        for error in exc.errors():
+            where = f"BCSERVE_{'_'.join(map(str, error['loc'])).upper()}: " if error["loc"] else ""
+            typer.echo(f"bcserve: {where}{error['msg'].removeprefix('Value error, ')}", err=True)
+        raise typer.Exit(2) from None
     except ValueError as exc:
         typer.echo(f"bcserve: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -9,10 +9,10 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, H
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 
-def route_template(scope: dict) -> str:
+def route_template(scope: Scope) -> str:
     """The matched route's full path template (``/v1/jobs/{job_id}``), or ``unmatched``."""
     context = scope.get("fastapi", {}).get("effective_route_context")  # nested routers
-    return getattr(context, "path", None) or getattr(scope.get("route"), "path", "unmatched")
+    return str(getattr(context, "path", None) or getattr(scope.get("route"), "path", "unmatched"))
 
 
 class MetricsMiddleware:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, BinaryIO
 
 from fastapi import Request
 from python_multipart import MultipartParser
@@ -66,10 +67,10 @@ class _FormSink:
         self.headers: dict[str, bytes] = {}
         self.name: str | None = None
         self.value = bytearray()
-        self.out = None
+        self.out: BinaryIO | None = None
         self.digest = hashlib.sha256()
 
-    def callbacks(self) -> dict:
+    def callbacks(self) -> Any:  # python-multipart's MultipartCallbacks TypedDict
         return {
             "on_part_begin": self.part_begin,
             "on_header_field": lambda d, s, e: self.header_field.extend(d[s:e]),

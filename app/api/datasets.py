@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from typing import Any
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse
@@ -60,7 +61,7 @@ async def _stage_json(request: Request, store, limit: int) -> service.Upload:  #
 
 async def _stage_form(request: Request, store, limit: int) -> service.Upload:  # type: ignore[no-untyped-def]
     staged = await stage_multipart(request, store, limit)
-    problems = []
+    problems: list[dict[str, Any]] = []
     if staged.path is None or staged.file_field != "file":
         problems.append({"loc": ["body", "file"], "msg": "a file part named 'file' is required"})
     name = staged.fields.get("name", "").strip()

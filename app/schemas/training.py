@@ -43,4 +43,4 @@ class BcOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-OPTIONS = {"bc": BcOptions, "bco": BcoOptions, "dagger": DaggerOptions}
+OPTIONS: dict[str, type[BaseModel]] = {"bc": BcOptions, "bco": BcoOptions, "dagger": DaggerOptions}

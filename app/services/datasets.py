@@ -31,7 +31,7 @@ class Upload:
     size: int
     name: str
     env_id: str | None
-    goal_dims: object
+    goal_dims: str | list[int] | None
 
 
 def _invalid(exc: data.DataError) -> InvalidInput:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-
 from collections.abc import Callable
 
 from sqlalchemy import bindparam, func, select

@@ -2,7 +2,6 @@
 
 import io
 import json
-import zipfile
 
 import h5py
 import numpy as np

@@ -145,7 +145,7 @@ class TestPredict:
     def test_nan_and_inf(self, client, add_version):
         add_version("p")
         for bad in ("NaN", "Infinity"):
-            content = '{"policy": "p", "observation": [%s, 0, 0, 0]}' % bad
+            content = f'{{"policy": "p", "observation": [{bad}, 0, 0, 0]}}'
             r = client.post("/v1/predict", content=content, headers={"Content-Type": "application/json"})
             assert_problem(r, 422)
 
@@ -174,7 +174,9 @@ class TestArtifacts:
         x = np.random.default_rng(1).normal(size=(8, 4)).astype(np.float32)
         np.testing.assert_allclose(again.predict(x).actions, policy.predict(x).actions)
 
-    @pytest.mark.parametrize(("kind", "ensemble_size"), [("continuous", 1), ("continuous", 3), ("discrete", 3)])
+    @pytest.mark.parametrize(
+        ("kind", "ensemble_size"), [("continuous", 1), ("continuous", 3), ("discrete", 3)]
+    )
     def test_onnx_matches_served_policy(self, client, add_version, kind, ensemble_size):
         add_version("o", kind=kind, ensemble_size=ensemble_size)
         onnx_bytes = client.get("/v1/policies/o/versions/1/artifact?format=onnx").content

@@ -82,7 +82,7 @@ class TestRunJob:
         assert calls == [1]
 
     def test_gives_up_after_max_attempts(self, env):
-        settings, factory, store = env
+        settings, factory, _store = env
         job_id = new_job(factory)
         assert _claim(factory, job_id, settings) is not None  # delivery 1, worker "dies"
         assert _claim(factory, job_id, settings) is not None  # delivery 2, dies again
