@@ -133,20 +133,35 @@ def up(
 
     upgrade(settings.database_url)
     me = [sys.executable, "-m", "app.cli"]
-    children = [subprocess.Popen([*me, "api", "--host", host, "--port", str(port)], env=env)]
-    children += [subprocess.Popen(worker_command(1), env=env) for _ in range(workers)]
-    typer.echo(f"bcserve: API on http://{host}:{port} (docs at /docs), {workers} worker(s)")
+    children: list[subprocess.Popen] = []
+    signalled = False
 
     def stop(*_: object) -> None:
         for child in children:
             if child.poll() is None:
                 child.send_signal(signal.SIGTERM)
 
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    def on_signal(*_: object) -> None:
+        nonlocal signalled
+        signalled = True
+        stop()
+
+    # Handlers first: a signal arriving while the children start must still stop them.
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    children.append(subprocess.Popen([*me, "api", "--host", host, "--port", str(port)], env=env))
+    children += [subprocess.Popen(worker_command(1), env=env) for _ in range(workers)]
+    if signalled:
+        stop()
+    typer.echo(f"bcserve: API on http://{host}:{port} (docs at /docs), {workers} worker(s)")
+    names = ["the API"] + [f"worker {i + 1}" for i in range(workers)]
+    exited: list[str] = []
     try:
-        while all(child.poll() is None for child in children):
+        while not signalled and all(child.poll() is None for child in children):
             time.sleep(0.5)
+        exited = [
+            f"{n} (code {c.returncode})" for n, c in zip(names, children, strict=True) if c.poll() is not None
+        ]
     finally:
         stop()
         deadline = time.monotonic() + 30
@@ -155,7 +170,39 @@ def up(
                 child.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 child.kill()
-    raise typer.Exit(0)
+    if signalled:
+        raise typer.Exit(0)
+    typer.echo(f"bcserve: {', '.join(exited)} exited on its own; stopped the rest", err=True)
+    raise typer.Exit(1)
+
+
+keys_cli = typer.Typer(help="API keys kept (hashed) in the database.", no_args_is_help=True)
+cli.add_typer(keys_cli, name="keys")
+
+
+@keys_cli.command("add")
+def keys_add(
+    name: Annotated[str, typer.Argument(help="who or what the key is for")],
+    role: Annotated[str, typer.Option(help="admin or read")] = "read",
+    data_dir: Annotated[Path | None, typer.Option()] = None,
+) -> None:
+    """Create a key; it is printed once and only its sha256 is stored."""
+    if role not in ("admin", "read"):
+        typer.echo("bcserve: --role must be admin or read", err=True)
+        raise typer.Exit(2)
+    import secrets
+
+    from app.auth import hash_key
+    from app.db.models import ApiKeyRow
+    from app.db.session import make_engine, make_sessionmaker
+
+    settings = _settings(_env(data_dir))
+    key = "bcs_" + secrets.token_urlsafe(24)
+    engine = make_engine(settings.database_url)
+    with make_sessionmaker(engine).begin() as session:
+        session.add(ApiKeyRow(key_sha256=hash_key(key), role=role, name=name))
+    engine.dispose()
+    typer.echo(key)
 
 
 # --- client verbs ---------------------------------------------------------------------

@@ -107,3 +107,37 @@ class TestApiKeys:
         with keyed.app.state.sessionmaker.begin() as session:
             session.add(ApiKeyRow(key_sha256=hash_key("dbkey"), role="read", name="ci"))
         assert keyed.get("/v1/jobs", headers={"Authorization": "Bearer dbkey"}).status_code == 200
+
+
+class TestKeysCommand:
+    def test_added_key_authenticates_and_is_stored_hashed(self, app_factory, database_url, tmp_path):
+        import subprocess
+        import sys
+
+        from fastapi.testclient import TestClient
+
+        env = {"BCSERVE_DATABASE_URL": database_url, "BCSERVE_DATA_DIR": str(tmp_path / "var"),
+               "PATH": "/usr/bin:/bin"}
+        out = subprocess.run([sys.executable, "-m", "app.cli", "keys", "add", "ci", "--role", "read"],
+                             env=env, capture_output=True, text=True, check=True)
+        key = out.stdout.strip()
+        from sqlalchemy import create_engine, text
+
+        engine = create_engine(database_url)
+        try:
+            with engine.connect() as conn:
+                stored = [r[0] for r in conn.execute(text("SELECT key_sha256 FROM api_keys"))]
+                assert key not in stored
+                from app.auth import hash_key
+
+                assert hash_key(key) in stored
+            app = app_factory(api_keys="adminkey:admin")
+            with TestClient(app) as client:
+                ok = client.get("/v1/jobs", headers={"Authorization": f"Bearer {key}"})
+                assert ok.status_code == 200
+                denied = client.post("/v1/jobs/x/cancel", headers={"Authorization": f"Bearer {key}"})
+                assert denied.status_code == 403
+        finally:
+            with engine.begin() as conn:
+                conn.execute(text("DELETE FROM api_keys"))
+            engine.dispose()

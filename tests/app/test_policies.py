@@ -201,3 +201,32 @@ def test_policy_artifacts_are_not_pickles(client, add_version):
     import safetensors.numpy
 
     assert safetensors.numpy.load(io.BytesIO(weights).getvalue())
+
+
+def test_policy_cache_is_bounded_lru(app_factory):
+    from fastapi.testclient import TestClient
+
+    app = app_factory(policy_cache_size=2)
+    store = app.state.store
+    with TestClient(app) as client:
+        for seed in range(3):
+            policy = train_bc(TrainConfig(hidden_dims=(8,), epochs=1, seed=seed), demos("continuous")).policy
+            weights, config_json = policy.to_files()
+            with app.state.sessionmaker.begin() as session:
+                add_policy_version(
+                    session, policy_name="c", algorithm="bc", config={}, observation_dim=4,
+                    action=policy.spec.action.to_dict(), goal_dims=[], ensemble_size=1, metrics={},
+                    weights_sha256=store.put_bytes(weights),
+                    config_sha256=store.put_bytes(config_json.encode()),
+                )
+        cache = app.state.policy_cache
+        for version in (1, 2, 1, 3):
+            assert client.post("/v1/predict", json={"policy": "c", "version": version,
+                                                    "observation": OBS}).status_code == 200
+        assert len(cache) == 2
+        assert set(cache._items) == {v.id for v in _versions(app, (1, 3))}
+
+
+def _versions(app, numbers):
+    with app.state.sessionmaker() as session:
+        return session.query(PolicyVersion).filter(PolicyVersion.version.in_(numbers)).all()

@@ -94,6 +94,8 @@ class TestRedisBroker:
               f"success {result['success_rate']:.2f}")
         assert result["mean_return"] >= 475
         assert len(result["returns"]) == 20
+        again = evaluate(redis_service, "cartpole", episodes=20, seed=100)
+        assert again["returns"] == result["returns"]  # same seed, same result
         with redis_service.client() as client:
             version = client.get("/v1/policies/cartpole/versions/1").json()
             png = client.get(f"/v1/jobs/{job['id']}/curves.png")
