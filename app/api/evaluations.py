@@ -7,7 +7,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Dataset, Job
 from app.deps import CeleryDep, SessionDep, SettingsDep
-from app.errors import InvalidInput, NotFound
+from app.errors import InvalidInput
 from app.schemas.evaluations import CollectCreate, EvaluationCreate
 from app.schemas.jobs import JobPublic
 from app.services.envs import require_env, require_expert
@@ -16,7 +16,6 @@ from app.services.policies import get_version
 from learning.envs import list_envs
 
 router = APIRouter(tags=["evaluation"])
-INT32_MAX = 2**31 - 1
 
 
 @router.get("/envs")
@@ -39,14 +38,6 @@ def create_evaluation(
 ) -> Job:
     """Roll a policy version out in its environment; the result lands in the job."""
     _check_episodes(body.episodes, settings.max_eval_episodes)
-    if body.seed > INT32_MAX:  # stored in an INTEGER column with the evaluation
-        raise InvalidInput(
-            f"seed={body.seed} is above {INT32_MAX}",
-            errors=[{"loc": ["body", "seed"], "msg": f"at most {INT32_MAX}"}],
-        )
-    number = int(body.version) if isinstance(body.version, str) and body.version.isdigit() else body.version
-    if isinstance(number, int) and abs(number) > INT32_MAX:  # beyond the INTEGER column: SQL errors
-        raise NotFound(f"policy {body.policy!r} has no version {number}")
     version = get_version(session, body.policy, body.version)
     dataset = session.get(Dataset, version.dataset_id) if version.dataset_id else None
     env_id = body.env_id or version.env_id or (dataset.env_id if dataset else None)

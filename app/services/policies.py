@@ -15,6 +15,8 @@ from app.storage import ArtifactNotFound, LocalArtifactStore
 from learning.policy import Policy as LoadedPolicy
 
 DEFAULT_ALIAS = "production"
+MAX_VERSION = 2**31 - 1
+"""Version numbers live in an INTEGER column; larger ones cannot exist."""
 
 
 class PolicyUnavailable(ServiceError):
@@ -33,6 +35,8 @@ def get_version(session: Session, name: str, version: int | str | None) -> Polic
     get_policy(session, name)
     if isinstance(version, str) and version.isdigit():
         version = int(version)
+    if isinstance(version, int) and not 0 < version <= MAX_VERSION:
+        raise NotFound(f"policy {name!r} has no version {version}")
     if isinstance(version, str) or version is None:
         alias = session.get(PolicyAlias, (name, version or DEFAULT_ALIAS))
         if alias is None and version is not None:
@@ -114,6 +118,8 @@ def resolve_version(session: Session, name: str, version: int | str | None) -> t
     """
     if isinstance(version, str) and version.isdigit():
         version = int(version)
+    if isinstance(version, int) and not 0 < version <= MAX_VERSION:
+        get_version(session, name, version)  # raises the precise 404
     if version is None:
         row = session.execute(_BY_DEFAULT, {"name": name, "alias": DEFAULT_ALIAS}).first()
     elif isinstance(version, str):
