@@ -29,7 +29,7 @@ def load_dataset(ctx: JobContext, dataset_id: str) -> tuple[Dataset, Demonstrati
         dataset = session.get(Dataset, dataset_id)
     if dataset is None:
         raise LookupError(f"dataset {dataset_id} was deleted before the job ran")
-    demos, _ = data.load_demonstrations(ctx.store.path(dataset.arrays_sha256))
+    demos, _ = data.load_demonstrations(ctx.store.local_path(dataset.arrays_sha256))
     return dataset, dataclasses.replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
 
 
@@ -51,9 +51,14 @@ class EpochReporter:
         self.metrics: dict[str, Any] = {}
         self.round, self.rounds = 0, 1  # DAgger iterations: each trains all epochs again
         self.checkpointing = True
+        self.first_epoch: int | None = None
 
     def __call__(self, epoch_metrics: Any, state: Any) -> None:
         row = dataclasses.asdict(epoch_metrics)
+        if self.first_epoch is None:
+            self.first_epoch = row["epoch"]
+            if self.first_epoch > 1 and self.rounds == 1:  # continued from a checkpoint
+                self.metrics.setdefault("resumed_at_epoch", []).append(self.first_epoch)
         for key, value in row.items():
             if key in ("epoch", "step", "best_val_loss", "samples_per_s") or value is None:
                 continue
@@ -67,12 +72,14 @@ class EpochReporter:
             samples_per_s=row.get("samples_per_s"),
         )
         done = row.get("step", 0) if self.by_steps else row["epoch"]
+        fraction = (self.round + min(done / max(self.planned, 1), 1.0)) / self.rounds
         now = time.monotonic()
-        if self.checkpointing and now - self.last_checkpoint >= self.ctx.settings.checkpoint_every_s:
+        checkpoint = self.checkpointing and now - self.last_checkpoint >= self.ctx.settings.checkpoint_every_s
+        # Metrics are stored before the checkpoint, so they never lag behind what a resume replays.
+        self.ctx.report(0.98 * fraction, self.metrics, force=checkpoint)
+        if checkpoint:
             self.ctx.save_checkpoint(state.to_bytes())
             self.last_checkpoint = now
-        fraction = (self.round + min(done / max(self.planned, 1), 1.0)) / self.rounds
-        self.ctx.report(0.98 * fraction, self.metrics, force=True)
 
 
 def publish_version(

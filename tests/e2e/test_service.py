@@ -226,7 +226,10 @@ class TestRedisBroker:
         assert final["attempts"] == 2
         assert final["metrics"]["epoch"] == 60
         assert len(final["metrics"]["train_loss"]) == 60
-        print(f"\nkilled at epoch {before['metrics']['epoch']}, resumed, finished at 60")
+        (resumed_at,) = final["metrics"]["resumed_at_epoch"]
+        assert 1 < resumed_at < 60  # continued from a checkpoint, not from epoch 1
+        print(f"\nkilled after epoch {before['metrics']['epoch']}, resumed at epoch {resumed_at}, "
+              "finished at 60")
         with redis_service.client() as client:
             versions = client.get("/v1/policies/survivor/versions").json()
         assert [v["job_id"] for v in versions] == [job["id"]]
