@@ -1,0 +1,79 @@
+"""Several API processes: a moved alias is seen by the very next predict call in each."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from app.db.migrate import upgrade
+from app.db.registry import add_policy_version
+from app.db.session import make_engine, make_sessionmaker
+from app.storage import open_store
+from learning.bc import train_bc
+from learning.config import TrainConfig
+from learning.demos import ActionSpec, Demonstrations
+from tests.e2e.conftest import ROOT, _free_port
+
+pytestmark = pytest.mark.slow
+
+
+def register_versions(database_url: str, artifact_url: str, count: int) -> None:
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(200, 3)).astype(np.float32)
+    demos = Demonstrations(obs, (obs[:, 0] > 0).astype(np.int64), np.repeat(np.arange(10), 20),
+                           action_spec=ActionSpec("discrete", 1, 2))
+    store = open_store(artifact_url)
+    engine = make_engine(database_url)
+    for seed in range(count):
+        policy = train_bc(TrainConfig(hidden_dims=(8,), epochs=1, seed=seed), demos).policy
+        weights, config_json = policy.to_files()
+        with make_sessionmaker(engine).begin() as session:
+            add_policy_version(
+                session, policy_name="multi", algorithm="bc", config={}, observation_dim=3,
+                action=policy.spec.action.to_dict(), goal_dims=[], ensemble_size=1, metrics={},
+                weights_sha256=store.put_bytes(weights),
+                config_sha256=store.put_bytes(config_json.encode()),
+            )
+    engine.dispose()
+
+
+def test_alias_moves_are_seen_by_every_process(tmp_path):
+    data_dir = tmp_path / "var"
+    database_url = f"sqlite:///{tmp_path / 'multi.db'}"
+    upgrade(database_url)
+    register_versions(database_url, f"file://{data_dir / 'artifacts'}", 2)
+    port = _free_port()
+    env = {**os.environ, "BCSERVE_DATA_DIR": str(data_dir), "BCSERVE_DATABASE_URL": database_url,
+           "OMP_NUM_THREADS": "1"}
+    api = subprocess.Popen([sys.executable, "-m", "app.cli", "api", "--port", str(port),
+                            "--processes", "2"], cwd=ROOT, env=env, start_new_session=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        ask = {"policy": "multi", "observation": [0.1, 0.2, 0.3]}
+
+        def versions_seen(n: int) -> set[int]:  # a new connection each time: any process answers
+            return {httpx.post(f"{url}/v1/predict", json=ask, headers={"Connection": "close"})
+                    .json()["version"] for _ in range(n)}
+
+        assert versions_seen(20) == {2}  # latest, every process has it cached now
+        for target in (1, 2, 1):
+            r = httpx.put(f"{url}/v1/policies/multi/aliases/production", json={"version": target})
+            assert r.status_code == 200
+            assert versions_seen(20) == {target}
+    finally:
+        os.killpg(api.pid, signal.SIGTERM)
+        api.wait(20)
