@@ -8,34 +8,37 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def _plot(ax: Any, metrics: dict[str, Any], name: str) -> None:
+    """Train and validation series of one metric (``loss`` or ``accuracy``) per epoch."""
+    for split, label in (("train", "train"), ("val", "validation")):
+        values = metrics.get(f"{split}_{name}") or []
+        ax.plot(range(1, len(values) + 1), values, label=label)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(name)
+    ax.legend()
+    ax.grid(alpha=0.3)
 
 
 def render_curves(metrics: dict[str, Any], title: str) -> bytes:
     """Train/validation loss per epoch, and accuracy beside it for discrete actions."""
     has_accuracy = bool(metrics.get("val_accuracy") or metrics.get("train_accuracy"))
-    fig, axes = plt.subplots(1, 2 if has_accuracy else 1, figsize=(10 if has_accuracy else 6, 4))
-    axes = list(axes) if has_accuracy else [axes]
-    loss_ax = axes[0]
-    for key, label in (("train_loss", "train"), ("val_loss", "validation")):
-        values = metrics.get(key) or []
-        loss_ax.plot(range(1, len(values) + 1), values, label=label)
-    loss_ax.set_xlabel("epoch")
-    loss_ax.set_ylabel("loss")
+    fig, axes = plt.subplots(1, 2 if has_accuracy else 1, figsize=(10 if has_accuracy else 6, 4),
+                             squeeze=False)
+    loss_ax = axes[0][0]
+    _plot(loss_ax, metrics, "loss")
     if all(v > 0 for k in ("train_loss", "val_loss") for v in metrics.get(k) or []):
         loss_ax.set_yscale("log")
-    loss_ax.legend()
-    loss_ax.grid(alpha=0.3)
+    if val := metrics.get("val_loss"):
+        best = min(range(len(val)), key=val.__getitem__) + 1
+        for ax in axes[0]:
+            ax.axvline(best, color="grey", linestyle="--", linewidth=1, label=f"kept (epoch {best})")
+        loss_ax.legend()
     if has_accuracy:
-        acc_ax = axes[1]
-        for key, label in (("train_accuracy", "train"), ("val_accuracy", "validation")):
-            values = metrics.get(key) or []
-            acc_ax.plot(range(1, len(values) + 1), values, label=label)
-        acc_ax.set_xlabel("epoch")
-        acc_ax.set_ylabel("accuracy")
-        acc_ax.set_ylim(0, 1.02)
-        acc_ax.legend()
-        acc_ax.grid(alpha=0.3)
+        _plot(axes[0][1], metrics, "accuracy")
+        axes[0][1].set_ylim(0, 1.02)
     fig.suptitle(title)
     fig.tight_layout()
     buf = io.BytesIO()
