@@ -63,10 +63,10 @@ def make_demos(case: Case, seed: int = 0) -> Demonstrations:
         spec = ActionSpec("discrete", dim=1, num_actions=case.act_dim)
     else:
         actions = np.tanh(obs @ teacher).astype(np.float32)
-        spec = ActionSpec("continuous", dim=case.act_dim, low=[-1.0] * case.act_dim,
-                          high=[1.0] * case.act_dim)
-    return Demonstrations(observations=obs, actions=actions, episode_ids=episode_ids,
-                          action_spec=spec)
+        spec = ActionSpec(
+            "continuous", dim=case.act_dim, low=[-1.0] * case.act_dim, high=[1.0] * case.act_dim
+        )
+    return Demonstrations(observations=obs, actions=actions, episode_ids=episode_ids, action_spec=spec)
 
 
 # ------------------------------------------------------------------- the naive reference
@@ -96,8 +96,7 @@ def naive_samples_per_s(case: Case, demos: Demonstrations) -> float:
     model = nn.Sequential(*layers, nn.Linear(dims[-1], case.act_dim))
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     loss_fn = nn.CrossEntropyLoss() if case.discrete else nn.MSELoss()
-    loader = torch.utils.data.DataLoader(ItemDataset(obs, actions), batch_size=BATCH,
-                                         shuffle=True)
+    loader = torch.utils.data.DataLoader(ItemDataset(obs, actions), batch_size=BATCH, shuffle=True)
     started, seen, total = time.perf_counter(), 0, 0.0
     for x, y in loader:
         optimizer.zero_grad()
@@ -112,18 +111,18 @@ def naive_samples_per_s(case: Case, demos: Demonstrations) -> float:
 # ------------------------------------------------------------------------------ engine
 
 
-def engine_run(case: Case, demos: Demonstrations, epochs: int,
-               members: int) -> tuple[float, int, float]:
+def engine_run(case: Case, demos: Demonstrations, epochs: int, members: int) -> tuple[float, int, float]:
     """(wall seconds of train_bc, training samples, best epoch's step-only samples/s)."""
-    config = TrainConfig(hidden_dims=case.hidden, batch_size=BATCH, epochs=epochs,
-                         ensemble_size=members, lr=1e-3)
+    config = TrainConfig(
+        hidden_dims=case.hidden, batch_size=BATCH, epochs=epochs, ensemble_size=members, lr=1e-3
+    )
     started = time.perf_counter()
     result = train_bc(config, demos)
     wall = time.perf_counter() - started
     return wall, result.steps * BATCH, max(h["samples_per_s"] for h in result.history)
 
 
-def matmul_gflops(size: int = 2048, reps: int = 5) -> float:
+def matmul_gflops(size: int = 2048, reps: int = 3) -> float:
     a, b = torch.randn(size, size), torch.randn(size, size)
     a @ b
     best = min(_timed(lambda: a @ b) for _ in range(reps))
@@ -146,34 +145,45 @@ def step_flops(case: Case) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--epochs", type=int, default=2, help="engine epochs per run")
+    parser.add_argument("--epochs", type=int, default=3, help="engine epochs per run")
     parser.add_argument("--repeats", type=int, default=3, help="runs per figure, best kept")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"{TRANSITIONS} transitions, batch {BATCH}, engine epochs {args.epochs}, "
-          f"best of {args.repeats}")
-    peak = matmul_gflops()
-    print(f"fp32 matmul 2048^3: {peak:.1f} GFLOP/s")
+    print(
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
+        f"{TRANSITIONS} transitions, batch {BATCH}, engine epochs {args.epochs}, "
+        f"best of {args.repeats}"
+    )
+    peaks = [matmul_gflops()]
+    results = []
     for case in CASES:
         demos = make_demos(case)
-        naive = max(naive_samples_per_s(case, demos) for _ in range(args.repeats))
-        runs1 = [engine_run(case, demos, args.epochs, 1) for _ in range(args.repeats)]
-        runs5 = [engine_run(case, demos, args.epochs, 5) for _ in range(args.repeats)]
-        wall1, samples, _ = min(runs1)
-        wall5 = min(r[0] for r in runs5)
-        engine = samples / wall1
-        step_rate = max(r[2] for r in runs1)  # samples/s of the gradient steps alone
-        achieved = step_flops(case) * step_rate / BATCH / 1e9
-        kind = "discrete" if case.discrete else "continuous"
-        print(f"\n[{case.name}] obs {case.obs_dim}, {case.act_dim} {kind} actions, "
-              f"hidden {list(case.hidden)}")
-        print(f"  naive reference   : {naive:12,.0f} samples/s")
-        print(f"  engine (train_bc) : {engine:12,.0f} samples/s   ratio {engine / naive:.2f}x")
-        print(f"  engine steps only : {step_rate:12,.0f} samples/s   ratio {step_rate / naive:.2f}x")
-        print(f"  5-member ensemble : {wall5:.2f} s vs 1 member {wall1:.2f} s   "
-              f"ratio {wall5 / wall1:.2f}x")
-        print(f"  training step     : {achieved:.1f} GFLOP/s = {achieved / peak:.0%} of matmul")
+        naive, runs1, runs5 = [], [], []
+        for _ in range(args.repeats):  # interleaved, so a busy spell hits every figure alike
+            naive.append(naive_samples_per_s(case, demos))
+            runs1.append(engine_run(case, demos, args.epochs, 1))
+            runs5.append(engine_run(case, demos, args.epochs, 5))
+            peaks.append(matmul_gflops())
+        results.append((case, max(naive), runs1, runs5))
+    peak = max(peaks)
+    print(f"fp32 matmul 2048^3: {peak:.1f} GFLOP/s (best of {len(peaks)} measurements)")
+    for result in results:
+        report(*result, peak)
+
+
+def report(case: Case, naive: float, runs1: list, runs5: list, peak: float) -> None:
+    wall1, samples, _ = min(runs1)
+    wall5 = min(r[0] for r in runs5)
+    engine = samples / wall1
+    step_rate = max(r[2] for r in runs1)  # samples/s of the gradient steps alone
+    achieved = step_flops(case) * step_rate / BATCH / 1e9
+    kind = "discrete" if case.discrete else "continuous"
+    print(f"\n[{case.name}] obs {case.obs_dim}, {case.act_dim} {kind} actions, hidden {list(case.hidden)}")
+    print(f"  naive reference   : {naive:12,.0f} samples/s")
+    print(f"  engine (train_bc) : {engine:12,.0f} samples/s   ratio {engine / naive:.2f}x")
+    print(f"  engine steps only : {step_rate:12,.0f} samples/s   ratio {step_rate / naive:.2f}x")
+    print(f"  5-member ensemble : {wall5:.2f} s vs 1 member {wall1:.2f} s   ratio {wall5 / wall1:.2f}x")
+    print(f"  training step     : {achieved:.1f} GFLOP/s = {achieved / peak:.0%} of matmul")
 
 
 if __name__ == "__main__":

@@ -164,9 +164,8 @@ def _check_inputs(config: TrainConfig, demos: Demonstrations, goal_dims: Sequenc
         raise ValueError("demos: no transitions")
     dims = tuple(goal_dims)
     obs_dim = demos.observation_dim
-    if not all(isinstance(i, int | np.integer) and 0 <= i < obs_dim for i in dims) or len(
-        set(dims)
-    ) != len(dims):
+    in_range = all(isinstance(i, int | np.integer) and 0 <= i < obs_dim for i in dims)
+    if not in_range or len(set(dims)) != len(dims):
         raise ValueError(f"goal_dims: must be distinct indices in [0, {obs_dim}), got {list(dims)}")
     if any(i >= obs_dim for i in config.observation_mask):
         raise ValueError(
@@ -178,8 +177,7 @@ def _check_inputs(config: TrainConfig, demos: Demonstrations, goal_dims: Sequenc
     return tuple(int(i) for i in dims)
 
 
-def _split(demos: Demonstrations, val_split: float, seed: int) -> tuple[np.ndarray, np.ndarray,
-                                                                         list[str]]:
+def _split(demos: Demonstrations, val_split: float, seed: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Row indices (train, val): whole episodes go to validation; one episode splits rows."""
     rng = np.random.default_rng(seed)
     rows = np.arange(demos.num_transitions)
@@ -195,8 +193,11 @@ def _split(demos: Demonstrations, val_split: float, seed: int) -> tuple[np.ndarr
         return rows, rows[:0], ["a single transition: no validation, the last weights are kept"]
     n_val = min(demos.num_transitions - 1, max(1, round(val_split * demos.num_transitions)))
     perm = rng.permutation(demos.num_transitions)
-    return (np.sort(perm[n_val:]), np.sort(perm[:n_val]),
-            [f"only one episode: validation uses {n_val} random transitions, not episodes"])
+    return (
+        np.sort(perm[n_val:]),
+        np.sort(perm[:n_val]),
+        [f"only one episode: validation uses {n_val} random transitions, not episodes"],
+    )
 
 
 def _final_step_goals(demos: Demonstrations, goal_dims: tuple[int, ...]) -> np.ndarray:
@@ -219,8 +220,9 @@ def _standardization(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return mean, np.where(constant, 1.0, std), np.flatnonzero(constant)
 
 
-def _action_spec(config: TrainConfig, demos: Demonstrations, train_rows: np.ndarray,
-                 notes: list[str]) -> ActionSpec:
+def _action_spec(
+    config: TrainConfig, demos: Demonstrations, train_rows: np.ndarray, notes: list[str]
+) -> ActionSpec:
     spec, actions = demos.action_spec, demos.actions
     assert actions is not None
     if spec.type == "discrete":
@@ -247,10 +249,13 @@ def _action_spec(config: TrainConfig, demos: Demonstrations, train_rows: np.ndar
     return spec
 
 
-def _prepare(config: TrainConfig, demos: Demonstrations, goal_dims: tuple[int, ...],
-             generator: torch.Generator) -> tuple[PolicySpec, PolicyNetwork, _Data]:
+def _prepare(
+    config: TrainConfig, demos: Demonstrations, goal_dims: tuple[int, ...], generator: torch.Generator
+) -> tuple[PolicySpec, PolicyNetwork, _Data]:
     train_rows, val_rows, notes = _split(demos, config.val_split, config.seed)
     action = _action_spec(config, demos, train_rows, notes)
+    if config.bound_actions and action.type == "discrete":
+        notes.append("bound_actions has no effect on discrete actions")
     spec = PolicySpec(
         observation_dim=demos.observation_dim,
         action=action,
@@ -296,8 +301,7 @@ def _prepare(config: TrainConfig, demos: Demonstrations, goal_dims: tuple[int, .
     return spec, network, data
 
 
-def _augment(config: TrainConfig, x: Tensor, y: Tensor, kept: int,
-             notes: list[str]) -> tuple[Tensor, Tensor]:
+def _augment(config: TrainConfig, x: Tensor, y: Tensor, kept: int, notes: list[str]) -> tuple[Tensor, Tensor]:
     """Append ``copies`` noisy copies (noise on the normalised observation columns only)."""
     aug = config.augmentation
     if aug.copies == 0:
@@ -322,8 +326,14 @@ def _fingerprint(config: TrainConfig, demos: Demonstrations, goal_dims: tuple) -
 class _Trainer:
     """The optimisation loop over prepared tensors, with its resumable state."""
 
-    def __init__(self, config: TrainConfig, network: PolicyNetwork, data: _Data,
-                 generator: torch.Generator, fingerprint: str) -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        network: PolicyNetwork,
+        data: _Data,
+        generator: torch.Generator,
+        fingerprint: str,
+    ) -> None:
         self.config, self.network, self.data = config, network, data
         self.mlp = network.mlp
         self.generator = generator
@@ -333,15 +343,20 @@ class _Trainer:
         self.batch = min(config.batch_size, n)
         self.steps_per_epoch = n // self.batch
         self.total_steps = config.max_steps or config.epochs * self.steps_per_epoch
-        self.total_epochs = math.ceil(self.total_steps / self.steps_per_epoch)
         self.names = [f"weights.{k}" for k in range(self.mlp.num_layers)] + [
             f"biases.{k}" for k in range(self.mlp.num_layers)
         ]
         self.params = [*self.mlp.weights, *self.mlp.biases]
+        self.operands = self.mlp.operands()
         self.grads = [torch.zeros_like(p) for p in self.params]
+        self.weight_grads = self.grads[: self.mlp.num_layers]
+        self.bias_grads = self.grads[self.mlp.num_layers :]
+        # Action ids get a trailing axis so batches gather straight into (E, B, 1).
+        self.train_targets = data.train_y[:, None] if network.discrete else data.train_y
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
         self.adam_step = torch.zeros(())
+        self.adam_steps = [self.adam_step] * len(self.params)  # one counter shared by all
         self.best = [p.detach().clone() for p in self.params]
         self.epoch = 0  # epochs completed
         self.step = 0
@@ -357,24 +372,22 @@ class _Trainer:
 
     # -- loop ---------------------------------------------------------------------------
 
-    def run(self, on_epoch: Callable[[EpochMetrics, TrainState], None] | None,
-            checkpoint_every: int) -> None:
+    def run(self, on_epoch: Callable[[EpochMetrics, TrainState], None] | None, checkpoint_every: int) -> None:
         while not self._done():
             started = time.perf_counter()
             steps = min(self.steps_per_epoch, self.total_steps - self.step)
-            loss_sum = torch.zeros(())
-            correct = torch.zeros((), dtype=torch.int64)
+            losses: list[Tensor] = []
+            hits: list[Tensor] = []
             for x, y in self._batches(steps):
-                self._train_step(x, y, loss_sum, correct)
+                self._train_step(x, y, losses, hits)
             elapsed = time.perf_counter() - started
             self.step += steps
             self.epoch += 1
-            metrics = self._end_epoch(steps, loss_sum, correct, elapsed)
+            metrics = self._end_epoch(steps, losses, hits, elapsed)
             self.history.append(metrics.to_dict())
             finished = self._done()
             if finished and self._early_stopped():
-                self.notes.append(f"early stopping after epoch {self.epoch} "
-                                  f"(best epoch {self.best_epoch})")
+                self.notes.append(f"early stopping after epoch {self.epoch} (best epoch {self.best_epoch})")
             if on_epoch is not None:
                 due = finished or self.epoch % checkpoint_every == 0
                 on_epoch(metrics, TrainState(self, checkpoint_due=due, finished=finished))
@@ -384,8 +397,7 @@ class _Trainer:
 
     def _early_stopped(self) -> bool:
         patience = self.config.early_stopping_patience
-        return (patience is not None and self.data.val_x is not None
-                and self.epochs_since_best >= patience)
+        return patience is not None and self.data.val_x is not None and self.epochs_since_best >= patience
 
     def _batches(self, steps: int) -> Iterator[tuple[Tensor, Tensor]]:
         """(E, B, in) inputs and (E, B[, A]) targets: contiguous slices of gathered blocks.
@@ -402,18 +414,20 @@ class _Trainer:
         rows = max(batch, GATHER_BLOCK_FLOATS // (members * width) // batch * batch)
         for start in range(0, steps * batch, rows):
             block = index[:, start : start + rows]  # (E, rows)
-            xs, ys = self.data.train_x[block], self.data.train_y[block]  # (E, rows, in), ...
+            xs, ys = (
+                t.index_select(0, block.reshape(-1)).view(*block.shape, *t.shape[1:])  # (E, rows, ...)
+                for t in (self.data.train_x, self.train_targets)
+            )
             for s in range(0, block.shape[1], batch):
                 yield xs[:, s : s + batch], ys[:, s : s + batch]
 
-    def _train_step(self, x: Tensor, y: Tensor, loss_sum: Tensor, correct: Tensor) -> None:
+    def _train_step(self, x: Tensor, y: Tensor, losses: list[Tensor], hits: list[Tensor]) -> None:
         x = self._inject_noise(x)
         masks = self._dropout_masks(x.shape[1])
         cache: tuple[list[Tensor], list[Tensor]] = ([], [])
-        z = self.mlp(x, dropout_masks=masks, cache=cache)  # (E, B, out)
-        grad = self._loss_and_grad(z, y, loss_sum, correct)
-        n_layers = self.mlp.num_layers
-        self.mlp.backward(grad, cache, self.grads[:n_layers], self.grads[n_layers:], masks)
+        z = self.mlp.forward(x, dropout_masks=masks, cache=cache, operands=self.operands)
+        grad = self._loss_and_grad(z, y, losses, hits)  # (E, B, out)
+        self.mlp.backward(grad, cache, self.weight_grads, self.bias_grads, masks, self.operands)
         self._adamw_step()
 
     def _adamw_step(self) -> None:
@@ -425,9 +439,19 @@ class _Trainer:
         """
         self.adam_step.add_(1)
         torch._fused_adamw_(
-            self.params, self.grads, self.exp_avg, self.exp_avg_sq, [],
-            [self.adam_step] * len(self.params), lr=self.config.lr, beta1=0.9, beta2=0.999,
-            weight_decay=self.config.weight_decay, eps=1e-8, amsgrad=False, maximize=False,
+            self.params,
+            self.grads,
+            self.exp_avg,
+            self.exp_avg_sq,
+            [],
+            self.adam_steps,
+            lr=self.config.lr,
+            beta1=0.9,
+            beta2=0.999,
+            weight_decay=self.config.weight_decay,
+            eps=1e-8,
+            amsgrad=False,
+            maximize=False,
         )
 
     def _inject_noise(self, x: Tensor) -> Tensor:
@@ -445,32 +469,31 @@ class _Trainer:
         if p == 0:
             return None
         return [
-            torch.empty(self.members, batch, h).bernoulli_(1 - p, generator=self.generator)
-            .div_(1 - p)
+            torch.empty(self.members, batch, h).bernoulli_(1 - p, generator=self.generator).div_(1 - p)
             for h in self.config.hidden_dims
         ]
 
-    def _loss_and_grad(self, z: Tensor, y: Tensor, loss_sum: Tensor, correct: Tensor) -> Tensor:
+    def _loss_and_grad(self, z: Tensor, y: Tensor, losses: list[Tensor], hits: list[Tensor]) -> Tensor:
         """Gradient w.r.t. z (E, B, out) of the members' summed mean losses.
 
-        Adds the batch's un-normalised loss (summed squared error, or summed negative
-        log-likelihood) to ``loss_sum`` and, for discrete actions, the hits to ``correct``.
-        ``action_reg_coef`` adds coef * mean(prediction^2) (standardised actions, or logits).
+        Appends the batch's un-normalised loss terms (squared error, or log-likelihood of
+        the target) to ``losses`` and, for discrete actions, the hits to ``hits``; they are
+        reduced once per epoch. ``action_reg_coef`` adds coef * mean(prediction^2)
+        (standardised actions, or logits).
         """
         batch, width, reg = z.shape[1], z.shape[2], self.config.action_reg_coef
-        if self.network.discrete:
-            target = y.unsqueeze(-1)  # (E, B, 1)
+        if self.network.discrete:  # y: (E, B, 1) action ids
             logp = torch.log_softmax(z, dim=-1)  # (E, B, K)
-            loss_sum.sub_(logp.gather(-1, target).sum())
-            correct.add_((z.argmax(dim=-1) == y).sum())
-            grad = logp.exp_().scatter_add_(-1, target, self._minus_ones(target))  # p - onehot
+            losses.append(logp.gather(-1, y))
+            hits.append(z.argmax(dim=-1, keepdim=True) == y)
+            grad = logp.exp_().scatter_add_(-1, y, self._minus_ones(y))  # softmax - onehot
             if reg:
                 grad.add_(z, alpha=2 * reg / width)
             return grad.mul_(1.0 / batch)
         s, ds_dz = self.network.standardized_actions(z)
         err = s - y  # (E, B, A)
         flat = err.view(-1)
-        loss_sum.add_(torch.dot(flat, flat))
+        losses.append(torch.dot(flat, flat))
         if reg:
             err.add_(s, alpha=reg)
         grad = err.mul_(2.0 / (batch * width))
@@ -502,15 +525,26 @@ class _Trainer:
                 loss += (s - yb).square().sum(dtype=torch.float64) / z.shape[2]
         return loss, correct
 
-    def _end_epoch(self, steps: int, loss_sum: Tensor, correct: Tensor,
-                   elapsed: float) -> EpochMetrics:
+    def _end_epoch(
+        self, steps: int, losses: list[Tensor], hits: list[Tensor], elapsed: float
+    ) -> EpochMetrics:
         members, discrete = self.members, self.network.discrete
-        stats = [loss_sum.double(), correct.double()]
+        if discrete:
+            loss_sum = -torch.cat([t.reshape(-1) for t in losses]).sum(dtype=torch.float64)
+            correct = torch.cat([t.reshape(-1) for t in hits]).sum(dtype=torch.float64)
+        else:
+            loss_sum, correct = torch.stack(losses).sum(dtype=torch.float64), torch.zeros(())
+        stats = [loss_sum, correct.double()]
         has_val = self.data.val_x is not None
         if has_val:
             stats.extend(t.double() for t in self._evaluate())
         values = torch.stack(stats).tolist()  # the epoch's single sync
         train_rows = steps * self.batch * members
+        train_loss = values[0] / (train_rows * (1 if discrete else self.network.output_dim))
+        if not math.isfinite(train_loss):
+            raise FloatingPointError(
+                f"training diverged: loss {train_loss} at epoch {self.epoch}; try a lower lr"
+            )
         val_loss = val_acc = None
         if has_val:
             n_val = self.data.val_x.shape[0] * members  # type: ignore[union-attr]
@@ -526,7 +560,7 @@ class _Trainer:
         return EpochMetrics(
             epoch=self.epoch,
             step=self.step,
-            train_loss=values[0] / (train_rows * (1 if discrete else self.network.output_dim)),
+            train_loss=train_loss,
             val_loss=val_loss,
             best_val_loss=self.best_val_loss,
             samples_per_s=steps * self.batch / max(elapsed, 1e-9),
@@ -542,28 +576,33 @@ class _Trainer:
     # -- checkpoints --------------------------------------------------------------------
 
     def checkpoint(self) -> bytes:
-        tensors: dict[str, Tensor] = {"rng": self.generator.get_state(),
-                                      "adam.step": self.adam_step.reshape(1).clone()}
-        for name, p, b, m, v in zip(self.names, self.params, self.best, self.exp_avg,
-                                    self.exp_avg_sq, strict=True):
+        tensors: dict[str, Tensor] = {
+            "rng": self.generator.get_state(),
+            "adam.step": self.adam_step.reshape(1).clone(),
+        }
+        for name, p, b, m, v in zip(
+            self.names, self.params, self.best, self.exp_avg, self.exp_avg_sq, strict=True
+        ):
             tensors[f"model.{name}"] = p.detach().clone()
             tensors[f"best.{name}"] = b.clone()
             tensors[f"adam.exp_avg.{name}"] = m.clone()
             tensors[f"adam.exp_avg_sq.{name}"] = v.clone()
         state = {
-            "epoch": self.epoch, "step": self.step, "best_val_loss": self.best_val_loss,
-            "best_epoch": self.best_epoch, "epochs_since_best": self.epochs_since_best,
-            "history": self.history, "notes": self.notes, "fingerprint": self.fingerprint,
+            "epoch": self.epoch,
+            "step": self.step,
+            "best_val_loss": self.best_val_loss,
+            "best_epoch": self.best_epoch,
+            "epochs_since_best": self.epochs_since_best,
+            "history": self.history,
+            "notes": self.notes,
+            "fingerprint": self.fingerprint,
         }
-        meta = {"format": CHECKPOINT_FORMAT, "version": str(CHECKPOINT_VERSION),
-                "state": json.dumps(state)}
+        meta = {"format": CHECKPOINT_FORMAT, "version": str(CHECKPOINT_VERSION), "state": json.dumps(state)}
         return safetensors.torch.save(tensors, metadata=meta)
 
     def restore(self, data: bytes) -> None:
         meta = safetensors_metadata(data, "resume")
-        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("version") != str(
-            CHECKPOINT_VERSION
-        ):
+        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("version") != str(CHECKPOINT_VERSION):
             raise ValueError("resume: not a bcserve training checkpoint of this version")
         try:
             state = json.loads(meta["state"])
@@ -574,8 +613,9 @@ class _Trainer:
         tensors = load_safetensors(data, "resume")
         try:
             with torch.no_grad():
-                for name, p, b, m, v in zip(self.names, self.params, self.best, self.exp_avg,
-                                            self.exp_avg_sq, strict=True):
+                for name, p, b, m, v in zip(
+                    self.names, self.params, self.best, self.exp_avg, self.exp_avg_sq, strict=True
+                ):
                     p.copy_(tensors[f"model.{name}"])
                     b.copy_(tensors[f"best.{name}"])
                     m.copy_(tensors[f"adam.exp_avg.{name}"])

@@ -20,8 +20,11 @@ class _Served(nn.Module):
     def __init__(self, network: PolicyNetwork) -> None:
         super().__init__()
         self.network = network
-        self.names = ["actions", "std"] if not network.discrete else [
-            "actions", "probabilities", "entropy", "agreement"]
+        self.names = (
+            ["actions", "std"]
+            if not network.discrete
+            else ["actions", "probabilities", "entropy", "agreement"]
+        )
 
     def forward(self, observations: Tensor, goals: Tensor | None = None) -> tuple[Tensor, ...]:
         out = reduce_ensemble(self.network(observations, goals), self.network.discrete)

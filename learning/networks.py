@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from itertools import pairwise
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -46,7 +47,8 @@ class EnsembleMLP(nn.Module):
     Hidden layer k has ``weights[k]`` (E, in, out); the output layer is stored transposed,
     (E, out, in), because MKL's batched GEMM is several times faster with a thin output
     operand in that layout (forward and backward). ``biases[k]`` is (E, 1, out).
-    Members differ only by initialisation (PyTorch's ``nn.Linear`` uniform scheme).
+    Members differ by initialisation (PyTorch's ``nn.Linear`` uniform scheme, one draw per
+    member); ``train_bc`` also gives each its own bootstrap resample.
     """
 
     def __init__(
@@ -80,12 +82,26 @@ class EnsembleMLP(nn.Module):
     def num_layers(self) -> int:
         return len(self.weights)
 
+    def operands(self) -> Operands:
+        """Views of the parameters in the layouts the batched matmuls take.
+
+        They stay valid while the parameters are updated in place, so a training loop
+        builds them once instead of indexing ``ParameterList`` and transposing every step.
+        """
+        weights, last = list(self.weights), self.num_layers - 1
+        return Operands(
+            biases=list(self.biases),
+            forward=[w.transpose(1, 2) if k == last else w for k, w in enumerate(weights)],
+            backward=[w if k == last else w.transpose(1, 2) for k, w in enumerate(weights)],
+        )
+
     def forward(
         self,
         x: Tensor,
         *,
         dropout_masks: Sequence[Tensor] | None = None,
         cache: tuple[list[Tensor], list[Tensor]] | None = None,
+        operands: Operands | None = None,
     ) -> Tensor:
         """(E, B, in) or (B, in) shared by all members -> (E, B, out).
 
@@ -93,19 +109,20 @@ class EnsembleMLP(nn.Module):
         activation of hidden layer k. ``cache`` = (layer_inputs, activations) lists that
         ``backward`` needs; they are filled when given.
         """
+        ops = operands or self.operands()
         if x.dim() == 2:
             x = x.expand(self.ensemble_size, *x.shape)  # (E, B, in), no copy
         h = x
-        last = self.num_layers - 1
+        last = len(ops.forward) - 1
         for k in range(last):
-            a = _activate_(torch.baddbmm(self.biases[k], h, self.weights[k]), self.activation)
+            a = _activate_(torch.baddbmm(ops.biases[k], h, ops.forward[k]), self.activation)
             if cache is not None:
                 cache[0].append(h)
                 cache[1].append(a)
             h = a if dropout_masks is None else a * dropout_masks[k]  # (E, B, hidden_k)
         if cache is not None:
             cache[0].append(h)
-        return torch.baddbmm(self.biases[last], h, self.weights[last].transpose(1, 2))  # (E, B, out)
+        return torch.baddbmm(ops.biases[last], h, ops.forward[last])  # (E, B, out)
 
     def backward(
         self,
@@ -114,15 +131,17 @@ class EnsembleMLP(nn.Module):
         weight_grads: Sequence[Tensor],
         bias_grads: Sequence[Tensor],
         dropout_masks: Sequence[Tensor] | None = None,
+        operands: Operands | None = None,
     ) -> None:
         """Write d(loss)/d(parameters) into ``weight_grads``/``bias_grads`` (overwritten).
 
         ``grad_out`` (E, B, out) is d(loss)/d(output) of the ``forward`` that filled ``cache``
         with the same ``dropout_masks``. No gradient is computed for the network input.
         """
+        ops = operands or self.operands()
         inputs, activations = cache
         g = grad_out  # (E, B, out)
-        last = self.num_layers - 1
+        last = len(ops.backward) - 1
         for k in range(last, -1, -1):
             h = inputs[k]  # (E, B, in_k)
             if k == last:
@@ -132,11 +151,21 @@ class EnsembleMLP(nn.Module):
             torch.sum(g, dim=1, keepdim=True, out=bias_grads[k])  # (E, 1, out)
             if k == 0:
                 break
-            w = self.weights[k]
-            g = torch.bmm(g, w if k == last else w.transpose(1, 2))  # (E, B, in_k) = d/d(h)
+            g = torch.bmm(g, ops.backward[k])  # (E, B, in_k) = d(loss)/d(h)
             if dropout_masks is not None:
                 g = g.mul_(dropout_masks[k - 1])
             g = _activation_backward(g, activations[k - 1], self.activation)
+
+
+class Operands(NamedTuple):
+    """Per-layer matmul operands of an ``EnsembleMLP`` (views of its parameters)."""
+
+    biases: list[Tensor]
+    """(E, 1, out) per layer."""
+    forward: list[Tensor]
+    """(E, in, out) per layer: the right operand of the forward ``baddbmm``."""
+    backward: list[Tensor]
+    """(E, out, in) per layer: the right operand of the input-gradient ``bmm``."""
 
 
 class PolicyNetwork(nn.Module):

@@ -151,9 +151,7 @@ class Policy:
                 )
             goal_t = _as_batch(goals, "goals", len(self.spec.goal_dims))
             if goal_t.shape[0] != obs.shape[0]:
-                raise ValueError(
-                    f"goals: got {goal_t.shape[0]} goals for {obs.shape[0]} observations"
-                )
+                raise ValueError(f"goals: got {goal_t.shape[0]} goals for {obs.shape[0]} observations")
         elif goals is not None:
             raise ValueError("goals: this policy is not goal-conditioned")
         with torch.inference_mode():
@@ -219,13 +217,15 @@ def load_state(module: torch.nn.Module, tensors: dict[str, torch.Tensor], what: 
     state = module.state_dict()
     missing, unexpected = sorted(set(state) - set(tensors)), sorted(set(tensors) - set(state))
     if missing or unexpected:
-        raise ValueError(f"{what}: tensors do not match the config (missing {missing}, "
-                         f"unexpected {unexpected})")
+        raise ValueError(
+            f"{what}: tensors do not match the config (missing {missing}, unexpected {unexpected})"
+        )
     for name, target in state.items():
         t = tensors[name]
         if t.shape != target.shape or t.dtype != target.dtype:
-            raise ValueError(f"{what}: {name} is {t.dtype}{list(t.shape)}, expected "
-                             f"{target.dtype}{list(target.shape)}")
+            raise ValueError(
+                f"{what}: {name} is {t.dtype}{list(t.shape)}, expected {target.dtype}{list(target.shape)}"
+            )
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise ValueError(f"{what}: {name} contains NaN or Inf")
         if not t.is_floating_point() and not torch.equal(t, target):

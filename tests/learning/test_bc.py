@@ -13,8 +13,7 @@ from learning.config import PRESETS, TrainConfig
 from learning.demos import ActionSpec, Demonstrations
 
 
-def make_demos(kind="continuous", *, episodes=10, steps=200, obs_dim=6, act_dim=3, seed=0,
-               noise=0.0):
+def make_demos(kind="continuous", *, episodes=10, steps=200, obs_dim=6, act_dim=3, seed=0, noise=0.0):
     """Demonstrations of a fixed random teacher: linear (continuous) or argmax-linear."""
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(episodes * steps, obs_dim)).astype(np.float32)
@@ -25,8 +24,7 @@ def make_demos(kind="continuous", *, episodes=10, steps=200, obs_dim=6, act_dim=
         spec = ActionSpec("discrete", dim=1, num_actions=act_dim)
     else:
         actions = (obs @ teacher + noise * rng.normal(size=(len(obs), act_dim))).astype(np.float32)
-        spec = ActionSpec("continuous", dim=act_dim, low=[-10.0] * act_dim,
-                          high=[10.0] * act_dim)
+        spec = ActionSpec("continuous", dim=act_dim, low=[-10.0] * act_dim, high=[10.0] * act_dim)
     return Demonstrations(observations=obs, actions=actions, episode_ids=ids, action_spec=spec)
 
 
@@ -64,8 +62,9 @@ class TestLearning:
         result = train_bc(config, make_demos(kind, episodes=3, steps=100))
         assert result.steps == 1
         initial = result.policy.spec.build_network(torch.Generator().manual_seed(config.seed))
-        for before, after in zip(initial.mlp.parameters(), result.policy.network.mlp.parameters(),
-                                 strict=True):
+        for before, after in zip(
+            initial.mlp.parameters(), result.policy.network.mlp.parameters(), strict=True
+        ):
             assert not torch.equal(before, after)
 
     @pytest.mark.parametrize("kind", KINDS)
@@ -81,8 +80,9 @@ class TestLearning:
     @pytest.mark.parametrize("kind", KINDS)
     def test_metrics_per_epoch(self, kind):
         seen: list[EpochMetrics] = []
-        result = train_bc(TrainConfig(**FAST), make_demos(kind, episodes=4, steps=100),
-                          on_epoch=lambda m, s: seen.append(m))
+        result = train_bc(
+            TrainConfig(**FAST), make_demos(kind, episodes=4, steps=100), on_epoch=lambda m, s: seen.append(m)
+        )
         assert [m.epoch for m in seen] == [1, 2, 3]
         assert result.history == [m.to_dict() for m in seen]
         has_accuracy = kind == "discrete"
@@ -94,24 +94,28 @@ class TestLearning:
         assert all(m.samples_per_s > 0 and m.train_loss > 0 for m in seen)
 
     def test_max_steps_overrides_epochs(self):
-        result = train_bc(TrainConfig(hidden_dims=(8,), batch_size=50, epochs=100, max_steps=13),
-                          make_demos(episodes=5, steps=100))  # 400 training rows: 8 steps/epoch
+        result = train_bc(
+            TrainConfig(hidden_dims=(8,), batch_size=50, epochs=100, max_steps=13),
+            make_demos(episodes=5, steps=100),
+        )  # 400 training rows: 8 steps/epoch
         assert result.steps == 13
         assert [h["step"] for h in result.history] == [8, 13]
 
     def test_observation_only_demos_are_rejected(self):
         demos = make_demos(episodes=2, steps=10)
-        demos = Demonstrations(observations=demos.observations, actions=None,
-                               episode_ids=demos.episode_ids)
+        demos = Demonstrations(observations=demos.observations, actions=None, episode_ids=demos.episode_ids)
         with pytest.raises(ValueError, match="observation-only"):
             train_bc(TrainConfig(), demos)
 
     def test_bounded_actions_stay_in_the_box(self):
         demos = make_demos(episodes=4, steps=100)
         spec = ActionSpec("continuous", dim=3, low=[-1.0] * 3, high=[1.0] * 3)
-        clipped = Demonstrations(observations=demos.observations,
-                                 actions=np.clip(demos.actions, -1, 1),
-                                 episode_ids=demos.episode_ids, action_spec=spec)
+        clipped = Demonstrations(
+            observations=demos.observations,
+            actions=np.clip(demos.actions, -1, 1),
+            episode_ids=demos.episode_ids,
+            action_spec=spec,
+        )
         result = train_bc(TrainConfig(**{**FAST, "epochs": 30}, bound_actions=True), clipped)
         actions = result.policy.predict(demos.observations * 100).actions
         assert np.abs(actions).max() <= 1.0
@@ -119,10 +123,17 @@ class TestLearning:
 
     @pytest.mark.parametrize("kind", KINDS)
     def test_regularisers_and_augmentation_train(self, kind):
-        config = TrainConfig.from_dict({**FAST, "dropout": 0.2, "weight_decay": 1e-3,
-                                        "noise_injection_std": 0.1, "action_reg_coef": 0.01,
-                                        "augmentation": {"copies": 2, "noise_std": 0.05},
-                                        "activation": "elu"})
+        config = TrainConfig.from_dict(
+            {
+                **FAST,
+                "dropout": 0.2,
+                "weight_decay": 1e-3,
+                "noise_injection_std": 0.1,
+                "action_reg_coef": 0.01,
+                "augmentation": {"copies": 2, "noise_std": 0.05},
+                "activation": "elu",
+            }
+        )
         result = train_bc(config, make_demos(kind, episodes=4, steps=100))
         assert any("augmentation" in n for n in result.notes)
         assert np.isfinite(result.best_val_loss)
@@ -157,11 +168,15 @@ class TestValidationSplit:
     def test_early_stopping_keeps_the_best_epoch(self):
         rng = np.random.default_rng(0)
         demos = make_demos("discrete", episodes=10, steps=40)
-        noisy = Demonstrations(observations=demos.observations,
-                               actions=rng.integers(0, 3, size=len(demos.actions)),
-                               episode_ids=demos.episode_ids, action_spec=demos.action_spec)
-        config = TrainConfig(hidden_dims=(128, 128), lr=3e-3, batch_size=32, epochs=60,
-                             early_stopping_patience=2)
+        noisy = Demonstrations(
+            observations=demos.observations,
+            actions=rng.integers(0, 3, size=len(demos.actions)),
+            episode_ids=demos.episode_ids,
+            action_spec=demos.action_spec,
+        )
+        config = TrainConfig(
+            hidden_dims=(128, 128), lr=3e-3, batch_size=32, epochs=60, early_stopping_patience=2
+        )
         result = train_bc(config, noisy)  # random labels: validation loss soon rises
         assert len(result.history) < 60
         val = [h["val_loss"] for h in result.history]
@@ -189,8 +204,14 @@ class TestEnsemble:
         config = TrainConfig(hidden_dims=(8,), batch_size=50, ensemble_size=3, val_split=0.0)
         generator = torch.Generator().manual_seed(0)
         _, network, data = bc._prepare(config, demos, (), generator)
-        data = bc._Data(train_x=torch.arange(500.0)[:, None], train_y=data.train_y,
-                        val_x=None, val_y=None, observation_features=1, notes=())
+        data = bc._Data(
+            train_x=torch.arange(500.0)[:, None],
+            train_y=data.train_y,
+            val_x=None,
+            val_y=None,
+            observation_features=1,
+            notes=(),
+        )
         trainer = bc._Trainer(config, network, data, generator, "")
         rows = torch.cat([x[..., 0] for x, _ in trainer._batches(10)], dim=1).long()  # (E, 500)
         assert rows.shape == (3, 500)
@@ -203,8 +224,14 @@ class TestEnsemble:
         config = TrainConfig(hidden_dims=(8,), batch_size=50, val_split=0.0)
         generator = torch.Generator().manual_seed(0)
         _, network, data = bc._prepare(config, demos, (), generator)
-        data = bc._Data(train_x=torch.arange(500.0)[:, None], train_y=data.train_y,
-                        val_x=None, val_y=None, observation_features=1, notes=())
+        data = bc._Data(
+            train_x=torch.arange(500.0)[:, None],
+            train_y=data.train_y,
+            val_x=None,
+            val_y=None,
+            observation_features=1,
+            notes=(),
+        )
         trainer = bc._Trainer(config, network, data, generator, "")
         rows = torch.cat([x[0, :, 0] for x, _ in trainer._batches(10)]).long()
         assert sorted(rows.tolist()) == list(range(500))
@@ -214,8 +241,14 @@ class TestCheckpoint:
     @pytest.mark.parametrize("kind", KINDS)
     def test_resume_equals_an_uninterrupted_run(self, kind):
         demos = make_demos(kind, episodes=5, steps=100)
-        config = TrainConfig(hidden_dims=(16, 16), epochs=4, batch_size=32, ensemble_size=2,
-                             dropout=0.1, noise_injection_std=0.05)
+        config = TrainConfig(
+            hidden_dims=(16, 16),
+            epochs=4,
+            batch_size=32,
+            ensemble_size=2,
+            dropout=0.1,
+            noise_injection_std=0.05,
+        )
         full = train_bc(config, demos)
 
         saved = {}
@@ -243,8 +276,11 @@ class TestCheckpoint:
 
     def test_checkpoint_is_safetensors_without_pickle(self):
         saved = []
-        train_bc(TrainConfig(**FAST), make_demos(episodes=3, steps=50),
-                 on_epoch=lambda m, s: saved.append(s.to_bytes()))
+        train_bc(
+            TrainConfig(**FAST),
+            make_demos(episodes=3, steps=50),
+            on_epoch=lambda m, s: saved.append(s.to_bytes()),
+        )
         header_len = int.from_bytes(saved[-1][:8], "little")
         header = json.loads(saved[-1][8 : 8 + header_len])
         state = json.loads(header["__metadata__"]["state"])
@@ -282,10 +318,12 @@ class TestInputs:
         theta, theta_dot = rng.normal(0, 1e-3, n), rng.normal(0, 2e-3, n)
         obs = np.stack([np.cos(theta), np.sin(theta), theta_dot, np.full(n, 7.0)], 1)
         torque = -(30.0 * theta + 5.0 * theta_dot)  # ~3e-2
-        demos = Demonstrations(observations=obs.astype(np.float32),
-                               actions=torque[:, None].astype(np.float32),
-                               episode_ids=np.repeat(np.arange(20), n // 20),
-                               action_spec=ActionSpec("continuous", dim=1))
+        demos = Demonstrations(
+            observations=obs.astype(np.float32),
+            actions=torque[:, None].astype(np.float32),
+            episode_ids=np.repeat(np.arange(20), n // 20),
+            action_spec=ActionSpec("continuous", dim=1),
+        )
         result = train_bc(TrainConfig(hidden_dims=(64, 64), epochs=15, batch_size=64), demos)
         assert any("constant input features" in n for n in result.notes)
         pred = result.policy.predict(demos.observations).actions[:, 0]
@@ -311,8 +349,9 @@ class TestInputs:
             episode_ids=np.repeat(np.arange(episodes), steps),
             action_spec=ActionSpec("continuous", dim=2),
         )
-        result = train_bc(TrainConfig(hidden_dims=(64, 64), epochs=30, batch_size=32),
-                          demos, goal_dims=(0, 1))
+        result = train_bc(
+            TrainConfig(hidden_dims=(64, 64), epochs=30, batch_size=32), demos, goal_dims=(0, 1)
+        )
         assert result.policy.goal_conditioned
         positions = rng.uniform(-0.5, 0.5, (50, 2)).astype(np.float32)
         goals = rng.uniform(-0.5, 0.5, (50, 2)).astype(np.float32)
@@ -348,17 +387,38 @@ class TestTrainConfig:
     @pytest.mark.parametrize(
         "field,value",
         [
-            ("hidden_dims", [0]), ("hidden_dims", [64, -1]), ("hidden_dims", "64"),
-            ("activation", "gelu"), ("lr", 0), ("lr", -1e-3), ("lr", float("nan")), ("lr", "1"),
-            ("batch_size", 0), ("batch_size", 2.5), ("batch_size", True), ("epochs", 0),
-            ("max_steps", 0), ("val_split", 1.0), ("val_split", -0.1), ("dropout", 1.0),
-            ("weight_decay", -1.0), ("ensemble_size", 0), ("ensemble_size", 1000),
-            ("augmentation", {"copies": -1}), ("augmentation", {"noise_std": -1.0}),
-            ("augmentation", {"mystery": 1}), ("augmentation", 3),
-            ("noise_injection_std", -0.1), ("action_reg_coef", -1.0),
-            ("normalize_observations", "yes"), ("bound_actions", 1),
-            ("observation_mask", [-1]), ("observation_mask", [2, 2]),
-            ("early_stopping_patience", 0), ("seed", -1), ("seed", 1.5),
+            ("hidden_dims", [0]),
+            ("hidden_dims", [64, -1]),
+            ("hidden_dims", "64"),
+            ("activation", "gelu"),
+            ("lr", 0),
+            ("lr", -1e-3),
+            ("lr", float("nan")),
+            ("lr", "1"),
+            ("batch_size", 0),
+            ("batch_size", 2.5),
+            ("batch_size", True),
+            ("epochs", 0),
+            ("max_steps", 0),
+            ("val_split", 1.0),
+            ("val_split", -0.1),
+            ("dropout", 1.0),
+            ("weight_decay", -1.0),
+            ("ensemble_size", 0),
+            ("ensemble_size", 1000),
+            ("augmentation", {"copies": -1}),
+            ("augmentation", {"noise_std": -1.0}),
+            ("augmentation", {"mystery": 1}),
+            ("augmentation", 3),
+            ("noise_injection_std", -0.1),
+            ("action_reg_coef", -1.0),
+            ("normalize_observations", "yes"),
+            ("bound_actions", 1),
+            ("observation_mask", [-1]),
+            ("observation_mask", [2, 2]),
+            ("early_stopping_patience", 0),
+            ("seed", -1),
+            ("seed", 1.5),
         ],
     )
     def test_bad_values_name_the_field(self, field, value):
@@ -385,18 +445,44 @@ class TestTrainConfig:
         assert (PRESETS["conservative"].lr, PRESETS["conservative"].batch_size) == (1e-4, 128)
         assert PRESETS["standard"] == TrainConfig()
         aggressive = PRESETS["aggressive"]
-        assert (aggressive.hidden_dims, aggressive.lr, aggressive.batch_size) == (
-            (512, 512, 256), 3e-3, 512)
+        assert (aggressive.hidden_dims, aggressive.lr, aggressive.batch_size) == ((512, 512, 256), 3e-3, 512)
 
     def test_from_dict_applies_overrides_to_the_preset(self):
-        config = TrainConfig.from_dict({"lr": 0.5, "hidden_dims": [7],
-                                        "augmentation": {"copies": 2}}, preset="aggressive")
+        config = TrainConfig.from_dict(
+            {"lr": 0.5, "hidden_dims": [7], "augmentation": {"copies": 2}}, preset="aggressive"
+        )
         assert config.lr == 0.5 and config.hidden_dims == (7,)
         assert config.batch_size == 512 and config.augmentation.copies == 2
 
     def test_to_dict_round_trips_through_json(self):
-        config = TrainConfig(hidden_dims=(3, 4), observation_mask=(1,), max_steps=10,
-                             augmentation={"copies": 1, "noise_std": 0.1})
+        config = TrainConfig(
+            hidden_dims=(3, 4),
+            observation_mask=(1,),
+            max_steps=10,
+            augmentation={"copies": 1, "noise_std": 0.1},
+        )
         d = json.loads(json.dumps(config.to_dict()))
         assert d["hidden_dims"] == [3, 4] and d["augmentation"] == {"copies": 1, "noise_std": 0.1}
         assert TrainConfig.from_dict(d) == config
+
+
+class TestOptimizer:
+    @pytest.mark.parametrize("weight_decay", [0.0, 0.1])
+    def test_fused_step_equals_torch_adamw(self, weight_decay):
+        demos = make_demos(episodes=2, steps=50)
+        config = TrainConfig(hidden_dims=(8,), lr=0.01, weight_decay=weight_decay)
+        generator = torch.Generator().manual_seed(0)
+        _, network, data = bc._prepare(config, demos, (), generator)
+        trainer = bc._Trainer(config, network, data, generator, "")
+        reference = [p.detach().clone().requires_grad_() for p in trainer.params]
+        optimizer = torch.optim.AdamW(reference, lr=0.01, weight_decay=weight_decay)
+        for step in range(3):
+            grads = [torch.randn_like(p) * (step + 1) for p in trainer.params]
+            for g, buf, ref in zip(grads, trainer.grads, reference, strict=True):
+                buf.copy_(g)
+                ref.grad = g.clone()
+            with torch.no_grad():
+                trainer._adamw_step()
+            optimizer.step()
+        for p, ref in zip(trainer.params, reference, strict=True):
+            torch.testing.assert_close(p.detach(), ref.detach())

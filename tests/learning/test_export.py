@@ -52,4 +52,8 @@ def test_output_names():
     discrete, _ = trained("discrete", 2)
     assert [o.name for o in session(continuous).get_outputs()] == ["actions", "std"]
     assert [o.name for o in session(discrete).get_outputs()] == [
-        "actions", "probabilities", "entropy", "agreement"]
+        "actions",
+        "probabilities",
+        "entropy",
+        "agreement",
+    ]

@@ -9,8 +9,12 @@ from learning.networks import EnsembleMLP, PolicyNetwork, reduce_ensemble
 
 def make_mlp(members=3, in_dim=5, out_dim=4, hidden=(8, 6), activation="relu", seed=0):
     return EnsembleMLP(
-        ensemble_size=members, input_dim=in_dim, output_dim=out_dim, hidden_dims=hidden,
-        activation=activation, generator=torch.Generator().manual_seed(seed),
+        ensemble_size=members,
+        input_dim=in_dim,
+        output_dim=out_dim,
+        hidden_dims=hidden,
+        activation=activation,
+        generator=torch.Generator().manual_seed(seed),
     ).double()
 
 
@@ -113,8 +117,9 @@ class TestPolicyNetwork:
         torch.testing.assert_close(ds_dz, grad)
 
     def test_discrete_outputs_logits(self):
-        net = PolicyNetwork(observation_dim=3, action=ActionSpec("discrete", 1, 5),
-                            hidden_dims=(4,), ensemble_size=2)
+        net = PolicyNetwork(
+            observation_dim=3, action=ActionSpec("discrete", 1, 5), hidden_dims=(4,), ensemble_size=2
+        )
         assert net(torch.randn(7, 3)).shape == (2, 7, 5)
 
 

@@ -17,8 +17,9 @@ KINDS = ["continuous", "discrete"]
 
 def trained(kind="continuous", members=3, goal_dims=(), **config):
     demos = make_demos(kind, episodes=4, steps=50)
-    config = TrainConfig(**{"hidden_dims": (16,), "epochs": 2, "batch_size": 32,
-                            "ensemble_size": members, **config})
+    config = TrainConfig(
+        **{"hidden_dims": (16,), "epochs": 2, "batch_size": 32, "ensemble_size": members, **config}
+    )
     return train_bc(config, demos, goal_dims=goal_dims).policy, demos
 
 
@@ -88,8 +89,9 @@ class TestPredict:
 class TestFiles:
     @pytest.mark.parametrize("kind", KINDS)
     def test_round_trip(self, kind):
-        policy, demos = trained(kind, 2, goal_dims=(1,), observation_mask=(3,),
-                                bound_actions=kind == "continuous")
+        policy, demos = trained(
+            kind, 2, goal_dims=(1,), observation_mask=(3,), bound_actions=kind == "continuous"
+        )
         weights, config = policy.to_files()
         loaded = Policy.from_files(weights, config)
         obs, goals = demos.observations[:9], demos.observations[:9, [1]]
@@ -136,4 +138,3 @@ class TestFiles:
         tensors["input_std"][0] = float("nan")
         with pytest.raises(ValueError, match="NaN"):
             Policy.from_files(safetensors.torch.save(tensors), config)
-
