@@ -40,6 +40,7 @@ bench: install
 	$(PY) benchmarks/predict_latency.py
 	$(PY) benchmarks/rollout_throughput.py
 	$(PY) benchmarks/ingest.py
+	$(PY) benchmarks/learning_quality.py
 
 clean:
 	rm -rf $(VENV) var .pytest_cache .mypy_cache .ruff_cache
