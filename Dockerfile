@@ -12,7 +12,7 @@ COPY app app
 COPY worker worker
 COPY learning learning
 COPY migrations migrations
-RUN make install PYTHON=python3
+RUN make install PYTHON=python3 EXTRAS=s3
 
 ENV PATH=/srv/bcserve/.venv/bin:$PATH \
     BCSERVE_DATA_DIR=/data \

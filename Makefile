@@ -3,6 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
+EXTRAS ?=
+# e.g. `make install EXTRAS=s3` adds boto3 for an s3:// artifact store (the Dockerfile does).
 
 .PHONY: run test lint bench services install install-dev clean
 
@@ -11,7 +13,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PIP) install --quiet --upgrade pip
 	# torch first, pinned to the CPU build, so pip never pulls a multi-GB CUDA build.
 	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet -e .
+	$(PIP) install --quiet -e .$(if $(EXTRAS),[$(EXTRAS)])
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed

@@ -1,7 +1,17 @@
 """Content-addressed artifact store: arrays, uploads, weights and checkpoints by sha256.
 
-Writes go to a temporary file in the same directory tree, are fsynced, then renamed into
-place, so a crash never leaves a half-written artifact under its final name.
+Two backends share one interface (:class:`ArtifactStore`):
+
+- :class:`LocalArtifactStore`, a directory (the default). Writes go to a temporary file
+  in the same directory tree, are fsynced, then renamed into place, so a crash never
+  leaves a half-written artifact under its final name.
+- :class:`app.storage_s3.S3ArtifactStore`, an S3-compatible bucket (production). Uploads
+  are staged in a local directory first, so the hash (and so the key) is known before
+  anything is sent; an S3 PUT or multipart upload only ever creates complete objects.
+
+Readers that need a file on disk (numpy/h5py parsing, file downloads) call
+:meth:`ArtifactStore.local_path`: the stored file itself for the local store, a copy in a
+bounded local cache for S3.
 """
 
 from __future__ import annotations
@@ -12,66 +22,64 @@ import shutil
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
+from typing import BinaryIO
 from urllib.parse import urlparse
 
 CHUNK = 1 << 20
+_HEX = frozenset("0123456789abcdef")
+
+URL_FORMS = "a directory path, file:///path, or s3://bucket/prefix[?endpoint_url=http://host:9000&region=…]"
 
 
 class ArtifactNotFound(LookupError):
     pass
 
 
-class LocalArtifactStore:
-    """Artifacts under ``root/ab/cd/<sha256>``; temporary files under ``root/tmp``."""
+class ArtifactCorrupted(ValueError):
+    """What was read back does not hash to the name it is stored under."""
 
-    def __init__(self, root: Path) -> None:
-        self.root = Path(root)
-        self.tmp_dir = self.root / "tmp"
-        self.tmp_dir.mkdir(parents=True, exist_ok=True)
 
-    def path(self, sha256: str) -> Path:
-        if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):
-            raise ArtifactNotFound(sha256)
-        return self.root / sha256[:2] / sha256[2:4] / sha256
+def check_sha256(sha256: str) -> str:
+    """``sha256`` if it is a lowercase hex digest; otherwise ArtifactNotFound (never a path escape)."""
+    if len(sha256) != 64 or not _HEX.issuperset(sha256):
+        raise ArtifactNotFound(sha256)
+    return sha256
 
-    def exists(self, sha256: str) -> bool:
-        return self.path(sha256).is_file()
 
-    def open(self, sha256: str):  # type: ignore[no-untyped-def]
-        try:
-            return self.path(sha256).open("rb")
-        except FileNotFoundError:
-            raise ArtifactNotFound(sha256) from None
+def shard(sha256: str) -> str:
+    """``ab/cd/<sha256>``: the relative name of an artifact in every backend."""
+    check_sha256(sha256)
+    return f"{sha256[:2]}/{sha256[2:4]}/{sha256}"
 
-    def read_bytes(self, sha256: str) -> bytes:
-        with self.open(sha256) as f:
-            return f.read()
+
+class ArtifactStore:
+    """The interface the API and the worker use. Subclasses set ``tmp_dir`` and implement
+    ``put_file``, ``exists``, ``open``, ``local_path``, ``delete``, ``check``, ``total_bytes``."""
+
+    tmp_dir: Path
+
+    # --- writing ------------------------------------------------------------------------
 
     def temp_file(self) -> Path:
-        """A fresh path in the store's own filesystem, for staging an upload."""
+        """A fresh local path in the staging directory, for staging an upload."""
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
         fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix="upload-")
         os.close(fd)
         return Path(name)
 
     def put_file(self, staged: Path, sha256: str | None = None) -> str:
-        """Move a staged file into the store (hashing it unless ``sha256`` is given)."""
-        staged = Path(staged)
-        if sha256 is None:
-            sha256 = hash_file(staged)
-        final = self.path(sha256)
-        if final.exists():
-            staged.unlink(missing_ok=True)
-            return sha256
-        final.parent.mkdir(parents=True, exist_ok=True)
-        with staged.open("rb") as f:
-            os.fsync(f.fileno())
-        os.replace(staged, final)
-        return sha256
+        """Move a staged file into the store (hashing it unless ``sha256`` is given).
+
+        On success the staged file is gone; on failure it is left for the caller."""
+        raise NotImplementedError
 
     def put_bytes(self, data: bytes) -> str:
         staged = self.temp_file()
-        staged.write_bytes(data)
-        return self.put_file(staged, hashlib.sha256(data).hexdigest())
+        try:
+            staged.write_bytes(data)
+            return self.put_file(staged, hashlib.sha256(data).hexdigest())
+        finally:
+            staged.unlink(missing_ok=True)
 
     def put_chunks(self, chunks: Iterable[bytes]) -> tuple[str, int]:
         staged = self.temp_file()
@@ -82,19 +90,92 @@ class LocalArtifactStore:
                     digest.update(chunk)
                     size += len(chunk)
                     f.write(chunk)
-        except BaseException:
+            return self.put_file(staged, digest.hexdigest()), size
+        finally:
             staged.unlink(missing_ok=True)
-            raise
-        return self.put_file(staged, digest.hexdigest()), size
+
+    # --- reading ------------------------------------------------------------------------
+
+    def exists(self, sha256: str) -> bool:
+        raise NotImplementedError
+
+    def open(self, sha256: str) -> BinaryIO:
+        """A binary file-like object to read (and close); ArtifactNotFound if absent."""
+        raise NotImplementedError
+
+    def read_bytes(self, sha256: str) -> bytes:
+        with self.open(sha256) as f:
+            return f.read()
+
+    def local_path(self, sha256: str) -> Path:
+        """A complete local file with the artifact's bytes, to be read, never written.
+
+        ArtifactNotFound if the store has no such artifact."""
+        raise NotImplementedError
+
+    # --- housekeeping -------------------------------------------------------------------
 
     def delete(self, sha256: str) -> None:
-        self.path(sha256).unlink(missing_ok=True)
+        raise NotImplementedError
 
     def check(self) -> None:
-        """Raise if the store cannot be written (used by /readyz)."""
+        """Raise if the store cannot be reached or written (used by /readyz)."""
+        raise NotImplementedError
+
+    def total_bytes(self) -> int:
+        raise NotImplementedError
+
+    def _check_staging(self) -> None:
         probe = self.temp_file()
         probe.write_bytes(b"ok")
         probe.unlink()
+
+
+class LocalArtifactStore(ArtifactStore):
+    """Artifacts under ``root/ab/cd/<sha256>``; temporary files under ``root/tmp``."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.tmp_dir = self.root / "tmp"
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+
+    def _path(self, sha256: str) -> Path:
+        return self.root / shard(sha256)
+
+    def exists(self, sha256: str) -> bool:
+        return self._path(sha256).is_file()
+
+    def open(self, sha256: str) -> BinaryIO:
+        try:
+            return self._path(sha256).open("rb")
+        except FileNotFoundError:
+            raise ArtifactNotFound(sha256) from None
+
+    def local_path(self, sha256: str) -> Path:
+        path = self._path(sha256)
+        if not path.is_file():
+            raise ArtifactNotFound(sha256)
+        return path
+
+    def put_file(self, staged: Path, sha256: str | None = None) -> str:
+        staged = Path(staged)
+        if sha256 is None:
+            sha256 = hash_file(staged)
+        final = self._path(sha256)
+        if final.exists():
+            staged.unlink(missing_ok=True)
+            return sha256
+        final.parent.mkdir(parents=True, exist_ok=True)
+        with staged.open("rb") as f:
+            os.fsync(f.fileno())
+        os.replace(staged, final)
+        return sha256
+
+    def delete(self, sha256: str) -> None:
+        self._path(sha256).unlink(missing_ok=True)
+
+    def check(self) -> None:
+        self._check_staging()
 
     def total_bytes(self) -> int:
         return sum(p.stat().st_size for p in self.root.glob("??/??/*") if p.is_file())
@@ -108,14 +189,29 @@ def hash_file(path: Path) -> str:
     return digest.hexdigest()
 
 
-def open_store(url: str) -> LocalArtifactStore:
-    """The store named by ``BCSERVE_ARTIFACT_URL`` (``file:///path`` or a plain path)."""
+def _default_data_dir() -> Path:
+    # Settings' own default, read the same way; used when the caller does not pass data_dir.
+    return Path(os.environ.get("BCSERVE_DATA_DIR") or "./var").resolve()
+
+
+def open_store(url: str, data_dir: Path | None = None) -> ArtifactStore:
+    """The store named by ``BCSERVE_ARTIFACT_URL``.
+
+    - a plain path or ``file:///path``: a :class:`LocalArtifactStore` there;
+    - ``s3://bucket/prefix?endpoint_url=…&region=…``: an S3-compatible bucket, with its
+      staging directory under ``data_dir/tmp`` and its read cache under
+      ``data_dir/artifact-cache`` (``data_dir`` defaults to ``BCSERVE_DATA_DIR`` or ./var).
+    """
     parsed = urlparse(url)
     if parsed.scheme in ("", "file"):
         return LocalArtifactStore(Path(parsed.netloc + parsed.path if parsed.scheme else url))
-    raise ValueError(f"BCSERVE_ARTIFACT_URL scheme {parsed.scheme!r} is not supported; use file:///path")
+    if parsed.scheme == "s3":
+        from app.storage_s3 import S3ArtifactStore
+
+        return S3ArtifactStore.from_url(url, Path(data_dir) if data_dir else _default_data_dir())
+    raise ValueError(f"BCSERVE_ARTIFACT_URL scheme {parsed.scheme!r} is not supported; use {URL_FORMS}")
 
 
-def copy_to(store: LocalArtifactStore, sha256: str, dest: Path) -> None:
+def copy_to(store: ArtifactStore, sha256: str, dest: Path) -> None:
     with store.open(sha256) as src, Path(dest).open("wb") as out:
         shutil.copyfileobj(src, out, CHUNK)

@@ -16,7 +16,7 @@ from python_multipart import MultipartParser
 from python_multipart.multipart import parse_options_header
 
 from app.errors import InvalidInput, PayloadTooLarge
-from app.storage import LocalArtifactStore
+from app.storage import ArtifactStore
 
 MAX_FIELD_BYTES = 64 * 1024
 
@@ -61,7 +61,7 @@ async def read_limited_body(request: Request, limit: int) -> bytes:
 class _FormSink:
     """MultipartParser callbacks: text fields into memory, the ``file`` part onto disk."""
 
-    def __init__(self, store: LocalArtifactStore, staged: StagedUpload) -> None:
+    def __init__(self, store: ArtifactStore, staged: StagedUpload) -> None:
         self.store, self.staged = store, staged
         self.header_field, self.header_value = bytearray(), bytearray()
         self.headers: dict[str, bytes] = {}
@@ -124,7 +124,7 @@ class _FormSink:
             self.out.close()
 
 
-async def stage_multipart(request: Request, store: LocalArtifactStore, limit: int) -> StagedUpload:
+async def stage_multipart(request: Request, store: ArtifactStore, limit: int) -> StagedUpload:
     """Stream a multipart/form-data body; the file part lands in the store's temp area."""
     check_declared_length(request, limit)
     _, params = parse_options_header(request.headers.get("content-type", ""))

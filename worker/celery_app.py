@@ -27,7 +27,7 @@ def resources():  # type: ignore[no-untyped-def]
         _resources.update(
             pid=os.getpid(),
             factory=make_sessionmaker(engine),
-            store=open_store(settings.artifact_url),
+            store=open_store(settings.artifact_url, data_dir=settings.data_dir),
         )
     return _resources["factory"], _resources["store"]
 

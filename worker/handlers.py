@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, Evaluation, PolicyVersion
 from app.db.registry import add_policy_version
-from app.storage import LocalArtifactStore
+from app.storage import ArtifactStore
 from learning import data, rollout
 from learning.bc import train_bc
 from learning.bco import train_bco
@@ -33,7 +33,7 @@ def load_dataset(ctx: JobContext, dataset_id: str) -> tuple[Dataset, Demonstrati
     return dataset, dataclasses.replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
 
 
-def load_policy(store: LocalArtifactStore, version: PolicyVersion) -> LoadedPolicy:
+def load_policy(store: ArtifactStore, version: PolicyVersion) -> LoadedPolicy:
     weights = store.read_bytes(version.weights_sha256)
     config = store.read_bytes(version.config_sha256).decode()
     return LoadedPolicy.from_files(weights, config)

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db.models import Job, utcnow
-from app.storage import LocalArtifactStore
+from app.storage import ArtifactStore
 
 log = logging.getLogger(__name__)
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -43,7 +43,7 @@ class JobContext:
     params: dict[str, Any]
     lease: str
     factory: sessionmaker[Session]
-    store: LocalArtifactStore
+    store: ArtifactStore
     settings: Settings
     checkpoint_sha256: str | None
     metrics: dict[str, Any] = field(default_factory=dict)
@@ -149,7 +149,7 @@ def run_job(
     handler: Handler,
     *,
     factory: sessionmaker[Session],
-    store: LocalArtifactStore,
+    store: ArtifactStore,
     settings: Settings,
 ) -> None:
     """Claim, run and close a job. Failures end the job ``failed`` with a readable error."""

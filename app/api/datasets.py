@@ -14,10 +14,10 @@ from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Dataset
 from app.deps import SessionDep, SettingsDep, StoreDep
-from app.errors import InvalidInput, UnsupportedMediaType
+from app.errors import InvalidInput, Unavailable, UnsupportedMediaType
 from app.schemas.datasets import DatasetCreate, DatasetDeleted, DatasetPublic, DatasetsPublic
 from app.services import datasets as service
-from app.storage import hash_file
+from app.storage import ArtifactNotFound, hash_file
 from app.uploads import read_limited_body, stage_multipart
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
@@ -130,7 +130,11 @@ def download_dataset(dataset_id: str, session: SessionDep, store: StoreDep) -> F
     dataset = service.get_dataset(session, dataset_id)
     media_type, ext = service.FORMAT_FILES[dataset.format]
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", dataset.name) or dataset.id
-    return FileResponse(store.path(dataset.sha256), media_type=media_type, filename=f"{safe}.{ext}")
+    try:
+        path = store.local_path(dataset.sha256)
+    except ArtifactNotFound:
+        raise Unavailable(f"the file of dataset {dataset.id!r} is missing from the artifact store") from None
+    return FileResponse(path, media_type=media_type, filename=f"{safe}.{ext}")
 
 
 @router.delete("/{dataset_id}", response_model=DatasetDeleted)

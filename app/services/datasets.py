@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, PolicyVersion
 from app.errors import InvalidInput, NotFound
-from app.storage import LocalArtifactStore
+from app.storage import ArtifactStore
 from learning import data
 from learning.demos import ActionSpec, Demonstrations
 
@@ -48,7 +48,7 @@ def parse_upload(upload: Upload) -> tuple[Demonstrations, str]:
 def create_dataset(
     *,
     session: Session,
-    store: LocalArtifactStore,
+    store: ArtifactStore,
     upload: Upload,
     demos: Demonstrations,
     fmt: str,
@@ -102,13 +102,13 @@ def get_dataset(session: Session, dataset_id: str) -> Dataset:
     return dataset
 
 
-def load_dataset_demos(store: LocalArtifactStore, dataset: Dataset) -> Demonstrations:
+def load_dataset_demos(store: ArtifactStore, dataset: Dataset) -> Demonstrations:
     """The canonical arrays of a dataset, with the action spec stored at upload."""
-    demos, _ = data.load_demonstrations(store.path(dataset.arrays_sha256))
+    demos, _ = data.load_demonstrations(store.local_path(dataset.arrays_sha256))
     return replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
 
 
-def delete_dataset(*, session: Session, store: LocalArtifactStore, dataset_id: str) -> dict:
+def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -> dict:
     """Delete the row; keep the files while a policy version or another dataset needs them."""
     dataset = get_dataset(session, dataset_id)
     trained_on = session.scalar(select(func.count()).where(PolicyVersion.dataset_id == dataset_id))

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from app.db.models import Evaluation, Policy, PolicyAlias, PolicyVersion
 from app.errors import NotFound, ServiceError
-from app.storage import ArtifactNotFound, LocalArtifactStore
+from app.storage import ArtifactNotFound, ArtifactStore
 from learning.policy import Policy as LoadedPolicy
 
 DEFAULT_ALIAS = "production"
@@ -135,7 +135,7 @@ def resolve_version(session: Session, name: str, version: int | str | None) -> t
 class PolicyCache:
     """Loaded policies by version id (versions are immutable), least recently used first out."""
 
-    def __init__(self, store: LocalArtifactStore, capacity: int) -> None:
+    def __init__(self, store: ArtifactStore, capacity: int) -> None:
         self.store, self.capacity = store, capacity
         self._items: OrderedDict[int, LoadedPolicy] = OrderedDict()
         self._lock = threading.Lock()

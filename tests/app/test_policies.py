@@ -160,7 +160,7 @@ class TestPredict:
         add_version("p")
         with client.app.state.sessionmaker() as session:
             sha = session.query(PolicyVersion).one().weights_sha256
-        client.app.state.store.path(sha).write_bytes(b"not safetensors")
+        client.app.state.store.local_path(sha).write_bytes(b"not safetensors")
         assert_problem(client.post("/v1/predict", json={"policy": "p", "observation": OBS}), 503,
                        "corrupted")
 
