@@ -22,7 +22,8 @@ import numpy as np
 from learning.bc import EpochMetrics, TrainResult, TrainState, train_bc
 from learning.config import Augmentation, TrainConfig
 from learning.demos import ActionSpec, Demonstrations
-from learning.envs import action_spec, check_env_id, describe_env
+from learning.envs import action_spec, check_env_id
+from learning.interactive import aggregate, check_counts, check_observations
 from learning.policy import Policy
 from learning.rollout import collect
 
@@ -197,7 +198,7 @@ def train_bco(
     for k in range(iterations):
         start = seed + EXPLORATION_SEED_OFFSET + k * exploration_episodes
         batch = explore(act, env_id, episodes=exploration_episodes, seed=start)
-        explored = batch if explored is None else _concatenate(explored, batch)
+        explored = batch if explored is None else aggregate(explored, batch)
         idm = train_inverse_dynamics(idm_config, explored)
         labelled = label_demonstrations(demos, idm, spec)
         final = k == iterations - 1
@@ -213,22 +214,13 @@ def _check_inputs(
 ) -> ActionSpec:
     """The env's action spec, after checking that the call makes sense."""
     check_env_id(env_id)
-    for name, value in (("exploration_episodes", exploration_episodes), ("iterations", iterations)):
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+    check_counts(exploration_episodes=exploration_episodes, iterations=iterations)
     if demos.actions is not None or demos.action_spec.type != "none":
         raise ValueError(
             f"actions: BCO takes observation-only demonstrations (action type 'none'), got "
             f"{demos.action_spec.type!r} actions; train those with bc or dagger"
         )
-    if demos.num_transitions == 0:
-        raise ValueError("observations: the demonstrations are empty")
-    env_dim = describe_env(env_id)["observation"]["dim"]
-    if demos.observation_dim != env_dim:
-        raise ValueError(
-            f"observations: the demonstrations have {demos.observation_dim} features, "
-            f"{env_id} observations have {env_dim}"
-        )
+    check_observations(demos, env_id)
     if len(consecutive_pairs(demos)[0]) == 0:
         raise ValueError(_NO_PAIRS)
     return action_spec(env_id)
@@ -236,19 +228,6 @@ def _check_inputs(
 
 def _policy_act(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:
     return lambda observations: policy.predict(observations).actions
-
-
-def _concatenate(a: Demonstrations, b: Demonstrations) -> Demonstrations:
-    """Episodes of ``b`` after those of ``a`` (both from ``collect``, so every field is set)."""
-    assert a.actions is not None and b.actions is not None
-    assert a.next_observations is not None and b.next_observations is not None
-    return Demonstrations(
-        observations=np.concatenate([a.observations, b.observations]),
-        actions=np.concatenate([a.actions, b.actions]),
-        episode_ids=np.concatenate([a.episode_ids, b.episode_ids + a.num_episodes]),
-        next_observations=np.concatenate([a.next_observations, b.next_observations]),
-        action_spec=a.action_spec,
-    )
 
 
 def _idm_note(idm: InverseDynamics, iterations: int, exploration_episodes: int) -> str:

@@ -24,8 +24,9 @@ import numpy as np
 from learning.bc import EpochMetrics, TrainResult, TrainState, train_bc
 from learning.config import TrainConfig
 from learning.demos import ActionSpec, Demonstrations
-from learning.envs import action_spec, check_env_id, describe_env
+from learning.envs import action_spec, check_env_id
 from learning.experts import Expert, get_expert, has_expert
+from learning.interactive import aggregate, check_counts, check_observations
 from learning.policy import Policy
 from learning.rollout import collect
 
@@ -113,28 +114,6 @@ def relabel(rollouts: Demonstrations, expert: Expert) -> Demonstrations:
     return replace(rollouts, actions=expert.act(rollouts.observations))
 
 
-def aggregate(dataset: Demonstrations, new: Demonstrations) -> Demonstrations:
-    """``new``'s episodes appended after ``dataset``'s, their ids continuing its numbering.
-
-    Optional arrays (rewards, end flags, next observations) survive only where both have them.
-    """
-
-    def joined(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
-        return None if a is None or b is None else np.concatenate([a, b])
-
-    assert dataset.actions is not None and new.actions is not None
-    return Demonstrations(
-        observations=np.concatenate([dataset.observations, new.observations]),  # (T + N, obs_dim)
-        actions=np.concatenate([dataset.actions, new.actions.astype(dataset.actions.dtype)]),
-        episode_ids=np.concatenate([dataset.episode_ids, new.episode_ids + dataset.num_episodes]),
-        rewards=joined(dataset.rewards, new.rewards),
-        terminals=joined(dataset.terminals, new.terminals),
-        truncations=joined(dataset.truncations, new.truncations),
-        next_observations=joined(dataset.next_observations, new.next_observations),
-        action_spec=dataset.action_spec,
-    )
-
-
 def _check_inputs(
     demos: Demonstrations, env_id: str, iterations: int, episodes_per_iteration: int, beta: float
 ) -> ActionSpec:
@@ -142,21 +121,12 @@ def _check_inputs(
     check_env_id(env_id)
     if not has_expert(env_id):
         raise ValueError(f"env_id: {env_id!r} has no built-in expert, which DAgger needs")
-    for name, value in (("iterations", iterations), ("episodes_per_iteration", episodes_per_iteration)):
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+    check_counts(iterations=iterations, episodes_per_iteration=episodes_per_iteration)
     if isinstance(beta, bool) or not isinstance(beta, int | float) or not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta: must be a number in [0, 1], got {beta!r}")
     if demos.actions is None or demos.action_spec.type == "none":
         raise ValueError("actions: DAgger starts from demonstrations with actions (use bco without)")
-    if demos.num_transitions == 0:
-        raise ValueError("observations: the demonstrations are empty")
-    env_dim = describe_env(env_id)["observation"]["dim"]
-    if demos.observation_dim != env_dim:
-        raise ValueError(
-            f"observations: the demonstrations have {demos.observation_dim} features, "
-            f"{env_id} observations have {env_dim}"
-        )
+    check_observations(demos, env_id)
     spec = action_spec(env_id)
     _check_actions(demos, spec, env_id)
     return spec

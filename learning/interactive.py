@@ -1,0 +1,53 @@
+"""What the algorithms that learn by acting in an env (``bco``, ``dagger``) share.
+
+Both start from demonstrations for a Gymnasium env id, check them and their episode counts
+against the env, and grow a dataset with the episodes they roll out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from learning.demos import Demonstrations
+from learning.envs import describe_env
+
+
+def check_counts(**counts: int) -> None:
+    """Every count is an integer >= 1 (not a bool); ValueError naming the first that is not."""
+    for name, value in counts.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+
+
+def check_observations(demos: Demonstrations, env_id: str) -> None:
+    """The demonstrations are not empty and their observations have the env's size."""
+    if demos.num_transitions == 0:
+        raise ValueError("observations: the demonstrations are empty")
+    env_dim = describe_env(env_id)["observation"]["dim"]
+    if demos.observation_dim != env_dim:
+        raise ValueError(
+            f"observations: the demonstrations have {demos.observation_dim} features, "
+            f"{env_id} observations have {env_dim}"
+        )
+
+
+def aggregate(dataset: Demonstrations, new: Demonstrations) -> Demonstrations:
+    """``new``'s episodes appended after ``dataset``'s, their ids continuing its numbering.
+
+    Optional arrays (rewards, end flags, next observations) survive only where both have them.
+    """
+
+    def joined(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None or b is None else np.concatenate([a, b])
+
+    assert dataset.actions is not None and new.actions is not None
+    return Demonstrations(
+        observations=np.concatenate([dataset.observations, new.observations]),  # (T + N, obs_dim)
+        actions=np.concatenate([dataset.actions, new.actions.astype(dataset.actions.dtype)]),
+        episode_ids=np.concatenate([dataset.episode_ids, new.episode_ids + dataset.num_episodes]),
+        rewards=joined(dataset.rewards, new.rewards),
+        terminals=joined(dataset.terminals, new.terminals),
+        truncations=joined(dataset.truncations, new.truncations),
+        next_observations=joined(dataset.next_observations, new.next_observations),
+        action_spec=dataset.action_spec,
+    )
