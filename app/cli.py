@@ -25,6 +25,9 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 
 def _env(data_dir: Path | None, host: str | None = None, port: int | None = None) -> dict:
     env = dict(os.environ)
+    # OpenMP reads this once, for every thread: without it threadpool threads running torch
+    # get one busy-waiting OpenMP thread per core, whatever torch.set_num_threads said.
+    env.setdefault("OMP_NUM_THREADS", env.get("BCSERVE_TORCH_THREADS", "1"))
     if data_dir is not None:
         env["BCSERVE_DATA_DIR"] = str(data_dir)
     if host is not None:
@@ -35,7 +38,7 @@ def _env(data_dir: Path | None, host: str | None = None, port: int | None = None
 
 
 def _settings(env: dict):  # type: ignore[no-untyped-def]
-    os.environ.update({k: v for k, v in env.items() if k.startswith("BCSERVE_")})
+    os.environ.update({k: v for k, v in env.items() if k.startswith("BCSERVE_") or k == "OMP_NUM_THREADS"})
     from pydantic import ValidationError
 
     from app.config import Settings
@@ -95,8 +98,16 @@ def api(
     settings = _settings(_env(data_dir, host, port))
     if not settings.parsed_api_keys():
         typer.echo(f"bcserve: no BCSERVE_API_KEYS: no authentication, bound to {host} only", err=True)
+    import gc
+
     import uvicorn
 
+    import app.main  # noqa: F401  (torch, gymnasium, ...: imported once, alive for good)
+
+    # Keep the collector off what lives as long as the process, or every large predict body
+    # (thousands of lists) pays for scanning torch and friends: 3-4x faster body parsing.
+    gc.collect()
+    gc.freeze()
     uvicorn.run(
         "app.main:create_app",
         factory=True,

@@ -44,6 +44,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.auth_enabled = bool(settings.parsed_api_keys())
     app.state.engine = make_engine(settings.database_url)
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
+    app.state.connect = app.state.engine.connect  # Core connections for the predict hot path
     app.state.store = open_store(settings.artifact_url, data_dir=settings.data_dir)
     app.state.celery = make_celery(settings)
     app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)

@@ -10,6 +10,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import uuid
+from contextlib import nullcontext
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -92,6 +93,7 @@ def app_factory(settings_factory):
         app.state.sessionmaker = sessionmaker(
             bind=connection, expire_on_commit=False, join_transaction_mode="create_savepoint"
         )
+        app.state.connect = lambda: nullcontext(connection)
         made.append((app, connection, outer))
         return app
 

@@ -21,6 +21,8 @@ from learning.policy import Prediction
 
 router = APIRouter(tags=["predict"])
 DUMPS = orjson.OPT_SERIALIZE_NUMPY
+INLINE_ROWS = 64
+"""Requests with at most this many observations are answered on the event loop."""
 
 
 def _as_batch(single, batch, field: str) -> tuple[np.ndarray | None, bool]:  # type: ignore[no-untyped-def]
@@ -56,6 +58,11 @@ def _parse(raw: bytes) -> PredictRequest:
         raise InvalidInput(where, errors=errors) from None
 
 
+def _row(state, version_id: int) -> PolicyVersion:  # type: ignore[no-untyped-def]
+    with state.sessionmaker() as session:
+        return session.get_one(PolicyVersion, version_id)
+
+
 def _answer(request: Request, body: PredictRequest) -> bytes:
     state = request.app.state
     observations, single = _as_batch(body.observation, body.observations, "observation")
@@ -68,11 +75,9 @@ def _answer(request: Request, body: PredictRequest) -> bytes:
             "(BCSERVE_MAX_PREDICT_BATCH)"
         )
     goals, _ = _as_batch(body.goal, body.goals, "goal")
-    with state.sessionmaker() as session:
-        version_id, number = resolve_version(session, body.policy, body.version)
-        policy = state.policy_cache.get_by_id(
-            version_id, lambda: session.get_one(PolicyVersion, version_id)
-        )
+    with state.connect() as conn:
+        version_id, number = resolve_version(conn, body.policy, body.version)
+    policy = state.policy_cache.get_by_id(version_id, lambda: _row(state, version_id))
     try:
         prediction = policy.predict(observations, goals)
     except ValueError as exc:
@@ -91,4 +96,7 @@ def _answer(request: Request, body: PredictRequest) -> bytes:
 async def predict(request: Request) -> Response:
     """Ensembles answer from one batched forward pass over all members."""
     body = _parse(await request.body())
+    rows = len(body.observations) if body.observations is not None else 1
+    if rows <= INLINE_ROWS:  # a thread hop costs more than answering a few rows here
+        return Response(_answer(request, body), media_type="application/json")
     return Response(await run_in_threadpool(_answer, request, body), media_type="application/json")

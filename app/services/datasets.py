@@ -8,7 +8,7 @@ from pathlib import Path
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.db.models import Dataset, PolicyVersion
+from app.db.models import Dataset, Job, PolicyVersion
 from app.errors import InvalidInput, NotFound
 from app.storage import ArtifactStore
 from learning import data
@@ -112,15 +112,20 @@ def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -
     """Delete the row; keep the files while a policy version or another dataset needs them."""
     dataset = get_dataset(session, dataset_id)
     trained_on = session.scalar(select(func.count()).where(PolicyVersion.dataset_id == dataset_id))
+    active = session.scalars(
+        select(Job.params).where(Job.kind.in_(("train", "dagger")), Job.status.in_(("queued", "running")))
+    )
+    training_now = sum(1 for params in active if params.get("dataset_id") == dataset_id)
     session.delete(dataset)
     session.flush()
-    if trained_on:
+    if trained_on or training_now:
         return {
             "id": dataset_id,
             "deleted": True,
             "artifact_kept": True,
             "detail": f"dataset deleted; its files are kept because {trained_on} policy "
-            "version(s) were trained on it and must stay reproducible",
+            f"version(s) were trained on it and {training_now} training job(s) are using it, "
+            "and versions must stay reproducible",
         }
     shared = session.scalar(
         select(func.count()).where(

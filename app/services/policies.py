@@ -6,7 +6,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable
 
-from sqlalchemy import bindparam, func, select
+from sqlalchemy import Connection, bindparam, func, select
 from sqlalchemy.orm import Session
 
 from app.db.models import Evaluation, Policy, PolicyAlias, PolicyVersion
@@ -111,23 +111,23 @@ _BY_DEFAULT = select(PolicyVersion.id, PolicyVersion.version).where(
 )
 
 
-def resolve_version(session: Session, name: str, version: int | str | None) -> tuple[int, int]:
-    """(row id, number) of the version predict should use, in one query (the hot path).
+def resolve_version(conn: Connection, name: str, version: int | str | None) -> tuple[int, int]:
+    """(row id, number) of the version predict should use, in one Core query (the hot path).
 
     Read on every call, so a moved alias is seen by the very next request in every process.
     """
     if isinstance(version, str) and version.isdigit():
         version = int(version)
-    if isinstance(version, int) and not 0 < version <= MAX_VERSION:
-        get_version(session, name, version)  # raises the precise 404
+    row = None
     if version is None:
-        row = session.execute(_BY_DEFAULT, {"name": name, "alias": DEFAULT_ALIAS}).first()
+        row = conn.execute(_BY_DEFAULT, {"name": name, "alias": DEFAULT_ALIAS}).first()
     elif isinstance(version, str):
-        row = session.execute(_BY_ALIAS, {"name": name, "alias": version}).first()
-    else:
-        row = session.execute(_BY_NUMBER, {"name": name, "number": version}).first()
+        row = conn.execute(_BY_ALIAS, {"name": name, "alias": version}).first()
+    elif 0 < version <= MAX_VERSION:
+        row = conn.execute(_BY_NUMBER, {"name": name, "number": version}).first()
     if row is None:
-        get_version(session, name, version)  # raises the precise 404
+        with Session(bind=conn) as session:
+            get_version(session, name, version)  # raises the precise 404
         raise NotFound(f"policy {name!r} has no version {version!r}")
     return row[0], row[1]
 

@@ -291,3 +291,14 @@ class TestListGetDelete:
         body = client.delete(f"/v1/datasets/{created['id']}").json()
         assert body["artifact_kept"] and "policy version" in body["detail"]
         assert client.app.state.store.exists(created["sha256"])
+
+
+def test_delete_keeps_files_a_queued_training_job_needs(client):
+    from app.db.models import Job
+
+    created = upload(client, npz_bytes(**discrete_arrays())).json()
+    with client.app.state.sessionmaker.begin() as session:
+        session.add(Job(kind="train", status="queued", params={"dataset_id": created["id"]}))
+    body = client.delete(f"/v1/datasets/{created['id']}").json()
+    assert body["artifact_kept"] and "1 training job" in body["detail"]
+    assert client.app.state.store.exists(created["sha256"])
