@@ -1,7 +1,7 @@
 """Demonstration datasets: load, validate against an environment, describe, warn, save.
 
-Parsing of each file format lives in :mod:`learning.formats`; this module is what the
-service calls. Every rejection is a :class:`DataError` naming the field at fault.
+Parsing lives in the reader modules (npz, hdf5, jsonl; shared checks in :mod:`learning.formats`);
+this module is what the service calls. Every rejection is a :class:`DataError` naming the field at fault.
 """
 
 from __future__ import annotations
@@ -15,16 +15,11 @@ from typing import Any
 import numpy as np
 
 from learning.demos import ActionSpec, Demonstrations
-from learning.formats import (
-    DataError,
-    build_demonstrations,
-    detect_format,
-    episodes_to_demonstrations,
-    read_jsonl,
-    read_minari,
-    read_npz,
-    read_robomimic,
-)
+from learning.detect import detect_format
+from learning.formats import DataError, build_demonstrations
+from learning.hdf5 import read_minari, read_robomimic
+from learning.jsonl import episodes_to_demonstrations, read_jsonl
+from learning.npz import read_npz
 
 __all__ = [
     "DataError",
