@@ -265,8 +265,30 @@ def upload(
         **({"env_id": env_id} if env_id else {}),
         **({"goal_dims": goal_dims} if goal_dims else {}),
     }
-    with file.open("rb") as f:
-        _print(_call(url, "POST", "/v1/datasets", data=data, files={"file": (file.name, f)}))
+    from tqdm import tqdm
+
+    if not file.is_file():
+        typer.echo(f"bcserve: {file} is not a file", err=True)
+        raise typer.Exit(2)
+    with file.open("rb") as f, tqdm(total=file.stat().st_size, unit="B", unit_scale=True,
+                                     desc=f"upload {file.name}", disable=None) as bar:
+        reader = _ProgressReader(f, bar)
+        _print(_call(url, "POST", "/v1/datasets", data=data, files={"file": (file.name, reader)}))
+
+
+class _ProgressReader:
+    """A file object that advances a progress bar as httpx streams it."""
+
+    def __init__(self, f, bar) -> None:  # type: ignore[no-untyped-def]
+        self.f, self.bar = f, bar
+
+    def read(self, size: int = -1) -> bytes:
+        chunk = self.f.read(size)
+        self.bar.update(len(chunk))
+        return chunk
+
+    def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
+        return getattr(self.f, name)
 
 
 @cli.command()

@@ -12,6 +12,7 @@ from fastapi import APIRouter, Depends, FastAPI
 from app.api import datasets, evaluations, health, jobs, policies, predict, training
 from app.auth import require_key
 from app.config import Settings, get_settings
+from app.db.migrate import schema_problem
 from app.db.session import make_engine, make_sessionmaker
 from app.errors import install_handlers
 from app.observability import install_metrics
@@ -29,6 +30,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        try:
+            with app.state.connect() as conn:
+                problem = schema_problem(conn)
+        except Exception as exc:  # unreachable now: /readyz says so until it comes back
+            log.warning("database not reachable at start: %s", exc)
+        else:
+            if problem:
+                raise RuntimeError(problem)  # refuse to serve on a schema the code does not match
         if not app.state.auth_enabled:
             log.warning("BCSERVE_API_KEYS is not set: no authentication, loopback only")
         yield

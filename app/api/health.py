@@ -6,6 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 
+from app.db.migrate import schema_problem
 from app.errors import problem
 
 router = APIRouter(tags=["operations"])
@@ -17,8 +18,10 @@ def healthz() -> dict:
 
 
 def _check_database(request: Request) -> None:
-    with request.app.state.engine.connect() as conn:
+    with request.app.state.connect() as conn:
         conn.execute(text("SELECT 1"))
+        if problem_text := schema_problem(conn):
+            raise RuntimeError(problem_text)
 
 
 def _check_broker(request: Request) -> None:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
+from sqlalchemy import Connection
 
 import migrations
 
@@ -25,3 +26,15 @@ def upgrade(database_url: str) -> None:
     if database_url.startswith("sqlite:///"):
         Path(database_url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
     command.upgrade(alembic_config(database_url), "head")
+
+
+def schema_problem(conn: Connection) -> str | None:
+    """Why the database is not at the newest schema, or None when it is."""
+    from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    head = ScriptDirectory.from_config(alembic_config(str(conn.engine.url))).get_current_head()
+    current = MigrationContext.configure(conn).get_current_revision()
+    if current == head:
+        return None
+    return f"the database schema is at {current or 'nothing'}, not {head}: run `bcserve migrate`"

@@ -141,3 +141,22 @@ class TestKeysCommand:
             with engine.begin() as conn:
                 conn.execute(text("DELETE FROM api_keys"))
             engine.dispose()
+
+
+class TestSchemaCheck:
+    def test_api_refuses_to_start_on_an_unmigrated_database(self, tmp_path):
+        from fastapi.testclient import TestClient
+
+        from app.main import create_app
+
+        app = create_app(Settings(data_dir=tmp_path, database_url=f"sqlite:///{tmp_path / 'empty.db'}"))
+        with pytest.raises(RuntimeError, match="bcserve migrate"), TestClient(app):
+            pass
+        app.state.engine.dispose()
+
+    def test_readyz_reports_a_schema_behind_the_code(self, client):
+        from sqlalchemy import text
+
+        with client.app.state.sessionmaker.begin() as session:
+            session.execute(text("UPDATE alembic_version SET version_num = 'old'"))
+        assert_problem(client.get("/readyz"), 503, "database", "bcserve migrate")
