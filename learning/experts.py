@@ -248,6 +248,17 @@ class ReacherIK(Expert):
     Reacher's reward charges |action|^2 at the same rate as distance, so low gains win:
     an operational-space (Jacobian-transpose) PD scored about -5.3 at its best gains,
     this about -3.5.
+
+    The action is a continuous function of the observation, so that behavioural cloning
+    (an MSE regression) can fit it. The IK has two solutions, elbow bent either way;
+    picking the nearer one flips the torque wherever they tie (a target behind the arm),
+    and a cloned network averages the two sides there into a stall. So the torque blends
+    the PD toward both, weighted by a softmin (``branch_temperature``) of their joint-space
+    L1 distances from where the arm will be ``lookahead`` seconds on (which makes the arm
+    commit quickly once it moves). The shoulder error, taken the short way round, shrinks
+    linearly to zero over the last ``wrap_taper`` rad before +-pi, so it is continuous on
+    the circle too. (Only a target at the shoulder itself, whose bearing is undefined,
+    is left discontinuous.)
     """
 
     link1: float
@@ -258,19 +269,43 @@ class ReacherIK(Expert):
     kd: float
     low: np.ndarray
     high: np.ndarray
+    branch_temperature: float = 0.4
+    """Softmin temperature (rad of joint-space L1 distance) between the two IK solutions."""
+    lookahead: float = 0.1
+    """Seconds of the current joint velocity added before measuring those distances."""
+    wrap_taper: float = 0.5
+    """Width (rad) below +-pi over which the shoulder error tapers to zero."""
     env_id: str = "Reacher-v5"
 
     def act(self, observations: np.ndarray) -> np.ndarray:
         obs = observations.astype(np.float64)
         joints = np.arctan2(obs[:, 2:4], obs[:, 0:2])  # (B, 2) q1, q2 in (-pi, pi]
-        errors = [solution - joints for solution in self._ik_solutions(obs[:, 4:6])]
-        for error in errors:  # the shoulder turns freely; the elbow is limited to +-3 rad
-            error[:, 0] = (error[:, 0] + np.pi) % (2 * np.pi) - np.pi
-        elbow_up, elbow_down = errors  # (B, 2) each
-        nearer = np.abs(elbow_up).sum(axis=1) <= np.abs(elbow_down).sum(axis=1)  # (B,)
-        error = np.where(nearer[:, None], elbow_up, elbow_down)
+        ahead = joints + self.lookahead * obs[:, 6:8]  # (B, 2)
+        errors, distances = [], []
+        for solution in self._ik_solutions(obs[:, 4:6]):  # elbow up, then elbow down
+            # the shoulder turns freely; the elbow is limited to +-3 rad, so never wraps
+            gap = solution - ahead
+            gap[:, 0] = self._wrapped(gap[:, 0])
+            distances.append(np.abs(gap).sum(axis=1))  # (B,)
+            error = solution - joints
+            error[:, 0] = self._tapered(self._wrapped(error[:, 0]))
+            errors.append(error)  # (B, 2)
+        # softmin weight of elbow up: sigmoid((d_down - d_up) / T), written with tanh
+        up = 0.5 + 0.5 * np.tanh((distances[1] - distances[0]) / (2 * self.branch_temperature))  # (B,)
+        error = up[:, None] * errors[0] + (1.0 - up[:, None]) * errors[1]
         torque = self.kp * error - self.kd * obs[:, 6:8]  # (B, 2)
         return np.clip(torque, self.low, self.high).astype(np.float32)
+
+    @staticmethod
+    def _wrapped(angle: np.ndarray) -> np.ndarray:
+        """Angles mapped to [-pi, pi)."""
+        return (angle + np.pi) % (2 * np.pi) - np.pi
+
+    def _tapered(self, angle: np.ndarray) -> np.ndarray:
+        """Angles in [-pi, pi), unchanged up to pi - wrap_taper, then linearly to 0 at +-pi."""
+        edge = np.pi - self.wrap_taper
+        size = np.abs(angle)
+        return np.where(size <= edge, angle, np.sign(angle) * edge * (np.pi - size) / self.wrap_taper)
 
     def _ik_solutions(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Both joint-angle solutions (B, 2) that put the fingertip on target (B, 2)."""
@@ -293,7 +328,7 @@ def _reacher() -> ReacherIK:
     return ReacherIK(
         link1=float(model.body("body1").pos[0]),
         link2=float(model.body("fingertip").pos[0]),
-        kp=0.25,
+        kp=0.3,
         kd=0.05,
         low=low,
         high=high,

@@ -12,7 +12,7 @@ MARKS = {
     "CartPole-v1": 475.0,
     "Pendulum-v1": -200.0,
     "InvertedPendulum-v5": 950.0,
-    "Reacher-v5": -6.0,
+    "Reacher-v5": -4.0,
     "InvertedDoublePendulum-v5": 9000.0,
     "MountainCar-v0": -130.0,
     "MountainCarContinuous-v0": 85.0,
@@ -86,3 +86,47 @@ def test_linearisation_has_the_env_step_shape():
     a, b = mujoco_linearization("InvertedDoublePendulum-v5")
     assert a.shape == (6, 6) and b.shape == (6, 1)
     assert np.abs(b).sum() > 0  # the cart force moves the state within one env step
+
+
+class TestReacher:
+    """The IK expert's action is a continuous function of the observation (clonable)."""
+
+    STEPS = 20_001
+    """Points per full-circle sweep: 3.1e-4 rad apart."""
+    MAX_JUMP = 0.01
+    """Largest action change allowed between neighbouring points (a flip is about 1.5)."""
+
+    @staticmethod
+    def _observations(joints: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """Reacher-v5 observations (n, 10) at rest; fingertip-target slots left at zero."""
+        obs = np.zeros((len(joints), 10))
+        obs[:, 0:2], obs[:, 2:4], obs[:, 4:6] = np.cos(joints), np.sin(joints), targets
+        return obs.astype(np.float32)
+
+    def _largest_jump(self, joints: np.ndarray, targets: np.ndarray) -> float:
+        actions = get_expert("Reacher-v5").act(self._observations(joints, targets))
+        return float(np.abs(np.diff(actions, axis=0)).max())
+
+    @pytest.mark.parametrize("radius", [0.03, 0.07, 0.12, 0.19])
+    @pytest.mark.parametrize("arm", [(0.0, 0.0), (0.05, -0.08), (1.0, 2.0), (-2.0, -1.5)])
+    def test_continuous_as_the_target_goes_round_the_arm(self, radius, arm):
+        # passes behind the arm, where the two elbow solutions tie
+        bearing = np.linspace(-np.pi, np.pi, self.STEPS)
+        targets = radius * np.stack([np.cos(bearing), np.sin(bearing)], axis=1)
+        assert self._largest_jump(np.tile(arm, (self.STEPS, 1)), targets) < self.MAX_JUMP
+
+    @pytest.mark.parametrize("radius", [0.03, 0.12, 0.19])
+    @pytest.mark.parametrize("elbow", [0.0, 1.5, -2.5])
+    def test_continuous_as_the_shoulder_goes_round(self, radius, elbow):
+        # crosses the shoulder error's wrap at +-pi for both elbow solutions
+        shoulder = np.linspace(-np.pi, np.pi, self.STEPS)
+        joints = np.stack([shoulder, np.full(self.STEPS, elbow)], axis=1)
+        assert self._largest_jump(joints, np.tile([radius, 0.0], (self.STEPS, 1))) < self.MAX_JUMP
+
+    def test_rests_on_either_ik_solution(self):
+        rng = np.random.default_rng(0)
+        radius, bearing = np.sqrt(rng.uniform(0.02**2, 0.2**2, 500)), rng.uniform(-np.pi, np.pi, 500)
+        targets = radius[:, None] * np.stack([np.cos(bearing), np.sin(bearing)], axis=1)
+        expert = get_expert("Reacher-v5")
+        for solution in expert._ik_solutions(targets):
+            assert np.abs(expert.act(self._observations(solution, targets))).max() < 0.01
