@@ -53,6 +53,18 @@ def pool_children(pid: int) -> list[int]:
     return [int(p) for p in path.read_text().split()] if path.exists() else []
 
 
+def running_at_epoch(client, job_id: str, epoch: int):
+    """The job once it is running at ``epoch`` or later; fails fast if it already ended."""
+    job = client.get(f"/v1/jobs/{job_id}").json()
+    if job["status"] in ("succeeded", "failed", "cancelled"):
+        raise AssertionError(f"job ended before epoch {epoch}: {job['status']} {job['error']}")
+    return job if job["status"] == "running" and job["metrics"].get("epoch", 0) >= epoch else None
+
+
+# Long enough (a few seconds per epoch batch on 2 cores) that a kill lands mid-training.
+LONG_TRAINING = {"epochs": 100, "hidden_dims": [512, 512]}
+
+
 def wait_for(predicate, timeout: float = 120, what: str = "condition"):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -71,8 +83,8 @@ class TestEmbeddedBroker:
         with embedded_service.client() as client:
             dataset = client.post("/v1/datasets", json={"name": "e", "episodes": episodes}).json()
         statuses: list = []
-        job = train(embedded_service, dataset["id"], "embedded", statuses, epochs=150,
-                    hidden_dims=[32, 32], batch_size=32)
+        job = train(embedded_service, dataset["id"], "embedded", statuses, epochs=1000,
+                    hidden_dims=[256, 256], batch_size=32)  # a few seconds: "running" is seen
         assert job["status"] == "succeeded", job
         assert statuses == ["queued", "running", "succeeded"], statuses
         assert job["result"] == {"policy": "embedded", "version": 1}
@@ -85,7 +97,7 @@ class TestRedisBroker:
         print(f"\nCartPole expert demos: {dataset['num_episodes']} episodes, "
               f"mean return {dataset['episode_return']['mean']:.1f}")
         statuses: list = []
-        job = train(redis_service, dataset["id"], "cartpole", statuses, epochs=40)
+        job = train(redis_service, dataset["id"], "cartpole", statuses, epochs=100)
         assert job["status"] == "succeeded", job
         assert statuses[0] == "queued" and statuses[-2:] == ["running", "succeeded"], statuses
         result = evaluate(redis_service, "cartpole", episodes=20, seed=100)
@@ -207,15 +219,9 @@ class TestRedisBroker:
         dataset = collect(redis_service, "CartPole-v1", episodes=10, seed=20)
         with redis_service.client() as client:
             job = client.post("/v1/training-jobs", json={
-                "dataset_id": dataset["id"], "policy_name": "survivor",
-                "config": {"epochs": 60, "hidden_dims": [128, 128]},
+                "dataset_id": dataset["id"], "policy_name": "survivor", "config": LONG_TRAINING,
             }).json()
-
-            def checkpointed():
-                j = client.get(f"/v1/jobs/{job['id']}").json()
-                return j if j["status"] == "running" and j["metrics"].get("epoch", 0) >= 8 else None
-
-            before = wait_for(checkpointed, what="a few epochs")
+            before = wait_for(lambda: running_at_epoch(client, job["id"], 5), what="a few epochs")
             worker = redis_service.workers[-1]
             children = pool_children(worker.pid)
             assert children, "the prefork worker has a pool process"
@@ -224,12 +230,12 @@ class TestRedisBroker:
         final = redis_service.wait_job(job["id"], timeout=300)
         assert final["status"] == "succeeded", (final, redis_service.logs())
         assert final["attempts"] == 2
-        assert final["metrics"]["epoch"] == 60
-        assert len(final["metrics"]["train_loss"]) == 60
+        assert final["metrics"]["epoch"] == 100
+        assert len(final["metrics"]["train_loss"]) == 100
         (resumed_at,) = final["metrics"]["resumed_at_epoch"]
-        assert 1 < resumed_at < 60  # continued from a checkpoint, not from epoch 1
+        assert 1 < resumed_at < 100  # continued from a checkpoint, not from epoch 1
         print(f"\nkilled after epoch {before['metrics']['epoch']}, resumed at epoch {resumed_at}, "
-              "finished at 60")
+              "finished at 100")
         with redis_service.client() as client:
             versions = client.get("/v1/policies/survivor/versions").json()
         assert [v["job_id"] for v in versions] == [job["id"]]
@@ -238,11 +244,9 @@ class TestRedisBroker:
         dataset = collect(redis_service, "CartPole-v1", episodes=10, seed=40)
         with redis_service.client() as client:
             job = client.post("/v1/training-jobs", json={
-                "dataset_id": dataset["id"], "policy_name": "phoenix",
-                "config": {"epochs": 60, "hidden_dims": [128, 128]},
+                "dataset_id": dataset["id"], "policy_name": "phoenix", "config": LONG_TRAINING,
             }).json()
-            wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["metrics"].get("epoch", 0)
-                     >= 5, what="a few epochs")
+            wait_for(lambda: running_at_epoch(client, job["id"], 3), what="a few epochs")
         worker = redis_service.workers[-1]
         os.killpg(worker.pid, signal.SIGKILL)
         worker.wait()
