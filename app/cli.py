@@ -125,7 +125,24 @@ def worker(
     data_dir: Annotated[Path | None, typer.Option()] = None,
 ) -> None:
     """Start one Celery worker."""
-    _settings(_env(data_dir))
+    settings = _settings(_env(data_dir))
+    settings.ensure_dirs()
+    from sqlalchemy.exc import OperationalError
+
+    from app.db.migrate import schema_problem
+    from app.db.session import make_engine
+
+    engine = make_engine(settings.database_url)
+    try:
+        with engine.connect() as conn:
+            problem = schema_problem(conn)
+    except OperationalError:  # not reachable yet: the worker retries its own connections
+        problem = None
+    finally:
+        engine.dispose()
+    if problem:
+        typer.echo(f"bcserve: {problem}", err=True)
+        raise typer.Exit(2)
     os.execvpe(sys.executable, worker_command(concurrency), _env(data_dir))
 
 

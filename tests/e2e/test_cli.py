@@ -217,3 +217,9 @@ def test_up_fails_loudly_when_the_api_cannot_start(tmp_path):
     assert r.returncode == 1, r.stderr[-3000:]
     assert "the API (code" in r.stderr and "exited on its own" in r.stderr
     assert "Warm shutdown" in r.stdout + r.stderr  # the worker was stopped, not left behind
+
+
+def test_worker_refuses_an_unmigrated_database(tmp_path):
+    r = run_cli("worker", "--data-dir", str(tmp_path / "var"), timeout=60)
+    assert r.returncode == 2
+    assert "bcserve migrate" in r.stderr
