@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -210,8 +209,3 @@ def open_store(url: str, data_dir: Path | None = None) -> ArtifactStore:
 
         return S3ArtifactStore.from_url(url, Path(data_dir) if data_dir else _default_data_dir())
     raise ValueError(f"BCSERVE_ARTIFACT_URL scheme {parsed.scheme!r} is not supported; use {URL_FORMS}")
-
-
-def copy_to(store: ArtifactStore, sha256: str, dest: Path) -> None:
-    with store.open(sha256) as src, Path(dest).open("wb") as out:
-        shutil.copyfileobj(src, out, CHUNK)

@@ -29,8 +29,13 @@ def load_dataset(ctx: JobContext, dataset_id: str) -> tuple[Dataset, Demonstrati
         dataset = session.get(Dataset, dataset_id)
     if dataset is None:
         raise LookupError(f"dataset {dataset_id} was deleted before the job ran")
-    demos, _ = data.load_demonstrations(ctx.store.local_path(dataset.arrays_sha256))
-    return dataset, dataclasses.replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
+    return dataset, read_demos(ctx.store, dataset)
+
+
+def read_demos(store: ArtifactStore, dataset: Dataset) -> Demonstrations:
+    """The canonical arrays of a dataset, with the action spec stored at upload."""
+    demos, _ = data.load_demonstrations(store.local_path(dataset.arrays_sha256))
+    return dataclasses.replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
 
 
 def load_policy(store: ArtifactStore, version: PolicyVersion) -> LoadedPolicy:

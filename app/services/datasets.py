@@ -12,7 +12,7 @@ from app.db.models import Dataset, Job, PolicyVersion
 from app.errors import InvalidInput, NotFound
 from app.storage import ArtifactStore
 from learning import data
-from learning.demos import ActionSpec, Demonstrations
+from learning.demos import Demonstrations
 
 FORMAT_FILES = {
     "npz": ("application/octet-stream", "npz"),
@@ -100,12 +100,6 @@ def get_dataset(session: Session, dataset_id: str) -> Dataset:
     if dataset is None:
         raise NotFound(f"dataset {dataset_id!r} does not exist")
     return dataset
-
-
-def load_dataset_demos(store: ArtifactStore, dataset: Dataset) -> Demonstrations:
-    """The canonical arrays of a dataset, with the action spec stored at upload."""
-    demos, _ = data.load_demonstrations(store.local_path(dataset.arrays_sha256))
-    return replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
 
 
 def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -> dict:
