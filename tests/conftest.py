@@ -22,7 +22,8 @@ torch.set_num_threads(1)
 PG_ADMIN_URL = os.environ.get(
     "BCSERVE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
-REDIS_URL = os.environ.get("BCSERVE_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+# The e2e broker database: it is flushed, so concurrent runs on one Redis each set their own.
+REDIS_URL = os.environ.get("BCSERVE_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
 
 
 def _fresh_postgres_database() -> tuple[str, callable]:

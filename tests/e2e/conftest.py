@@ -133,7 +133,7 @@ def redis_service(tmp_path_factory) -> Iterator[Service]:
     """API + worker on PostgreSQL and the real Redis broker."""
     directory = tmp_path_factory.mktemp("e2e-redis")
     database_url, drop = make_database("postgresql", directory)
-    broker = REDIS_URL.rsplit("/", 1)[0] + "/15"
+    broker = REDIS_URL
     _flush_redis(broker)
     service = start_service(directory, database_url, broker)
     yield service
