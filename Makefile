@@ -6,7 +6,7 @@ PIP := $(PY) -m pip
 EXTRAS ?=
 # e.g. `make install EXTRAS=s3` adds boto3 for an s3:// artifact store (the Dockerfile does).
 
-.PHONY: run test lint bench services install install-dev clean
+.PHONY: run test lint bench services browser install install-dev clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -30,7 +30,15 @@ run: install
 services:
 	./scripts/services.sh
 
-test: install-dev services
+# The browser tests drive Debian's Chromium (Playwright's own browser download is not used).
+CHROMIUM := /usr/bin/chromium
+$(CHROMIUM):
+	DEBIAN_FRONTEND=noninteractive apt-get update -qq
+	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium fonts-liberation < /dev/null
+
+browser: $(CHROMIUM)
+
+test: install-dev services browser
 	$(PY) -m pytest
 
 lint: install-dev

@@ -79,7 +79,10 @@ class Service:
         raise AssertionError(f"job {job_id} did not finish in {timeout}s: {job}\n{self.logs()}")
 
 
-def start_service(directory: Path, database_url: str, broker_url: str, **extra: str) -> Service:
+def start_service(
+    directory: Path, database_url: str, broker_url: str, *, workers: int = 1, **extra: str
+) -> Service:
+    """Start ``bcserve api`` (and ``workers`` worker processes); returns once /readyz says 200."""
     port = _free_port()
     env = {
         **os.environ,
@@ -100,7 +103,8 @@ def start_service(directory: Path, database_url: str, broker_url: str, **extra: 
         stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
     )
     service = Service(url=f"http://127.0.0.1:{port}", env=env, directory=directory, api=api)
-    service.start_worker()
+    for _ in range(workers):
+        service.start_worker()
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
         try:
