@@ -18,13 +18,19 @@ def hash_key(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
-def _role_of(request: Request, key: str) -> str | None:
-    for configured in request.app.state.settings.parsed_api_keys():
+def _identify(request: Request, key: str) -> tuple[str, str] | None:
+    """(role, name) of a key: a database key's own name, ``BCSERVE_API_KEYS[i]`` otherwise."""
+    for i, configured in enumerate(request.app.state.settings.parsed_api_keys()):
         if hmac.compare_digest(configured.key.encode(), key.encode()):
-            return configured.role
+            return configured.role, f"BCSERVE_API_KEYS[{i}]"
     with request.app.state.sessionmaker() as session:
         row = session.scalar(select(ApiKeyRow).where(ApiKeyRow.key_sha256 == hash_key(key)))
-        return row.role if row else None
+        return (row.role, row.name or f"key {row.id}") if row else None
+
+
+def key_name(request: Request) -> str | None:
+    """The name of the API key this request was authorised with; None without auth."""
+    return getattr(request.state, "key_name", None)
 
 
 def auth_enabled(request: Request) -> bool:
@@ -39,9 +45,10 @@ def require_key(request: Request) -> None:
     scheme, _, key = header.partition(" ")
     if scheme.lower() != "bearer" or not key.strip():
         raise Unauthorized("send 'Authorization: Bearer <key>'")
-    role = _role_of(request, key.strip())
-    if role is None:
+    identity = _identify(request, key.strip())
+    if identity is None:
         raise Unauthorized("the API key is not valid")
+    role, request.state.key_name = identity
     is_read = request.method in ("GET", "HEAD", "OPTIONS")
     if role != "admin" and not is_read and (request.method, request.url.path) not in READ_ONLY_WRITES:
         raise Forbidden("this API key is read-only; this route needs an admin key")

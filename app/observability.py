@@ -1,12 +1,34 @@
-"""Prometheus metrics: request counts and latency by route template (a plain ASGI middleware)."""
+"""Prometheus metrics (prefix ``bcserve_``, base units, no id labels).
+
+HTTP requests and latency by route template (a plain ASGI middleware); predictions by
+policy and version; loaded policies; build info; and the job metrics that
+``app.job_metrics`` reads from the database at scrape time.
+"""
 
 from __future__ import annotations
 
+import platform
 import time
+from collections.abc import Callable, Iterator
+from typing import Any
 
+import torch
 from fastapi import FastAPI, Response
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Histogram,
+    Info,
+    generate_latest,
+)
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.job_metrics import JobsCollector
+
+PREDICT_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5)
 
 
 def route_template(scope: Scope) -> str:
@@ -39,6 +61,52 @@ class MetricsMiddleware:
             self.requests.labels(scope["method"], template, str(status[0])).inc()
 
 
+class PredictMetrics:
+    """Predictions by policy and version, and predict latency by policy.
+
+    The hot path pays two dict lookups and three increments: the labelled children are
+    cached per (policy, version). Only resolved versions are recorded, so a client cannot
+    mint label values by asking for policies that do not exist.
+    """
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.requests = Counter(
+            "bcserve_predictions", "Predict calls answered", ["policy", "version"], registry=registry
+        )
+        self.rows = Counter(
+            "bcserve_predicted_observations", "Observations answered by predict calls",
+            ["policy", "version"], registry=registry,
+        )
+        self.latency = Histogram(
+            "bcserve_predict_duration_seconds", "Predict latency inside the API (parse to answer)",
+            ["policy"], buckets=PREDICT_BUCKETS, registry=registry,
+        )
+        self._children: dict[tuple[str, int], tuple[Any, Any, Any]] = {}
+
+    def record(self, policy: str, version: int, rows: int, seconds: float) -> None:
+        children = self._children.get((policy, version))
+        if children is None:
+            children = (
+                self.requests.labels(policy, str(version)),
+                self.rows.labels(policy, str(version)),
+                self.latency.labels(policy),
+            )
+            self._children[(policy, version)] = children
+        children[0].inc()
+        children[1].inc(rows)
+        children[2].observe(seconds)
+
+
+class CacheCollector(Collector):
+    def __init__(self, size: Callable[[], int]) -> None:
+        self.size = size
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        yield GaugeMetricFamily(
+            "bcserve_policy_cache_policies", "Policies loaded in this API process's cache", value=self.size()
+        )
+
+
 def install_metrics(app: FastAPI) -> None:
     registry = CollectorRegistry()
     requests = Counter(
@@ -51,6 +119,12 @@ def install_metrics(app: FastAPI) -> None:
         registry=registry,
     )
     app.state.metrics_registry = registry
+    app.state.predict_metrics = PredictMetrics(registry)
+    Info("bcserve_build", "Versions of bcserve and its main components", registry=registry).info({
+        "version": app.version, "python": platform.python_version(), "torch": torch.__version__,
+    })
+    registry.register(CacheCollector(lambda: len(app.state.policy_cache)))
+    registry.register(JobsCollector(lambda: app.state.connect()))
     app.add_middleware(MetricsMiddleware, requests=requests, latency=latency)
 
     @app.get("/metrics", include_in_schema=False)

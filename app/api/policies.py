@@ -9,11 +9,19 @@ from fastapi.responses import Response
 from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 
-from app.db.models import Policy, PolicyAlias, PolicyVersion, utcnow
+from app.auth import key_name
+from app.db.models import Policy, PolicyAlias, PolicyVersion
 from app.deps import SessionDep
-from app.errors import NotFound
-from app.schemas.policies import ALIAS, AliasPublic, AliasUpdate, PolicyPublic, PolicyVersionPublic
-from app.services.policies import get_policy, get_version, version_public
+from app.schemas.policies import (
+    ALIAS,
+    AliasChangePublic,
+    AliasPublic,
+    AliasUpdate,
+    PolicyPublic,
+    PolicyVersionPublic,
+    VersionUpdate,
+)
+from app.services.policies import alias_history, get_policy, get_version, set_alias, version_public
 from learning.export import to_onnx
 
 router = APIRouter(prefix="/policies", tags=["policies"])
@@ -54,28 +62,38 @@ def get_version_route(name: str, version: str, session: SessionDep) -> dict:
     return version_public(session, get_version(session, name, version))
 
 
+@router.patch("/{name}/versions/{version}", response_model=PolicyVersionPublic)
+def update_version(name: str, version: str, body: VersionUpdate, session: SessionDep) -> dict:
+    """Set a version's description and/or tags (the weights and config never change)."""
+    row = get_version(session, name, version)
+    if "description" in body.model_fields_set:
+        row.description = body.description
+    if "tags" in body.model_fields_set:
+        row.tags = body.tags or {}
+    session.flush()
+    return version_public(session, row)
+
+
+@router.get("/{name}/aliases/history", response_model=list[AliasChangePublic])
+def get_alias_history(name: str, session: SessionDep) -> list:
+    """Every alias move, oldest first, with the name of the API key that made it."""
+    return alias_history(session, name)
+
+
 @router.put("/{name}/aliases/{alias}", response_model=AliasPublic)
 def put_alias(
-    name: str, body: AliasUpdate, session: SessionDep, alias: str = Path(pattern=ALIAS)
+    name: str, body: AliasUpdate, session: SessionDep, request: Request, alias: str = Path(pattern=ALIAS)
 ) -> AliasPublic:
     """Point an alias at a version (promotion, rollback); the next predict call sees it."""
     get_version(session, name, body.version)
-    row = session.get(PolicyAlias, (name, alias))
-    if row is None:
-        session.add(PolicyAlias(policy_name=name, alias=alias, version=body.version))
-    else:
-        row.version, row.updated_at = body.version, utcnow()
-    session.flush()
+    set_alias(session, name=name, alias=alias, version=body.version, key_name=key_name(request))
     return AliasPublic(policy=name, alias=alias, version=body.version)
 
 
 @router.delete("/{name}/aliases/{alias}", status_code=204)
-def delete_alias(name: str, alias: str, session: SessionDep) -> Response:
+def delete_alias(name: str, alias: str, session: SessionDep, request: Request) -> Response:
     get_policy(session, name)
-    row = session.get(PolicyAlias, (name, alias))
-    if row is None:
-        raise NotFound(f"policy {name!r} has no alias {alias!r}")
-    session.delete(row)
+    set_alias(session, name=name, alias=alias, version=None, key_name=key_name(request))
     return Response(status_code=204)
 
 

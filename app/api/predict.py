@@ -6,6 +6,8 @@ resolved in one query, and resolution + forward + serialisation run in one threa
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import orjson
 from fastapi import APIRouter, Request
@@ -63,7 +65,7 @@ def _row(state, version_id: int) -> PolicyVersion:  # type: ignore[no-untyped-de
         return session.get_one(PolicyVersion, version_id)
 
 
-def _answer(request: Request, body: PredictRequest) -> bytes:
+def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
     state = request.app.state
     observations, single = _as_batch(body.observation, body.observations, "observation")
     if observations is None:
@@ -87,7 +89,9 @@ def _answer(request: Request, body: PredictRequest) -> bytes:
     wants = body.return_uncertainty
     if wants or (wants is None and policy.spec.ensemble_size > 1):
         out["uncertainty"] = _uncertainty(prediction, single)
-    return orjson.dumps(out, option=DUMPS)
+    answer = orjson.dumps(out, option=DUMPS)
+    state.predict_metrics.record(body.policy, number, len(observations), time.perf_counter() - start)
+    return answer
 
 
 @router.post("/predict", openapi_extra={"requestBody": {
@@ -95,8 +99,9 @@ def _answer(request: Request, body: PredictRequest) -> bytes:
 }})
 async def predict(request: Request) -> Response:
     """Ensembles answer from one batched forward pass over all members."""
+    start = time.perf_counter()
     body = _parse(await request.body())
     rows = len(body.observations) if body.observations is not None else 1
     if rows <= INLINE_ROWS:  # a thread hop costs more than answering a few rows here
-        return Response(_answer(request, body), media_type="application/json")
-    return Response(await run_in_threadpool(_answer, request, body), media_type="application/json")
+        return Response(_answer(request, body, start), media_type="application/json")
+    return Response(await run_in_threadpool(_answer, request, body, start), media_type="application/json")

@@ -148,6 +148,9 @@ class PolicyVersion(Base):
     metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     weights_sha256: Mapped[str] = mapped_column(String(64))
     config_sha256: Mapped[str] = mapped_column(String(64))
+    description: Mapped[str | None] = mapped_column(Text)
+    tags: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """Free-form ``{key: value}`` labels (MLflow's model-version tags)."""
     created_at: Mapped[datetime] = mapped_column(Timestamp, default=utcnow)
 
 
@@ -160,6 +163,24 @@ class PolicyAlias(Base):
     alias: Mapped[str] = mapped_column(String(64), primary_key=True)
     version: Mapped[int] = mapped_column(Integer)
     updated_at: Mapped[datetime] = mapped_column(Timestamp, default=utcnow)
+
+
+class AliasChange(Base):
+    """Append-only history of alias moves; written in the transaction that moves the alias."""
+
+    __tablename__ = "alias_changes"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    policy_name: Mapped[str] = mapped_column(
+        ForeignKey("policies.name", ondelete="CASCADE"), index=True
+    )
+    alias: Mapped[str] = mapped_column(String(64))
+    version: Mapped[int | None] = mapped_column(Integer)
+    """The version the alias points at after the change; None when it was deleted."""
+    previous_version: Mapped[int | None] = mapped_column(Integer)
+    changed_at: Mapped[datetime] = mapped_column(Timestamp, default=utcnow)
+    key_name: Mapped[str | None] = mapped_column(String(200))
+    """The name of the API key that made the change; None without authentication."""
 
 
 class Evaluation(Base):

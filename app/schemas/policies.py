@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 ALIAS = r"^[A-Za-z][A-Za-z0-9_-]{0,63}$"
+TAG_KEY = r"^[A-Za-z0-9][A-Za-z0-9_.:/-]{0,63}$"
+TagKey = Annotated[str, StringConstraints(pattern=TAG_KEY)]
+TagValue = Annotated[str, StringConstraints(max_length=500)]
 
 
 class PolicyPublic(BaseModel):
@@ -32,7 +35,38 @@ class PolicyVersionPublic(BaseModel):
     ensemble_size: int
     env_id: str | None
     metrics: dict[str, Any]
+    description: str | None
+    tags: dict[str, str]
     evaluations: list[dict[str, Any]]
+
+
+class VersionUpdate(BaseModel):
+    """``PATCH .../versions/{v}``: the fields sent replace the stored ones (null clears)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    description: str | None = Field(default=None, max_length=5000)
+    tags: dict[TagKey, TagValue] | None = Field(
+        default=None, max_length=50, description="Up to 50 `{key: value}` labels; replaces all tags."
+    )
+
+    @model_validator(mode="after")
+    def _something_to_change(self) -> VersionUpdate:
+        if not self.model_fields_set:
+            raise ValueError("send 'description' and/or 'tags'")
+        return self
+
+
+class AliasChangePublic(BaseModel):
+    """One alias move: ``version`` is null when the alias was deleted."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    alias: str
+    version: int | None
+    previous_version: int | None
+    changed_at: datetime
+    key_name: str | None
 
 
 class AliasUpdate(BaseModel):

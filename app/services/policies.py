@@ -9,7 +9,7 @@ from collections.abc import Callable
 from sqlalchemy import Connection, bindparam, func, select
 from sqlalchemy.orm import Session
 
-from app.db.models import Evaluation, Policy, PolicyAlias, PolicyVersion
+from app.db.models import AliasChange, Evaluation, Policy, PolicyAlias, PolicyVersion, utcnow
 from app.errors import NotFound, ServiceError
 from app.storage import ArtifactNotFound, ArtifactStore
 from learning.policy import Policy as LoadedPolicy
@@ -62,7 +62,11 @@ def evaluations_of(session: Session, version: PolicyVersion) -> list[dict]:
     rows = session.scalars(
         select(Evaluation).where(Evaluation.policy_version_id == version.id).order_by(Evaluation.created_at)
     )
-    return [{"job_id": e.job_id, "created_at": e.created_at.isoformat(), **e.result} for e in rows]
+    return [
+        {"job_id": e.job_id, "created_at": e.created_at.isoformat(), "env_id": e.env_id, "seed": e.seed,
+         **e.result}
+        for e in rows
+    ]
 
 
 def version_public(session: Session, version: PolicyVersion) -> dict:
@@ -83,10 +87,37 @@ def version_public(session: Session, version: PolicyVersion) -> dict:
                 "ensemble_size",
                 "env_id",
                 "metrics",
+                "description",
             )
         },
+        "tags": version.tags or {},
         "evaluations": evaluations_of(session, version),
     }
+
+
+def set_alias(session: Session, *, name: str, alias: str, version: int | None, key_name: str | None) -> None:
+    """Point ``alias`` at ``version`` (None deletes it) and append the move to its history."""
+    row = session.get(PolicyAlias, (name, alias), with_for_update=True)
+    previous = row.version if row else None
+    if version is None:
+        if row is None:
+            raise NotFound(f"policy {name!r} has no alias {alias!r}")
+        session.delete(row)
+    elif row is None:
+        session.add(PolicyAlias(policy_name=name, alias=alias, version=version))
+    else:
+        row.version, row.updated_at = version, utcnow()
+    session.add(AliasChange(policy_name=name, alias=alias, version=version, previous_version=previous,
+                            key_name=key_name))
+    session.flush()
+
+
+def alias_history(session: Session, name: str) -> list[AliasChange]:
+    """Every alias move of a policy, oldest first."""
+    get_policy(session, name)
+    return list(session.scalars(
+        select(AliasChange).where(AliasChange.policy_name == name).order_by(AliasChange.id)
+    ))
 
 
 _ALIAS_VERSION = (

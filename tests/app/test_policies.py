@@ -30,16 +30,16 @@ def demos(kind: str, n=400, obs_dim=4, seed=0) -> Demonstrations:
 
 
 @pytest.fixture
-def add_version(client):
-    """Train a tiny policy in-process and register it as the next version of ``name``."""
-    store = client.app.state.store
+def add_version_to():
+    """Train a tiny policy in-process and register it as the next version of ``name`` in ``app``."""
 
-    def add(name: str, kind: str = "continuous", ensemble_size: int = 1, goal_dims=(),
+    def add(app, name: str, kind: str = "continuous", ensemble_size: int = 1, goal_dims=(),
             seed: int = 0) -> LoadedPolicy:
+        store = app.state.store
         config = TrainConfig(hidden_dims=(16, 16), epochs=3, ensemble_size=ensemble_size, seed=seed)
         policy = train_bc(config, demos(kind, seed=seed), goal_dims=goal_dims).policy
         weights, config_json = policy.to_files()
-        with client.app.state.sessionmaker.begin() as session:
+        with app.state.sessionmaker.begin() as session:
             add_policy_version(
                 session, policy_name=name, algorithm="bc", config=config.to_dict(),
                 observation_dim=4, action=policy.spec.action.to_dict(), goal_dims=list(goal_dims),
@@ -49,6 +49,11 @@ def add_version(client):
         return policy
 
     return add
+
+
+@pytest.fixture
+def add_version(client, add_version_to):
+    return lambda name, **kwargs: add_version_to(client.app, name, **kwargs)
 
 
 OBS = [0.5, -0.2, 0.1, 0.0]
@@ -230,3 +235,108 @@ def test_policy_cache_is_bounded_lru(app_factory):
 def _versions(app, numbers):
     with app.state.sessionmaker() as session:
         return session.query(PolicyVersion).filter(PolicyVersion.version.in_(numbers)).all()
+
+
+class TestAliasHistory:
+    def test_every_move_is_recorded_in_order(self, client, add_version):
+        add_version("p")
+        add_version("p", seed=1)
+        assert client.get("/v1/policies/p/aliases/history").json() == []
+        client.put("/v1/policies/p/aliases/production", json={"version": 1})
+        client.put("/v1/policies/p/aliases/production", json={"version": 2})
+        client.put("/v1/policies/p/aliases/production", json={"version": 1})  # rollback
+        client.delete("/v1/policies/p/aliases/production")
+        history = client.get("/v1/policies/p/aliases/history").json()
+        assert [(h["alias"], h["previous_version"], h["version"]) for h in history] == [
+            ("production", None, 1), ("production", 1, 2), ("production", 2, 1), ("production", 1, None),
+        ]
+        assert all(h["key_name"] is None for h in history)
+        times = [h["changed_at"] for h in history]
+        assert times == sorted(times)
+
+    def test_refused_moves_leave_no_entry(self, client, add_version):
+        add_version("p")
+        assert_problem(client.put("/v1/policies/p/aliases/production", json={"version": 5}), 404)
+        assert_problem(client.delete("/v1/policies/p/aliases/production"), 404)
+        assert client.get("/v1/policies/p/aliases/history").json() == []
+        assert_problem(client.get("/v1/policies/nope/aliases/history"), 404, "nope")
+
+    def test_key_name_is_recorded(self, app_factory, add_version_to):
+        from fastapi.testclient import TestClient
+
+        from app.auth import hash_key
+        from app.db.models import ApiKeyRow
+
+        app = app_factory(api_keys="envkey:admin,reader:read")
+        with TestClient(app) as c:
+            with app.state.sessionmaker.begin() as session:
+                session.add(ApiKeyRow(key_sha256=hash_key("dbkey"), role="admin", name="deploy-bot"))
+            add_version_to(app, "p")
+            for key in ("envkey", "dbkey"):
+                r = c.put("/v1/policies/p/aliases/production", json={"version": 1},
+                          headers={"Authorization": f"Bearer {key}"})
+                assert r.status_code == 200, r.text
+            read = {"Authorization": "Bearer reader"}
+            assert_problem(c.put("/v1/policies/p/aliases/production", json={"version": 1}, headers=read), 403)
+            history = c.get("/v1/policies/p/aliases/history", headers=read).json()
+        assert [h["key_name"] for h in history] == ["BCSERVE_API_KEYS[0]", "deploy-bot"]
+        assert "envkey" not in str(history)
+
+
+class TestVersionNotes:
+    def test_patch_description_and_tags(self, client, add_version):
+        add_version("p")
+        fresh = client.get("/v1/policies/p/versions/1").json()
+        assert fresh["description"] is None and fresh["tags"] == {}
+        notes = {"description": "first try", "tags": {"team": "arm"}}
+        r = client.patch("/v1/policies/p/versions/1", json=notes)
+        assert r.status_code == 200, r.text
+        assert r.json()["description"] == "first try" and r.json()["tags"] == {"team": "arm"}
+        r = client.patch("/v1/policies/p/versions/1", json={"tags": {"stage": "candidate"}})
+        assert r.json()["description"] == "first try" and r.json()["tags"] == {"stage": "candidate"}
+        assert client.get("/v1/policies/p/versions").json()[0]["tags"] == {"stage": "candidate"}
+        client.put("/v1/policies/p/aliases/production", json={"version": 1})
+        r = client.patch("/v1/policies/p/versions/production", json={"description": None})
+        assert r.json()["description"] is None and r.json()["tags"] == {"stage": "candidate"}
+
+    @pytest.mark.parametrize(
+        ("body", "fragment"),
+        [
+            ({}, "description"),
+            ({"description": "x" * 5001}, "description"),
+            ({"tags": {"bad key!": "v"}}, "tags"),
+            ({"tags": {"k": "v" * 501}}, "tags"),
+            ({"tags": {f"k{i}": "v" for i in range(51)}}, "tags"),
+            ({"tags": {"k": 3}}, "tags"),
+            ({"tags": ["a", "b"]}, "tags"),
+            ({"weights": "x"}, "weights"),
+        ],
+    )
+    def test_bad_values_are_422(self, client, add_version, body, fragment):
+        add_version("p")
+        assert_problem(client.patch("/v1/policies/p/versions/1", json=body), 422, fragment)
+        assert client.get("/v1/policies/p/versions/1").json()["tags"] == {}
+
+    def test_unknown_version_is_404(self, client, add_version):
+        add_version("p")
+        assert_problem(client.patch("/v1/policies/p/versions/9", json={"description": "x"}), 404, "version 9")
+
+
+class TestPredictMetrics:
+    def test_predictions_by_policy_and_version(self, client, add_version):
+        from tests.app.test_metrics import scrape
+
+        add_version("p")
+        add_version("p", seed=1)
+        for _ in range(2):
+            client.post("/v1/predict", json={"policy": "p", "version": 1, "observation": OBS})
+        client.post("/v1/predict", json={"policy": "p", "observations": [OBS] * 5})
+        client.post("/v1/predict", json={"policy": "ghost", "observation": OBS})  # 404: not counted
+        m = scrape(client)
+        v1, v2 = (("policy", "p"), ("version", "1")), (("policy", "p"), ("version", "2"))
+        assert m[("bcserve_predictions_total", v1)] == 2 and m[("bcserve_predictions_total", v2)] == 1
+        assert m[("bcserve_predicted_observations_total", v2)] == 5
+        assert m[("bcserve_predict_duration_seconds_count", (("policy", "p"),))] == 3
+        assert 0 < m[("bcserve_predict_duration_seconds_sum", (("policy", "p"),))] < 10
+        assert not any(dict(k[1]).get("policy") == "ghost" for k in m)
+        assert m[("bcserve_policy_cache_policies", ())] == 2
