@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 import numpy as np
 
-from learning.data import describe, load_demonstrations, save_canonical, warnings
+from learning.data.loading import load_demonstrations, save_canonical
+from learning.data.quality import describe, warnings
 
 OBS_DIM, ACT_DIM, EPISODE_LENGTH = 17, 6, 1000  # HalfCheetah-sized
 ENV_ID = "HalfCheetah-v5"

@@ -1,4 +1,4 @@
-"""Learning quality of ``learning.bc.train_bc`` on the built-in experts' demonstrations.
+"""Learning quality of ``learning.algos.bc.train_bc`` on the built-in experts' demonstrations.
 
 Run: ``python benchmarks/learning_quality.py [--quick] [--threads 1]``
 (full: about 1.5 minutes on 2 shared cores; ``--quick``: about 25 s, no ensemble rows).
@@ -7,7 +7,7 @@ For each environment, N expert episodes are collected on reset seeds 0..N-1 (the
 demo counts a user would upload) and every policy is evaluated on EVAL_EPISODES episodes
 on reset seeds EVAL_SEED.., disjoint from the demos'. Printed rows per environment:
 
-- ``expert``: the built-in controller (``learning.experts.get_expert``);
+- ``expert``: the built-in controller (``learning.envs.experts.get_expert``);
 - ``random``: the uniform random policy on the same evaluation seeds;
 - ``bc``: ``train_bc`` with the default config (the ``standard`` preset);
 - ``bc x5``: the same with ``ensemble_size=5`` (skipped by ``--quick``);
@@ -35,10 +35,10 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from learning.bc import TrainResult, train_bc
-from learning.config import PRESETS, TrainConfig
-from learning.experts import get_expert
-from learning.rollout import EvalResult, collect, evaluate, normalized_score, random_baseline
+from learning.algos.bc import TrainResult, train_bc
+from learning.envs.experts import get_expert
+from learning.envs.rollout import EvalResult, collect, evaluate, normalized_score, random_baseline
+from learning.train.config import PRESETS, TrainConfig
 
 DEMO_SEED = 0
 EVAL_SEED = 1000

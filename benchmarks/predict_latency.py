@@ -33,9 +33,9 @@ from app.db.migrate import upgrade  # noqa: E402
 from app.db.registry import add_policy_version  # noqa: E402
 from app.db.session import make_engine, make_sessionmaker  # noqa: E402
 from app.storage import LocalArtifactStore  # noqa: E402
-from learning.bc import train_bc  # noqa: E402
-from learning.config import TrainConfig  # noqa: E402
-from learning.demos import ActionSpec, Demonstrations  # noqa: E402
+from learning.algos.bc import train_bc  # noqa: E402
+from learning.data.demonstrations import ActionSpec, Demonstrations  # noqa: E402
+from learning.train.config import TrainConfig  # noqa: E402
 
 OBS_DIM, ACT_DIM = 17, 6
 

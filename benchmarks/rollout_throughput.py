@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from learning.demos import ActionSpec
-from learning.envs import action_spec, describe_env, make_env
-from learning.rollout import ActFn, evaluate
+from learning.data.demonstrations import ActionSpec
+from learning.envs.registry import action_spec, describe_env, make_env
+from learning.envs.rollout import ActFn, evaluate
 
 WORKLOADS = [("CartPole-v1", 3000), ("HalfCheetah-v5", 32)]
 """(env id, episodes): a random MLP ends CartPole in ~10 steps, HalfCheetah runs 1000."""

@@ -1,4 +1,4 @@
-"""Training throughput of ``learning.bc.train_bc`` against the textbook PyTorch loop.
+"""Training throughput of ``learning.algos.bc.train_bc`` against the textbook PyTorch loop.
 
 Run: ``python benchmarks/train_throughput.py [--threads 1] [--epochs 2] [--repeats 3]``.
 
@@ -29,9 +29,9 @@ from torch import nn
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from learning.bc import train_bc
-from learning.config import TrainConfig
-from learning.demos import ActionSpec, Demonstrations
+from learning.algos.bc import train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.train.config import TrainConfig
 
 TRANSITIONS = 100_000
 EPISODES = 100

@@ -11,14 +11,15 @@ from sqlalchemy.orm import Session
 from app.db.models import Dataset, Evaluation, PolicyVersion
 from app.db.registry import add_policy_version
 from app.storage import ArtifactStore
-from learning import data, rollout
-from learning.bc import train_bc
-from learning.bco import train_bco
-from learning.config import TrainConfig
-from learning.dagger import train_dagger
-from learning.demos import ActionSpec, Demonstrations
-from learning.experts import get_expert
-from learning.policy import Policy as LoadedPolicy
+from learning.algos.bc import train_bc
+from learning.algos.bco import train_bco
+from learning.algos.dagger import train_dagger
+from learning.data import loading, quality
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.envs import rollout
+from learning.envs.experts import get_expert
+from learning.serving.policy import Policy as LoadedPolicy
+from learning.train.config import TrainConfig
 from worker.runner import JobContext
 
 # --- loading ---------------------------------------------------------------------------
@@ -34,7 +35,7 @@ def load_dataset(ctx: JobContext, dataset_id: str) -> tuple[Dataset, Demonstrati
 
 def read_demos(store: ArtifactStore, dataset: Dataset) -> Demonstrations:
     """The canonical arrays of a dataset, with the action spec stored at upload."""
-    demos, _ = data.load_demonstrations(store.local_path(dataset.arrays_sha256))
+    demos, _ = loading.load_demonstrations(store.local_path(dataset.arrays_sha256))
     return dataclasses.replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
 
 
@@ -236,12 +237,12 @@ def collect_demos(ctx: JobContext) -> dict[str, Any]:
     )
     staged = ctx.store.temp_file()
     try:
-        data.save_canonical(demos, staged)
+        loading.save_canonical(demos, staged)
         size = staged.stat().st_size
         sha = ctx.store.put_file(staged)
     finally:
         staged.unlink(missing_ok=True)
-    stats = data.describe(demos)
+    stats = quality.describe(demos)
 
     def add_dataset(session: Session) -> dict[str, Any]:
         dataset = Dataset.from_description(
@@ -250,7 +251,7 @@ def collect_demos(ctx: JobContext) -> dict[str, Any]:
             env_id=env_id,
             format="npz",
             goal_dims=[],
-            warnings=data.warnings(demos, env_id),
+            warnings=quality.warnings(demos, env_id),
             sha256=sha,
             size_bytes=size,
             arrays_sha256=sha,

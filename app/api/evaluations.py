@@ -13,7 +13,7 @@ from app.schemas.jobs import JobPublic
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
 from app.services.policies import get_version
-from learning.envs import list_envs
+from learning.envs.registry import list_envs
 
 router = APIRouter(tags=["evaluation"])
 

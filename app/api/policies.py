@@ -22,7 +22,7 @@ from app.schemas.policies import (
     VersionUpdate,
 )
 from app.services.policies import alias_history, get_policy, get_version, set_alias, version_public
-from learning.export import to_onnx
+from learning.serving.export import to_onnx
 
 router = APIRouter(prefix="/policies", tags=["policies"])
 

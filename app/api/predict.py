@@ -19,7 +19,7 @@ from app.db.models import PolicyVersion
 from app.errors import InvalidInput
 from app.schemas.policies import PredictRequest
 from app.services.policies import resolve_version
-from learning.policy import Prediction
+from learning.serving.policy import Prediction
 
 router = APIRouter(tags=["predict"])
 DUMPS = orjson.OPT_SERIALIZE_NUMPY

@@ -13,7 +13,7 @@ from app.schemas.training import OPTIONS, TrainingJobCreate
 from app.services.datasets import get_dataset
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
-from learning.config import TrainConfig
+from learning.train.config import TrainConfig
 
 router = APIRouter(tags=["jobs"])
 

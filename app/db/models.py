@@ -82,7 +82,7 @@ class Dataset(Base):
 
     @classmethod
     def from_description(cls, description: dict[str, Any], **fields: Any) -> Dataset:
-        """A row from ``learning.data.describe`` output plus the storage fields."""
+        """A row from ``learning.data.quality.describe`` output plus the storage fields."""
         return cls(
             num_episodes=description["num_episodes"],
             num_transitions=description["num_transitions"],

@@ -11,8 +11,10 @@ from sqlalchemy.orm import Session
 from app.db.models import Dataset, Job, PolicyVersion
 from app.errors import InvalidInput, NotFound
 from app.storage import ArtifactStore
-from learning import data
-from learning.demos import Demonstrations
+from learning.data import loading, quality
+from learning.data.demonstrations import Demonstrations
+from learning.data.formats import DataError
+from learning.envs.compatibility import validate_against_env
 
 FORMAT_FILES = {
     "npz": ("application/octet-stream", "npz"),
@@ -34,14 +36,14 @@ class Upload:
     goal_dims: str | list[int] | None
 
 
-def _invalid(exc: data.DataError) -> InvalidInput:
+def _invalid(exc: DataError) -> InvalidInput:
     return InvalidInput(str(exc), errors=[{"loc": [exc.field], "msg": exc.detail}])
 
 
 def parse_upload(upload: Upload) -> tuple[Demonstrations, str]:
     try:
-        return data.load_demonstrations(upload.path)
-    except data.DataError as exc:
+        return loading.load_demonstrations(upload.path)
+    except DataError as exc:
         raise _invalid(exc) from None
 
 
@@ -59,22 +61,22 @@ def create_dataset(
     leaves neither a row nor an artifact.
     """
     try:
-        goal_dims = data.validate_goal_dims(upload.goal_dims, demos.observation_dim)
+        goal_dims = loading.validate_goal_dims(upload.goal_dims, demos.observation_dim)
         if upload.env_id:
-            env_spec = data.validate_against_env(demos, upload.env_id)
+            env_spec = validate_against_env(demos, upload.env_id)
             if demos.actions is not None:  # observation-only data stays action type "none"
                 demos = replace(demos, action_spec=env_spec)
-    except data.DataError as exc:
+    except DataError as exc:
         raise _invalid(exc) from None
-    stats = data.describe(demos)
-    warnings = data.warnings(demos, upload.env_id)
+    stats = quality.describe(demos)
+    warnings = quality.warnings(demos, upload.env_id)
     twin = session.scalar(select(Dataset.id).where(Dataset.sha256 == upload.sha256).limit(1))
     if twin:
         warnings.append(f"identical content to dataset {twin}: the stored file is shared")
 
     canonical = store.temp_file()
     try:
-        data.save_canonical(demos, canonical)
+        loading.save_canonical(demos, canonical)
         arrays_sha = store.put_file(canonical)
     finally:
         canonical.unlink(missing_ok=True)

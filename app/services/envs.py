@@ -5,8 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 from app.errors import InvalidInput
-from learning.envs import UnknownEnvError, describe_env
-from learning.experts import has_expert
+from learning.envs.experts import has_expert
+from learning.envs.registry import UnknownEnvError, describe_env
 
 
 def require_env(

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from app.db.models import AliasChange, Evaluation, Policy, PolicyAlias, PolicyVersion, utcnow
 from app.errors import NotFound, ServiceError
 from app.storage import ArtifactNotFound, ArtifactStore
-from learning.policy import Policy as LoadedPolicy
+from learning.serving.policy import Policy as LoadedPolicy
 
 DEFAULT_ALIAS = "production"
 MAX_VERSION = 2**31 - 1

@@ -8,9 +8,9 @@ import pytest
 
 from app.db.models import Dataset, Job
 from app.db.registry import add_policy_version
-from learning.bc import train_bc
-from learning.config import TrainConfig
-from learning.demos import ActionSpec, Demonstrations
+from learning.algos.bc import train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.train.config import TrainConfig
 from tests.helpers import assert_problem
 
 BUILT_IN_EXPERTS = ("CartPole-v1", "Pendulum-v1", "InvertedPendulum-v5", "Reacher-v5")

@@ -10,10 +10,10 @@ import pytest
 
 from app.db.models import PolicyVersion
 from app.db.registry import add_policy_version
-from learning.bc import train_bc
-from learning.config import TrainConfig
-from learning.demos import ActionSpec, Demonstrations
-from learning.policy import Policy as LoadedPolicy
+from learning.algos.bc import train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.serving.policy import Policy as LoadedPolicy
+from learning.train.config import TrainConfig
 from tests.helpers import assert_problem
 
 

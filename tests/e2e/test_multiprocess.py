@@ -16,9 +16,9 @@ from app.db.migrate import upgrade
 from app.db.registry import add_policy_version
 from app.db.session import make_engine, make_sessionmaker
 from app.storage import open_store
-from learning.bc import train_bc
-from learning.config import TrainConfig
-from learning.demos import ActionSpec, Demonstrations
+from learning.algos.bc import train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.train.config import TrainConfig
 from tests.e2e.conftest import ROOT, _free_port
 
 pytestmark = pytest.mark.slow

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from learning import bc, bc_data
-from learning.bc import EpochMetrics, TrainState, train_bc
-from learning.config import PRESETS, TrainConfig
-from learning.demos import ActionSpec, Demonstrations
+from learning.algos import bc
+from learning.algos.bc import EpochMetrics, TrainState, train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.train import preparation
+from learning.train.config import PRESETS, TrainConfig
 
 
 def make_demos(kind="continuous", *, episodes=10, steps=200, obs_dim=6, act_dim=3, seed=0, noise=0.0):
@@ -142,7 +143,7 @@ class TestLearning:
 class TestValidationSplit:
     def test_split_is_by_episode(self):
         demos = make_demos(episodes=10, steps=30)
-        train_rows, val_rows, notes = bc_data._split(demos, 0.2, seed=0)
+        train_rows, val_rows, notes = preparation._split(demos, 0.2, seed=0)
         train_eps = set(demos.episode_ids[train_rows])
         val_eps = set(demos.episode_ids[val_rows])
         assert len(val_eps) == 2 and not train_eps & val_eps
@@ -152,7 +153,7 @@ class TestValidationSplit:
 
     def test_at_least_one_validation_episode(self):
         demos = make_demos(episodes=2, steps=30)
-        _, val_rows, _ = bc_data._split(demos, 0.01, seed=0)
+        _, val_rows, _ = preparation._split(demos, 0.01, seed=0)
         assert len(set(demos.episode_ids[val_rows])) == 1
 
     def test_one_episode_falls_back_to_transitions_and_says_so(self):
@@ -203,8 +204,8 @@ class TestEnsemble:
         demos = make_demos(episodes=5, steps=100)
         config = TrainConfig(hidden_dims=(8,), batch_size=50, ensemble_size=3, val_split=0.0)
         generator = torch.Generator().manual_seed(0)
-        _, network, data = bc_data.prepare(config, demos, (), generator)
-        data = bc_data.TrainingData(
+        _, network, data = preparation.prepare(config, demos, (), generator)
+        data = preparation.TrainingData(
             train_x=torch.arange(500.0)[:, None],
             train_y=data.train_y,
             val_x=None,
@@ -223,8 +224,8 @@ class TestEnsemble:
         demos = make_demos(episodes=5, steps=100)
         config = TrainConfig(hidden_dims=(8,), batch_size=50, val_split=0.0)
         generator = torch.Generator().manual_seed(0)
-        _, network, data = bc_data.prepare(config, demos, (), generator)
-        data = bc_data.TrainingData(
+        _, network, data = preparation.prepare(config, demos, (), generator)
+        data = preparation.TrainingData(
             train_x=torch.arange(500.0)[:, None],
             train_y=data.train_y,
             val_x=None,
@@ -472,7 +473,7 @@ class TestOptimizer:
         demos = make_demos(episodes=2, steps=50)
         config = TrainConfig(hidden_dims=(8,), lr=0.01, weight_decay=weight_decay)
         generator = torch.Generator().manual_seed(0)
-        _, network, data = bc_data.prepare(config, demos, (), generator)
+        _, network, data = preparation.prepare(config, demos, (), generator)
         trainer = bc._Trainer(config, network, data, generator, "")
         reference = [p.detach().clone().requires_grad_() for p in trainer.params]
         optimizer = torch.optim.AdamW(reference, lr=0.01, weight_decay=weight_decay)

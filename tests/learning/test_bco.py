@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from learning.bco import (
+from learning.algos.bco import (
     consecutive_pairs,
     explore,
     inverse_dynamics_config,
@@ -15,11 +15,11 @@ from learning.bco import (
     train_bco,
     train_inverse_dynamics,
 )
-from learning.config import TrainConfig
-from learning.demos import ActionSpec, Demonstrations
-from learning.envs import action_spec
-from learning.experts import get_expert
-from learning.rollout import collect, evaluate
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.envs.experts import get_expert
+from learning.envs.registry import action_spec
+from learning.envs.rollout import collect, evaluate
+from learning.train.config import TrainConfig
 
 CARTPOLE = "CartPole-v1"
 PENDULUM = "Pendulum-v1"

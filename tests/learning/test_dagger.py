@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from learning.bc import train_bc
-from learning.config import TrainConfig
-from learning.dagger import MixturePolicy, aggregate, relabel, train_dagger
-from learning.demos import ActionSpec
-from learning.experts import get_expert
-from learning.rollout import collect, evaluate
+from learning.algos.bc import train_bc
+from learning.algos.dagger import MixturePolicy, aggregate, relabel, train_dagger
+from learning.data.demonstrations import ActionSpec
+from learning.envs.experts import get_expert
+from learning.envs.rollout import collect, evaluate
+from learning.train.config import TrainConfig
 
 CARTPOLE = "CartPole-v1"
 PENDULUM = "Pendulum-v1"

@@ -9,19 +9,18 @@ import h5py
 import numpy as np
 import pytest
 
-from learning import formats
-from learning.data import (
-    DataError,
+from learning.data import formats
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.data.detect import detect_format
+from learning.data.formats import DataError
+from learning.data.loading import (
     demonstrations_from_episodes,
-    describe,
-    detect_format,
     load_demonstrations,
     save_canonical,
-    validate_against_env,
     validate_goal_dims,
-    warnings,
 )
-from learning.demos import ActionSpec, Demonstrations
+from learning.data.quality import describe, warnings
+from learning.envs.compatibility import validate_against_env
 
 RNG = np.random.default_rng(0)
 

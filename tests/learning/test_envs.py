@@ -2,8 +2,8 @@
 
 import pytest
 
-from learning.demos import ActionSpec
-from learning.envs import (
+from learning.data.demonstrations import ActionSpec
+from learning.envs.registry import (
     CANDIDATE_ENV_IDS,
     SUCCESS_RULES,
     UnknownEnvError,

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from learning.envs import action_spec, make_env
-from learning.experts import NoExpertError, dlqr, get_expert, has_expert, mujoco_linearization
-from learning.rollout import evaluate
+from learning.envs.experts import NoExpertError, dlqr, get_expert, has_expert, mujoco_linearization
+from learning.envs.registry import action_spec, make_env
+from learning.envs.rollout import evaluate
 
 MARKS = {
     # env id: mean return over 20 episodes (seeds 0..19) the expert must reach

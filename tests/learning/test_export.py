@@ -5,7 +5,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from learning.export import to_onnx
+from learning.serving.export import to_onnx
 from tests.learning.test_policy import trained
 
 CASES = [

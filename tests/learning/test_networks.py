@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from learning.demos import ActionSpec
-from learning.networks import EnsembleMLP, PolicyNetwork, reduce_ensemble
+from learning.data.demonstrations import ActionSpec
+from learning.models.mlp import EnsembleMLP, PolicyNetwork, reduce_ensemble
 
 
 def make_mlp(members=3, in_dim=5, out_dim=4, hidden=(8, 6), activation="relu", seed=0):

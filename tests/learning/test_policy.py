@@ -7,9 +7,9 @@ import pytest
 import safetensors.torch
 import torch
 
-from learning.bc import train_bc
-from learning.config import TrainConfig
-from learning.policy import Policy
+from learning.algos.bc import train_bc
+from learning.serving.policy import Policy
+from learning.train.config import TrainConfig
 from tests.learning.test_bc import make_demos
 
 KINDS = ["continuous", "discrete"]

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from learning.demos import Demonstrations
-from learning.envs import SUCCESS_RULES, UnknownEnvError, action_spec
-from learning.experts import get_expert
-from learning.rollout import (
+from learning.data.demonstrations import Demonstrations
+from learning.envs.experts import get_expert
+from learning.envs.registry import SUCCESS_RULES, UnknownEnvError, action_spec
+from learning.envs.rollout import (
     Episode,
     EvalResult,
     _success,

@@ -21,14 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from learning.bc import EpochMetrics, TrainResult, TrainState, train_bc
-from learning.config import TrainConfig
-from learning.demos import ActionSpec, Demonstrations
-from learning.envs import action_spec, check_env_id
-from learning.experts import Expert, get_expert, has_expert
-from learning.interactive import aggregate, check_counts, check_observations
-from learning.policy import Policy
-from learning.rollout import collect
+from learning.algos.bc import EpochMetrics, TrainResult, TrainState, train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.envs.experts import Expert, get_expert, has_expert
+from learning.envs.interactive import aggregate, check_counts, check_observations
+from learning.envs.registry import action_spec, check_env_id
+from learning.envs.rollout import collect
+from learning.serving.policy import Policy
+from learning.train.config import TrainConfig
 
 ROLLOUT_SEED_OFFSET = 10_000
 """Rollout episodes reset with seeds from ``seed + ROLLOUT_SEED_OFFSET`` on, so DAgger does

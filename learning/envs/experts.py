@@ -18,7 +18,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from learning.envs import make_env
+from learning.envs.registry import make_env
 
 
 class NoExpertError(ValueError):

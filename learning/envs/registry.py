@@ -15,7 +15,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from learning.demos import ActionSpec
+from learning.data.demonstrations import ActionSpec
 
 _log = logging.getLogger(__name__)
 
@@ -175,7 +175,7 @@ def _bounds(values: np.ndarray) -> list[float | None] | None:
 
 @functools.cache
 def _description(env_id: str) -> dict:
-    from learning.experts import has_expert  # here: experts build their envs with make_env
+    from learning.envs.experts import has_expert  # here: experts build their envs with make_env
 
     env = make_env(env_id)
     try:

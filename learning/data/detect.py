@@ -6,8 +6,8 @@ import codecs
 from pathlib import Path
 from typing import IO
 
-from learning.formats import DataError, open_binary
-from learning.hdf5 import hdf5_layout
+from learning.data.formats import DataError, open_binary
+from learning.data.hdf5 import hdf5_layout
 
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _FORMAT_HINTS = (

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from learning.demos import Demonstrations
-from learning.formats import DataError, build_demonstrations, check_numeric, open_binary
+from learning.data.demonstrations import Demonstrations
+from learning.data.formats import DataError, build_demonstrations, check_numeric, open_binary
 
 JSON_EPISODE_FIELDS = ("observations", "actions", "rewards", "terminals", "truncations")
 """Keys a JSON episode may hold; any other key is refused (it is usually a typo)."""

@@ -17,8 +17,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from learning.config import ACTIVATIONS
-from learning.demos import ActionSpec
+from learning.data.demonstrations import ActionSpec
+from learning.train.config import ACTIVATIONS
 
 _aten = torch.ops.aten
 

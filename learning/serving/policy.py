@@ -12,9 +12,9 @@ import safetensors.torch
 import torch
 from safetensors import SafetensorError
 
-from learning.config import ACTIVATIONS, MAX_ENSEMBLE_SIZE
-from learning.demos import ActionSpec
-from learning.networks import PolicyNetwork, reduce_ensemble
+from learning.data.demonstrations import ActionSpec
+from learning.models.mlp import PolicyNetwork, reduce_ensemble
+from learning.train.config import ACTIVATIONS, MAX_ENSEMBLE_SIZE
 
 FORMAT = "bcserve-policy"
 FORMAT_VERSION = 1

@@ -8,8 +8,8 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-from learning.networks import PolicyNetwork, reduce_ensemble
-from learning.policy import Policy
+from learning.models.mlp import PolicyNetwork, reduce_ensemble
+from learning.serving.policy import Policy
 
 OPSET = 17
 

@@ -19,8 +19,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from learning.demos import Demonstrations
-from learning.formats import (
+from learning.data.demonstrations import Demonstrations
+from learning.data.formats import (
     DataError,
     build_demonstrations,
     check_finite,

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from learning.demos import Demonstrations
-from learning.envs import describe_env
+from learning.data.demonstrations import Demonstrations
+from learning.envs.registry import describe_env
 
 
 def check_counts(**counts: int) -> None:

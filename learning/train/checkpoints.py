@@ -3,7 +3,7 @@
 A checkpoint is one safetensors file: the trainer's tensors (weights, best weights, AdamW
 moments and step, RNG state) plus JSON metadata holding the loop's plain state and the
 fingerprint of the config and data it belongs to, so it resumes only the same training.
-Which tensors and state a trainer saves is the trainer's business (``learning.bc``).
+Which tensors and state a trainer saves is the trainer's business (``learning.algos.bc``).
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ import numpy as np
 import safetensors.torch
 from torch import Tensor
 
-from learning.config import TrainConfig
-from learning.demos import Demonstrations
-from learning.policy import load_safetensors, safetensors_metadata
+from learning.data.demonstrations import Demonstrations
+from learning.serving.policy import load_safetensors, safetensors_metadata
+from learning.train.config import TrainConfig
 
 CHECKPOINT_FORMAT = "bcserve-train-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -1,10 +1,10 @@
 """Behavioural cloning: supervised training of an (ensemble) policy on demonstrations.
 
 ``train_bc`` prepares the data once (episode split, hindsight goals, normalisation,
-augmentation: ``learning.bc_data``) as whole-dataset tensors, then runs ``_Trainer``:
+augmentation: ``learning.train.preparation``) as whole-dataset tensors, then runs ``_Trainer``:
 batches are slices of a per-epoch gathered permutation (or one bootstrap draw per member),
 the backward pass is ``EnsembleMLP.backward`` (no autograd) and the update is one fused
-AdamW call. Checkpoints are written and read by ``learning.bc_checkpoint``.
+AdamW call. Checkpoints are written and read by ``learning.train.checkpoints``.
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ from dataclasses import asdict, dataclass, replace
 import torch
 from torch import Tensor
 
-from learning import bc_checkpoint
-from learning.bc_data import TrainingData, check_inputs, prepare
-from learning.config import TrainConfig
-from learning.demos import Demonstrations
-from learning.networks import PolicyNetwork
-from learning.policy import Policy
+from learning.data.demonstrations import Demonstrations
+from learning.models.mlp import PolicyNetwork
+from learning.serving.policy import Policy
+from learning.train import checkpoints
+from learning.train.config import TrainConfig
+from learning.train.preparation import TrainingData, check_inputs, prepare
 
 GATHER_BLOCK_FLOATS = 1 << 23
 """Training rows are gathered in blocks of at most this many floats (32 MiB) per member set."""
@@ -121,7 +121,7 @@ def train_bc(
     goal_dims = check_inputs(config, demos, goal_dims)
     generator = torch.Generator().manual_seed(config.seed)
     spec, network, data = prepare(config, demos, goal_dims, generator)
-    fingerprint = bc_checkpoint.training_fingerprint(config, demos, goal_dims)
+    fingerprint = checkpoints.training_fingerprint(config, demos, goal_dims)
     trainer = _Trainer(config, network, data, generator, fingerprint)
     if resume is not None:
         trainer.restore(resume)
@@ -415,10 +415,10 @@ class _Trainer:
             "history": self.history,
             "notes": self.notes,
         }
-        return bc_checkpoint.encode(tensors, state, self.fingerprint)
+        return checkpoints.encode(tensors, state, self.fingerprint)
 
     def restore(self, data: bytes) -> None:
-        tensors, state = bc_checkpoint.decode(data, self.fingerprint)
+        tensors, state = checkpoints.decode(data, self.fingerprint)
         try:
             with torch.no_grad():
                 for name, p, b, m, v in zip(

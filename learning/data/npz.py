@@ -15,8 +15,8 @@ from typing import IO
 
 import numpy as np
 
-from learning.demos import Demonstrations
-from learning.formats import (
+from learning.data.demonstrations import Demonstrations
+from learning.data.formats import (
     CHUNK_BYTES,
     DataError,
     build_demonstrations,

@@ -23,9 +23,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from learning.demos import ActionSpec, Demonstrations
-from learning.envs import SUCCESS_RULES, action_spec, check_env_id, make_env
-from learning.experts import Expert
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.envs.experts import Expert
+from learning.envs.registry import SUCCESS_RULES, action_spec, check_env_id, make_env
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 """Batched policy: observations (B, obs_dim) float32 -> (B,) int or (B, act_dim) float."""

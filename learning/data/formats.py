@@ -2,8 +2,8 @@
 value checks, and :func:`build_demonstrations`, which validates flat arrays into
 :class:`Demonstrations`.
 
-The readers build on this module: :mod:`learning.npz`, :mod:`learning.hdf5` (Minari and
-robomimic) and :mod:`learning.jsonl`; :mod:`learning.detect` names a file's format.
+The readers build on this module: :mod:`learning.data.npz`, :mod:`learning.data.hdf5` (Minari and
+robomimic) and :mod:`learning.data.jsonl`; :mod:`learning.data.detect` names a file's format.
 Each reader turns a file into :class:`Demonstrations` or raises :class:`DataError`.
 
 Large arrays are decoded in chunks straight into their final dtype (float32 / int64), so
@@ -18,7 +18,7 @@ from typing import IO
 
 import numpy as np
 
-from learning.demos import ActionSpec, Demonstrations
+from learning.data.demonstrations import ActionSpec, Demonstrations
 
 MAX_OBSERVATION_DIM = 65_536
 """Widest accepted (flattened) observation: two 84x84x3 camera images fit."""

@@ -2,7 +2,7 @@
 
 ``prepare`` runs once per training: the episode train/validation split, hindsight goals,
 the normalisation statistics (computed on the training rows only and written into the
-network's buffers), and the augmentation's noisy copies. The trainer in ``learning.bc``
+network's buffers), and the augmentation's noisy copies. The trainer in ``learning.algos.bc``
 only ever sees the resulting ``TrainingData``.
 """
 
@@ -15,10 +15,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from learning.config import TrainConfig
-from learning.demos import ActionSpec, Demonstrations
-from learning.networks import PolicyNetwork
-from learning.policy import PolicySpec
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.models.mlp import PolicyNetwork
+from learning.serving.policy import PolicySpec
+from learning.train.config import TrainConfig
 
 
 @dataclass(frozen=True)

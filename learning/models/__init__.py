@@ -1,0 +1,1 @@
+"""Policy networks, one module per family (``mlp``)."""

@@ -1,0 +1,1 @@
+"""Trained policies: ``policy`` (``Policy``: load, predict) and ``export`` (ONNX)."""

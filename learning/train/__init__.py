@@ -1,0 +1,3 @@
+"""Training: ``config`` (TrainConfig, presets), ``preparation`` (split, normalise, tensors)
+and ``checkpoints`` (resumable training state).
+"""
