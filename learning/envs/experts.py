@@ -275,6 +275,9 @@ class ReacherIK(Expert):
     """Seconds of the current joint velocity added before measuring those distances."""
     wrap_taper: float = 0.5
     """Width (rad) below +-pi over which the shoulder error tapers to zero."""
+    branch: str = "blend"
+    """``blend`` (the default expert) or ``up``/``down``: follow that IK solution only, as one
+    mode of a bimodal demonstrator does (``learning.envs.demonstrators``)."""
     env_id: str = "Reacher-v5"
 
     def act(self, observations: np.ndarray) -> np.ndarray:
@@ -292,6 +295,8 @@ class ReacherIK(Expert):
             errors.append(error)  # (B, 2)
         # softmin weight of elbow up: sigmoid((d_down - d_up) / T), written with tanh
         up = 0.5 + 0.5 * np.tanh((distances[1] - distances[0]) / (2 * self.branch_temperature))  # (B,)
+        if self.branch != "blend":
+            up = np.full_like(up, 1.0 if self.branch == "up" else 0.0)
         error = up[:, None] * errors[0] + (1.0 - up[:, None]) * errors[1]
         torque = self.kp * error - self.kd * obs[:, 6:8]  # (B, 2)
         return np.clip(torque, self.low, self.high).astype(np.float32)

@@ -35,6 +35,15 @@ _EpisodePolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(observations (n, obs_dim), episode indices (n,)) -> actions."""
 
 
+def episode_policy(act: Any) -> _EpisodePolicy:
+    """``act.act_episodes`` for a policy that keeps per-episode state (a demonstrator, a
+    chunk executor), else ``act`` called with the observations only."""
+    act_episodes = getattr(act, "act_episodes", None)
+    if act_episodes is not None:
+        return act_episodes  # type: ignore[no-any-return]
+    return lambda obs, _ids: act(obs)
+
+
 @dataclass(frozen=True)
 class Episode:
     """One finished episode's transitions."""
@@ -103,7 +112,7 @@ class EvalResult:
 
 
 def evaluate(
-    act: ActFn,
+    act: ActFn | Any,
     env_id: str,
     *,
     episodes: int,
@@ -115,8 +124,9 @@ def evaluate(
     """Roll ``act`` out for ``episodes`` episodes; episode i resets with seed ``seed + i``.
 
     ``max_steps`` caps each episode (a truncation); it never extends the env's time limit.
+    ``act`` may instead have ``act_episodes(observations, episode_ids)`` (``episode_policy``).
     """
-    return _score(lambda obs, _ids: act(obs), env_id, episodes, seed, max_steps, num_envs, on_progress)
+    return _score(episode_policy(act), env_id, episodes, seed, max_steps, num_envs, on_progress)
 
 
 def random_baseline(
@@ -153,7 +163,7 @@ def normalized_score(policy_return: float, random_return: float, expert_return: 
 
 
 def collect(
-    expert_or_act: Expert | ActFn,
+    expert_or_act: Expert | ActFn | Any,
     env_id: str,
     *,
     episodes: int,
@@ -162,7 +172,10 @@ def collect(
     num_envs: int = 8,
     on_progress: ProgressFn | None = None,
 ) -> Demonstrations:
-    """Demonstrations of ``expert_or_act`` on the seeds ``evaluate`` uses, with rewards."""
+    """Demonstrations of ``expert_or_act`` on the seeds ``evaluate`` uses, with rewards.
+
+    An episodic demonstrator (``act_episodes``, ``learning.envs.demonstrators``) is used per episode.
+    """
     _check_positive(episodes=episodes)
     finished: list[Episode | None] = [None] * episodes
 
@@ -170,7 +183,7 @@ def collect(
         finished[episode.index] = episode
 
     run_episodes(
-        lambda obs, _ids: expert_or_act(obs),  # an Expert is a batched act function too
+        episode_policy(expert_or_act),  # an Expert is a batched act function too
         env_id,
         episodes=episodes,
         seed=seed,
