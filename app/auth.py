@@ -4,14 +4,24 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+from typing import Annotated
 
-from fastapi import Request
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import select
 
 from app.db.models import ApiKeyRow
 from app.errors import Forbidden, Unauthorized
 
 READ_ONLY_WRITES = {("POST", "/v1/predict")}
+BEARER = HTTPBearer(
+    auto_error=False,
+    scheme_name="bearer",
+    description="An API key from BCSERVE_API_KEYS or `bcserve keys add`: "
+    "read-only keys may read and predict, admin keys may also write.",
+)
+"""Declares the bearer scheme in OpenAPI on every route that needs a key (the docs' Authorize)."""
+BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]
 
 
 def hash_key(key: str) -> str:
@@ -37,7 +47,7 @@ def auth_enabled(request: Request) -> bool:
     return request.app.state.auth_enabled
 
 
-def require_key(request: Request) -> None:
+def require_key(request: Request, _declared: BearerDep = None) -> None:
     """Router dependency for /v1: no-op without keys configured."""
     if not auth_enabled(request):
         return

@@ -14,6 +14,7 @@ from app.auth import require_key
 from app.config import Settings, get_settings
 from app.db.migrate import schema_problem
 from app.db.session import make_engine, make_sessionmaker
+from app.docs import install_docs
 from app.errors import install_handlers
 from app.observability import install_metrics
 from app.queue import make_celery
@@ -48,6 +49,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         description="Behavioral Cloning as a service: demonstrations in, evaluated policies out.",
         lifespan=lifespan,
+        docs_url=None,  # install_docs serves them from local assets
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.auth_enabled = bool(settings.parsed_api_keys())
@@ -60,6 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     install_handlers(app)
     install_metrics(app)
+    install_docs(app)
     app.include_router(health.router)
     v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)])
     v1.include_router(evaluations.router)  # before datasets: /datasets/collect

@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Dataset
 from app.deps import SessionDep, SettingsDep, StoreDep
+from app.docs import body_schema
 from app.errors import InvalidInput, Unavailable, UnsupportedMediaType
 from app.schemas.datasets import DatasetCreate, DatasetDeleted, DatasetPublic, DatasetsPublic
 from app.services import datasets as service
@@ -38,7 +39,7 @@ UPLOAD_DOC = {
                     },
                 }
             },
-            "application/json": {"schema": DatasetCreate.model_json_schema()},
+            "application/json": {"schema": body_schema(DatasetCreate)},
         },
     }
 }

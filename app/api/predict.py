@@ -16,8 +16,9 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from app.db.models import PolicyVersion
+from app.docs import body_schema
 from app.errors import InvalidInput
-from app.schemas.policies import PredictRequest
+from app.schemas.policies import PREDICT_EXAMPLES, PredictRequest
 from app.services.policies import resolve_version
 from learning.serving.policy import Prediction
 
@@ -94,8 +95,22 @@ def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
     return answer
 
 
-@router.post("/predict", openapi_extra={"requestBody": {
-    "required": True, "content": {"application/json": {"schema": PredictRequest.model_json_schema()}},
+PROBLEM = {"application/problem+json": {"schema": {"type": "object"}}}
+PREDICT_RESPONSES: dict = {
+    200: {"description": "Actions for the observations", "content": {"application/json": {"example": {
+        "policy": "cartpole", "version": 1, "actions": [1, 0],
+        "uncertainty": {"probabilities": [[0.1, 0.9], [0.8, 0.2]], "entropy": [0.33, 0.5],
+                        "agreement": [1.0, 1.0]},
+    }}}},
+    404: {"description": "Unknown policy, version or alias", "content": PROBLEM},
+    422: {"description": "Bad body: wrong observation length, NaN, batch over the limit", "content": PROBLEM},
+}
+
+
+@router.post("/predict", responses=PREDICT_RESPONSES, openapi_extra={"requestBody": {
+    "required": True, "content": {"application/json": {
+        "schema": body_schema(PredictRequest), "examples": PREDICT_EXAMPLES,
+    }},
 }})
 async def predict(request: Request) -> Response:
     """Ensembles answer from one batched forward pass over all members."""

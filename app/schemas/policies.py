@@ -79,15 +79,38 @@ class AliasPublic(BaseModel):
     version: int
 
 
+PREDICT_EXAMPLES: dict[str, Any] = {
+    "one observation": {
+        "summary": "One CartPole-v1 observation, the policy's production version (else latest)",
+        "value": {"policy": "cartpole", "observation": [0.02, -0.01, 0.03, 0.01]},
+    },
+    "a batch at a version": {
+        "summary": "A batch of observations at version 1, with ensemble uncertainty",
+        "value": {
+            "policy": "cartpole",
+            "version": 1,
+            "observations": [[0.02, -0.01, 0.03, 0.01], [-0.05, 0.2, -0.04, -0.3]],
+            "return_uncertainty": True,
+        },
+    },
+}
+
+
 class PredictRequest(BaseModel):
-    policy: str
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [example["value"] for example in PREDICT_EXAMPLES.values()]}
+    )
+
+    policy: str = Field(description="Policy name.")
     version: int | str | None = Field(
         default=None, description="A version number or an alias; default production, else latest."
     )
-    observation: list[float] | None = None
-    observations: list[list[float]] | None = None
-    goal: list[float] | None = None
-    goals: list[list[float]] | None = None
+    observation: list[float] | None = Field(default=None, description="One observation (obs_dim,).")
+    observations: list[list[float]] | None = Field(
+        default=None, description="A batch of observations (B, obs_dim): the normal case for rollouts."
+    )
+    goal: list[float] | None = Field(default=None, description="Goal-conditioned policies: one goal.")
+    goals: list[list[float]] | None = Field(default=None, description="One goal per observation.")
     return_uncertainty: bool | None = Field(
         default=None, description="Default: true for ensembles, false for single policies."
     )

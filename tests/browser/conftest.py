@@ -132,12 +132,15 @@ def screenshots_dir() -> Path:
 
 @pytest.fixture
 def screenshot(page, screenshots_dir, request) -> Callable[[str], Path]:
-    """``screenshot("name")`` saves the whole page as ``<test>-<name>.png`` and returns its path."""
+    """``screenshot("name")`` saves the page as ``<test>-<name>.png`` and returns its path.
 
-    def take(name: str) -> Path:
+    ``full_page=False`` keeps only the viewport (what a person sees after scrolling there).
+    """
+
+    def take(name: str, *, full_page: bool = True) -> Path:
         stem = re.sub(r"[^\w.-]+", "-", f"{request.node.name}-{name}").strip("-")
         path = screenshots_dir / f"{stem}.png"
-        page.screenshot(path=str(path), full_page=True)
+        page.screenshot(path=str(path), full_page=full_page)
         return path
 
     return take
