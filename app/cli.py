@@ -181,7 +181,7 @@ def up(
     children += [subprocess.Popen(worker_command(1), env=env) for _ in range(workers)]
     if signalled:
         stop()
-    typer.echo(f"bcserve: API on http://{host}:{port} (docs at /docs), {workers} worker(s)")
+    typer.echo(f"bcserve: dashboard on http://{host}:{port}/ (API docs at /docs), {workers} worker(s)")
     names = ["the API"] + [f"worker {i + 1}" for i in range(workers)]
     exited: list[str] = []
     try:

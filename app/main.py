@@ -12,6 +12,7 @@ from fastapi import APIRouter, Depends, FastAPI
 from app.api import datasets, evaluations, health, jobs, policies, predict, training
 from app.auth import require_key
 from app.config import Settings, get_settings
+from app.dashboard.routes import install_dashboard
 from app.db.migrate import schema_problem
 from app.db.session import make_engine, make_sessionmaker
 from app.docs import install_docs
@@ -73,4 +74,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     v1.include_router(policies.router)
     v1.include_router(predict.router)
     app.include_router(v1)
+    install_dashboard(app)
     return app
