@@ -72,8 +72,11 @@ def test_upload_train_watch_promote_rollback_evaluate(page, service, screenshot,
     dataset_id = page.url.rsplit("/", 1)[1]
     expect(page.locator("#dataset-name")).to_have_text("walk-demos")
     expect(page.locator("#dataset-facts")).to_contain_text("720")  # transitions
-    expect(page.locator("#dataset-warnings li").first).to_be_visible()  # 12 demos: too few
+    expect(page.locator("#dataset-warnings li").first).to_be_visible()  # e.g. no rewards
     screenshot("1-dataset")
+    with page.expect_download() as download:
+        page.click("#download")
+    assert download.value.path().read_bytes() == demos.read_bytes()  # with the key, as uploaded
 
     # train, and watch it run without reloading
     page.fill("#train-form input[name=policy_name]", "walker")
@@ -150,6 +153,21 @@ def test_upload_train_watch_promote_rollback_evaluate(page, service, screenshot,
     assert uncaught(page_errors) == []
 
 
+def test_collect_demonstrations_from_the_environments_page(page, service, screenshot):
+    sign_in(page, service, path="/ui/envs")
+    collect = page.locator("#collect-form")
+    collect.locator("select[name=env_id]").select_option("CartPole-v1")
+    collect.locator("input[name=name]").fill("expert-cartpole")
+    collect.locator("input[name=episodes]").fill("2")
+    collect.locator("button[type=submit]").click()
+    page.wait_for_url(re.compile(r"/ui/jobs/[0-9a-f]{32}$"))
+    wait_job(page)
+    page.click("#result a")
+    expect(page.locator("#dataset-name")).to_have_text("expert-cartpole")
+    expect(page.locator("#dataset-facts")).to_contain_text(re.compile(r"Episode return\s*\d"))  # with rewards
+    screenshot("collected")
+
+
 def test_bad_form_values_get_the_apis_reason(page, service, screenshot, page_errors, tmp_path):
     sign_in(page, service, path="/ui/envs")
     collect = page.locator("#collect-form")
@@ -214,3 +232,30 @@ def test_cancel_a_running_job_from_the_list(page, service, screenshot):
     expect(page.locator(f'#jobs-table tr[data-job="{job["id"]}"]')).to_have_attribute(
         "data-status", "cancelled", timeout=60_000)
     screenshot("cancelled")
+
+
+def test_failed_job_shows_its_error_not_a_trace(page, service, screenshot):
+    """A job that fails in the worker (its policy's weights vanished) shows the readable reason."""
+    from sqlalchemy import create_engine, select
+
+    from app.db.models import PolicyVersion
+
+    engine = create_engine(service.env["BCSERVE_DATABASE_URL"])
+    with engine.connect() as conn:
+        newest = select(PolicyVersion.policy_name, PolicyVersion.version, PolicyVersion.weights_sha256)
+        row = conn.execute(newest.order_by(PolicyVersion.id.desc())).first()
+    engine.dispose()
+    if row is None:
+        pytest.skip("needs the walk-through's policy")
+    name, version, sha = row
+    (service.directory / "var" / "artifacts" / sha[:2] / sha[2:4] / sha).unlink()
+    with api(service) as client:
+        job = client.post("/v1/evaluations", json={"policy": name, "version": version, "episodes": 2,
+                                                   "env_id": "CartPole-v1"}).json()
+    sign_in(page, service, path=f"/ui/jobs/{job['id']}")
+    wait_job(page, "failed")
+    error = page.locator("#job-error")
+    expect(error).to_be_visible()
+    assert error.inner_text().strip() and "Traceback" not in error.inner_text()
+    expect(page.locator("#cancel")).to_be_hidden()
+    screenshot("failed")

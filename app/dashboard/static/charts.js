@@ -95,6 +95,6 @@ export function histogram(values, { xLabel = "episode return", title = "" } = {}
   });
   const mean = values.reduce((a, b) => a + b, 0) / values.length;
   svg.append(s("line", { x1: x(mean), x2: x(mean), y1: M.top, y2: H - M.bottom, class: "mark" }));
-  svg.append(s("text", { x: x(mean) + 4, y: M.top + 10, class: "legend" }, `mean ${label(mean)}`));
+  svg.append(s("text", { x: x(mean), y: M.top - 4, "text-anchor": "middle", class: "legend" }, `mean ${label(mean)}`));
   return svg;
 }
