@@ -20,7 +20,7 @@ from app.docs import body_schema
 from app.errors import InvalidInput
 from app.schemas.policies import PREDICT_EXAMPLES, PredictRequest
 from app.services.policies import resolve_version
-from learning.serving.policy import Prediction
+from learning.models.base import Prediction
 
 router = APIRouter(tags=["predict"])
 DUMPS = orjson.OPT_SERIALIZE_NUMPY

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from learning.data.demonstrations import Demonstrations
-from learning.models.mlp import PolicyNetwork
+from learning.models.mlp import MLPPolicy
 from learning.serving.policy import Policy
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
@@ -121,6 +121,7 @@ def train_bc(
     goal_dims = check_inputs(config, demos, goal_dims)
     generator = torch.Generator().manual_seed(config.seed)
     spec, network, data = prepare(config, demos, goal_dims, generator)
+    assert isinstance(network, MLPPolicy)
     fingerprint = checkpoints.training_fingerprint(config, demos, goal_dims)
     trainer = _Trainer(config, network, data, generator, fingerprint)
     if resume is not None:
@@ -148,7 +149,7 @@ class _Trainer:
     def __init__(
         self,
         config: TrainConfig,
-        network: PolicyNetwork,
+        network: MLPPolicy,
         data: TrainingData,
         generator: torch.Generator,
         fingerprint: str,
@@ -309,7 +310,7 @@ class _Trainer:
             if reg:
                 grad.add_(z, alpha=2 * reg / width)
             return grad.mul_(1.0 / batch)
-        s, ds_dz = self.network.standardized_actions(z)
+        s, ds_dz = self.network.normalizer.standardized(z)
         err = s - y  # (E, B, A)
         flat = err.view(-1)
         losses.append(torch.dot(flat, flat))
@@ -340,7 +341,7 @@ class _Trainer:
                 loss -= logp.gather(-1, target).sum(dtype=torch.float64)
                 correct += (z.argmax(dim=-1) == yb).sum()
             else:
-                s, _ = self.network.standardized_actions(z)
+                s, _ = self.network.normalizer.standardized(z)
                 loss += (s - yb).square().sum(dtype=torch.float64) / z.shape[2]
         return loss, correct
 
@@ -359,7 +360,7 @@ class _Trainer:
             stats.extend(t.double() for t in self._evaluate())
         values = torch.stack(stats).tolist()  # the epoch's single sync
         train_rows = steps * self.batch * members
-        train_loss = values[0] / (train_rows * (1 if discrete else self.network.output_dim))
+        train_loss = values[0] / (train_rows * (1 if discrete else self.network.normalizer.output_dim))
         if not math.isfinite(train_loss):
             raise FloatingPointError(
                 f"training diverged: loss {train_loss} at epoch {self.epoch}; try a lower lr"

@@ -1,4 +1,4 @@
-"""Networks: a batched ensemble MLP and the policy network around it (normalisation, head).
+"""The ``mlp`` family: a batched ensemble MLP and the policy model around it.
 
 An ensemble of E MLPs is one module whose weights are stacked along a leading member axis
 and evaluated with one ``baddbmm`` per layer. Training does not use autograd: an MLP's
@@ -11,14 +11,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from itertools import pairwise
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-from learning.data.demonstrations import ActionSpec
-from learning.train.config import ACTIVATIONS
+from learning.models.base import FamilyConfig, PolicyModel
+from learning.models.normalizer import Normalizer
+
+if TYPE_CHECKING:
+    from learning.serving.policy import PolicySpec
+    from learning.train.config import TrainConfig
+
+ACTIVATIONS: tuple[str, ...] = ("relu", "tanh", "elu")
+"""Hidden-layer non-linearities."""
 
 _aten = torch.ops.aten
 
@@ -168,105 +176,64 @@ class Operands(NamedTuple):
     """(E, out, in) per layer: the right operand of the input-gradient ``bmm``."""
 
 
-class PolicyNetwork(nn.Module):
+@dataclass(frozen=True)
+class MLPConfig(FamilyConfig):
+    """The ``mlp`` family has no options of its own: its sizes are the common ``hidden_dims``,
+    ``activation`` and ``ensemble_size``; its loss options the common ``dropout`` and
+    ``action_reg_coef``."""
+
+
+class MLPPolicy(PolicyModel):
     """Observation (+ goal) -> per-member actions (continuous) or logits (discrete).
 
-    Inside: the kept-observation index (``observation_mask`` removed), the goal indices,
-    input standardisation, the ``EnsembleMLP``, and for continuous actions the
-    de-standardisation of outputs or the tanh squashing into [low, high].
+    The shared ``Normalizer`` in front, an ``EnsembleMLP`` behind it, and for continuous
+    actions the de-standardisation of outputs or the tanh squashing into [low, high].
+    Loss: MSE on standardised actions, or cross-entropy; ``action_reg_coef`` adds
+    coef * mean(prediction^2) (standardised actions, or logits).
     """
 
-    observation_index: Tensor  # (kept,) int64
-    goal_index: Tensor  # (goal_dim,) int64
-    input_mean: Tensor  # (input_dim,)
-    input_std: Tensor  # (input_dim,)
-    action_mean: Tensor  # (act_dim,), continuous only
-    action_std: Tensor  # (act_dim,), continuous only
-    action_low: Tensor  # (act_dim,), bounded only
-    action_high: Tensor  # (act_dim,), bounded only
+    exports_onnx = True
 
     def __init__(
-        self,
-        *,
-        observation_dim: int,
-        action: ActionSpec,
-        hidden_dims: Sequence[int],
-        activation: str = "relu",
-        ensemble_size: int = 1,
-        goal_dims: Sequence[int] = (),
-        observation_mask: Sequence[int] = (),
-        bound_actions: bool = False,
-        generator: torch.Generator | None = None,
+        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
     ) -> None:
-        super().__init__()
-        if action.type not in ("continuous", "discrete"):
-            raise ValueError(f"action.type: must be continuous | discrete, got {action.type!r}")
-        self.discrete = action.type == "discrete"
-        self.bounded = bound_actions and not self.discrete
-        masked = set(observation_mask)
-        kept = [i for i in range(observation_dim) if i not in masked]
-        self.register_buffer("observation_index", torch.tensor(kept, dtype=torch.int64))
-        self.register_buffer("goal_index", torch.tensor(list(goal_dims), dtype=torch.int64))
-        self.goal_dim = len(goal_dims)
-        self.input_dim = len(kept) + self.goal_dim
-        self.output_dim = int(action.num_actions or 0) if self.discrete else action.dim
-        if self.input_dim < 1 or self.output_dim < 1:
-            raise ValueError("observation_mask: no input features left, or no action outputs")
-        self.register_buffer("input_mean", torch.zeros(self.input_dim))
-        self.register_buffer("input_std", torch.ones(self.input_dim))
-        if not self.discrete:
-            self.register_buffer("action_mean", torch.zeros(self.output_dim))
-            self.register_buffer("action_std", torch.ones(self.output_dim))
-        if self.bounded:
-            self.register_buffer("action_low", torch.tensor(action.low, dtype=torch.float32))
-            self.register_buffer("action_high", torch.tensor(action.high, dtype=torch.float32))
+        super().__init__(spec, train=train, generator=generator)
+        self.normalizer = Normalizer(
+            observation_dim=spec.observation_dim,
+            action=spec.action,
+            goal_dims=spec.goal_dims,
+            observation_mask=spec.observation_mask,
+            bound_actions=spec.bound_actions,
+        )
         self.mlp = EnsembleMLP(
-            ensemble_size=ensemble_size,
-            input_dim=self.input_dim,
-            output_dim=self.output_dim,
-            hidden_dims=hidden_dims,
-            activation=activation,
+            ensemble_size=spec.ensemble_size,
+            input_dim=self.normalizer.input_dim,
+            output_dim=self.normalizer.output_dim,
+            hidden_dims=spec.hidden_dims,
+            activation=spec.activation,
             generator=generator,
         )
 
-    @property
-    def goal_conditioned(self) -> bool:
-        return self.goal_dim > 0
-
-    def normalize_inputs(self, observations: Tensor, goals: Tensor | None = None) -> Tensor:
-        """(B, obs_dim) observations and (B, goal_dim) goals -> (B, input_dim) network input."""
-        x = observations.index_select(1, self.observation_index)  # (B, kept)
-        if self.goal_conditioned:
-            assert goals is not None, "goal-conditioned network needs goals"
-            x = torch.cat([x, goals], dim=1)  # (B, kept + goal_dim)
-        return (x - self.input_mean) / self.input_std
-
-    def standardized_actions(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Continuous head in standardised action units, for the loss.
-
-        Returns s (E, B, act_dim) and ds/dz (same shape) when actions are tanh-bounded,
-        else None (s is z itself).
-        """
-        if not self.bounded:
-            return z, None
-        half = (self.action_high - self.action_low) / (2 * self.action_std)  # (act_dim,)
-        offset = ((self.action_high + self.action_low) / 2 - self.action_mean) / self.action_std
-        t = torch.tanh(z)
-        return offset + half * t, half * (1 - t * t)
-
     def head(self, z: Tensor) -> Tensor:
         """Raw MLP output (E, B, out) -> actions in env units (continuous) or logits (discrete)."""
-        if self.discrete:
-            return z
-        if self.bounded:
-            mid = (self.action_high + self.action_low) / 2
-            half = (self.action_high - self.action_low) / 2
-            return mid + half * torch.tanh(z)
-        return z * self.action_std + self.action_mean
+        return z if self.discrete else self.normalizer.to_env(z)
 
     def forward(self, observations: Tensor, goals: Tensor | None = None) -> Tensor:
         """(B, obs_dim) [+ (B, goal_dim)] -> (E, B, act_dim) actions or (E, B, num_actions) logits."""
-        return self.head(self.mlp(self.normalize_inputs(observations, goals)))
+        return self.head(self.mlp(self.normalizer.inputs(observations, goals)))
+
+    def serve(
+        self,
+        observations: Tensor,
+        goals: Tensor | None = None,
+        history: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        return reduce_ensemble(self(observations, goals), self.discrete)
+
+    def load_v1_state(self, tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Version 1 kept the normaliser's buffers at the top level, next to ``mlp.*``."""
+        return {(k if k.startswith("mlp.") else f"normalizer.{k}"): v for k, v in tensors.items()}
 
 
 def reduce_ensemble(out: Tensor, discrete: bool) -> dict[str, Tensor]:

@@ -8,26 +8,22 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-from learning.models.mlp import PolicyNetwork, reduce_ensemble
+from learning.models.base import PolicyModel
 from learning.serving.policy import Policy
 
 OPSET = 17
 
 
 class _Served(nn.Module):
-    """observations [, goals] -> the named outputs of ``reduce_ensemble``, as a tuple."""
+    """observations [, goals] -> the named outputs of the model's ``serve``, as a tuple."""
 
-    def __init__(self, network: PolicyNetwork) -> None:
+    def __init__(self, model: PolicyModel, names: list[str]) -> None:
         super().__init__()
-        self.network = network
-        self.names = (
-            ["actions", "std"]
-            if not network.discrete
-            else ["actions", "probabilities", "entropy", "agreement"]
-        )
+        self.model = model
+        self.names = names
 
     def forward(self, observations: Tensor, goals: Tensor | None = None) -> tuple[Tensor, ...]:
-        out = reduce_ensemble(self.network(observations, goals), self.network.discrete)
+        out = self.model.serve(observations, goals)
         return tuple(out[name] for name in self.names)
 
 
@@ -40,13 +36,18 @@ def to_onnx(policy: Policy) -> bytes:
     axis is dynamic. Normalisation, the observation mask, every ensemble member and the
     ensemble reduction are inside the graph.
     """
-    served = _Served(policy.network).eval()
+    if not policy.model.exports_onnx:
+        raise ValueError(f"format: {policy.spec.policy_type} policies are offered as safetensors only")
     obs = torch.zeros(2, policy.spec.observation_dim)
     inputs: tuple[Tensor, ...] = (obs,)
     input_names = ["observations"]
     if policy.goal_conditioned:
         inputs += (torch.zeros(2, len(policy.spec.goal_dims)),)
         input_names.append("goals")
+    goals = inputs[1] if len(inputs) > 1 else None
+    with torch.no_grad():
+        names = list(policy.model.serve(obs, goals))
+    served = _Served(policy.model, names).eval()
     dynamic = {name: {0: "batch"} for name in input_names + served.names}
     buffer = io.BytesIO()
     # The TorchScript exporter (dynamo=False) needs no onnxscript; it warns that it is legacy.

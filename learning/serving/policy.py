@@ -5,19 +5,27 @@ from __future__ import annotations
 import json
 import struct
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import safetensors.torch
 import torch
 from safetensors import SafetensorError
 
+if TYPE_CHECKING:
+    from learning.train.config import TrainConfig
+
 from learning.data.demonstrations import ActionSpec
-from learning.models.mlp import PolicyNetwork, reduce_ensemble
-from learning.train.config import ACTIVATIONS, MAX_ENSEMBLE_SIZE
+from learning.models.base import PolicyModel, Prediction
+from learning.models.mlp import ACTIVATIONS
+from learning.models.registry import DEFAULT_POLICY_TYPE, get_family
+from learning.train.config import MAX_ENSEMBLE_SIZE
 
 FORMAT = "bcserve-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2 added ``policy_type`` and ``options`` (and nests the normaliser's tensors under
+``normalizer.``); version-1 artifacts load as ``mlp`` policies."""
+READABLE_VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -42,11 +50,17 @@ class PolicySpec:
     """Continuous actions are tanh-squashed into [action.low, action.high]."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Free-form JSON stored alongside (e.g. the training config); not used for prediction."""
+    policy_type: str = DEFAULT_POLICY_TYPE
+    """The policy family (``learning.models.registry``)."""
+    options: dict[str, Any] = field(default_factory=dict)
+    """The family's options (its ``FamilyConfig.to_dict()``)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
+            "policy_type": self.policy_type,
+            "options": self.options,
             "observation_dim": self.observation_dim,
             "action": self.action.to_dict(),
             "goal_dims": list(self.goal_dims),
@@ -63,12 +77,17 @@ class PolicySpec:
         """Parse and check a config dict; any problem is a ValueError saying which field."""
         if not isinstance(d, dict) or d.get("format") != FORMAT:
             raise ValueError(f"policy config: not a {FORMAT} config")
-        if d.get("format_version") != FORMAT_VERSION:
+        version = d.get("format_version")
+        if version not in READABLE_VERSIONS:
             raise ValueError(
-                f"policy config: format_version {d.get('format_version')!r} is not supported "
-                f"(expected {FORMAT_VERSION})"
+                f"policy config: format_version {version!r} is not supported "
+                f"(readable: {', '.join(map(str, READABLE_VERSIONS))})"
             )
         try:
+            policy_type = DEFAULT_POLICY_TYPE if version == 1 else d["policy_type"]
+            options = {} if version == 1 else d["options"]
+            family = get_family(policy_type)
+            options = family.config.from_dict(options).to_dict()
             spec = cls(
                 observation_dim=_int(d["observation_dim"], "observation_dim", 1),
                 action=ActionSpec.from_dict(d["action"]),
@@ -79,6 +98,8 @@ class PolicySpec:
                 observation_mask=tuple(_int(v, "observation_mask", 0) for v in d["observation_mask"]),
                 bound_actions=bool(d["bound_actions"]),
                 extra=dict(d.get("extra") or {}),
+                policy_type=policy_type,
+                options=options,
             )
         except (KeyError, TypeError, AttributeError) as e:
             raise ValueError(f"policy config: missing or malformed field ({e!r})") from None
@@ -92,18 +113,11 @@ class PolicySpec:
             raise ValueError("policy config: continuous action without dim")
         return spec
 
-    def build_network(self, generator: torch.Generator | None = None) -> PolicyNetwork:
-        return PolicyNetwork(
-            observation_dim=self.observation_dim,
-            action=self.action,
-            hidden_dims=self.hidden_dims,
-            activation=self.activation,
-            ensemble_size=self.ensemble_size,
-            goal_dims=self.goal_dims,
-            observation_mask=self.observation_mask,
-            bound_actions=self.bound_actions,
-            generator=generator,
-        )
+    def build_model(
+        self, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
+    ) -> PolicyModel:
+        """A fresh model of this spec's family (``generator`` draws the initial weights)."""
+        return get_family(self.policy_type).model(self, train=train, generator=generator)
 
 
 def _int(v: Any, name: str, low: int, high: int | None = None) -> int:
@@ -112,35 +126,27 @@ def _int(v: Any, name: str, low: int, high: int | None = None) -> int:
     return v
 
 
-@dataclass(frozen=True)
-class Prediction:
-    """What ``Policy.predict`` returns for a batch of B observations."""
-
-    actions: np.ndarray
-    """(B, act_dim) float32 (continuous) or (B,) int64 (discrete): the ensemble's action."""
-    std: np.ndarray | None = None
-    """Continuous: (B, act_dim) float32 spread of the members' actions (zeros for one member)."""
-    probabilities: np.ndarray | None = None
-    """Discrete: (B, num_actions) float32 action probabilities averaged over members."""
-    entropy: np.ndarray | None = None
-    """Discrete: (B,) float32 entropy (nats) of the averaged probabilities."""
-    agreement: np.ndarray | None = None
-    """Discrete: (B,) float32 fraction of members whose argmax is the ensemble's action."""
-
-
 class Policy:
-    """A trained (ensemble) policy: a ``PolicySpec`` plus a ``PolicyNetwork`` with its weights."""
+    """A trained policy: a ``PolicySpec`` plus the model of its family, with its weights."""
 
-    def __init__(self, spec: PolicySpec, network: PolicyNetwork) -> None:
+    def __init__(self, spec: PolicySpec, model: PolicyModel) -> None:
         self.spec = spec
-        self.network = network.eval()
+        self.model = model.eval()
 
     @property
     def goal_conditioned(self) -> bool:
         return bool(self.spec.goal_dims)
 
-    def predict(self, observations: np.ndarray, goals: np.ndarray | None = None) -> Prediction:
-        """Actions and uncertainty for (B, obs_dim) observations [and (B, goal_dim) goals]."""
+    def predict(
+        self,
+        observations: np.ndarray,
+        goals: np.ndarray | None = None,
+        history: np.ndarray | None = None,
+        seed: int | None = None,
+    ) -> Prediction:
+        """Actions and uncertainty for (B, obs_dim) observations [and (B, goal_dim) goals,
+        (B, history, obs_dim) past observations (oldest first) for a model that takes a
+        history, and a ``seed`` for a stochastic family's sampling]."""
         obs = _as_batch(observations, "observations", self.spec.observation_dim)
         goal_t = None
         if self.goal_conditioned:
@@ -154,14 +160,33 @@ class Policy:
                 raise ValueError(f"goals: got {goal_t.shape[0]} goals for {obs.shape[0]} observations")
         elif goals is not None:
             raise ValueError("goals: this policy is not goal-conditioned")
-        with torch.inference_mode():
-            out = reduce_ensemble(self.network(obs, goal_t), self.network.discrete)
-        arrays = {k: v.numpy() for k, v in out.items()}
-        return Prediction(**arrays)
+        history_t = self._history(history, obs.shape[0])
+        generator = None if seed is None else torch.Generator().manual_seed(seed)
+        return self.model.predict(obs, goal_t, history_t, generator)
+
+    def _history(self, history: Any, batch: int) -> torch.Tensor | None:
+        steps = self.model.history
+        if steps == 0:
+            if history is not None:
+                raise ValueError(f"history: this {self.spec.policy_type} policy takes no observation history")
+            return None
+        if history is None:
+            raise ValueError(f"history: this policy needs the last {steps} observations of each episode")
+        try:
+            arr = np.asarray(history, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise ValueError("history: must be numbers") from None
+        if arr.shape != (batch, steps, self.spec.observation_dim):
+            raise ValueError(
+                f"history: expected shape ({batch}, {steps}, {self.spec.observation_dim}), got {arr.shape}"
+            )
+        if not np.isfinite(arr).all():
+            raise ValueError("history: contains NaN or Inf")
+        return torch.from_numpy(np.ascontiguousarray(arr))
 
     def to_files(self) -> tuple[bytes, str]:
         """(safetensors bytes of all weights and normalisation buffers, JSON config)."""
-        tensors = {k: v.detach().contiguous() for k, v in self.network.state_dict().items()}
+        tensors = {k: v.detach().contiguous() for k, v in self.model.state_dict().items()}
         data = safetensors.torch.save(tensors, metadata={"format": FORMAT})
         return data, json.dumps(self.spec.to_dict(), sort_keys=True)
 
@@ -173,10 +198,12 @@ class Policy:
         except (TypeError, ValueError) as e:
             raise ValueError(f"policy config: not valid JSON ({e})") from None
         spec = PolicySpec.from_dict(config)
-        network = spec.build_network()
+        model = spec.build_model()
         tensors = load_safetensors(weights, "policy weights")
-        load_state(network, tensors, "policy weights")
-        return cls(spec, network)
+        if config["format_version"] == 1:
+            tensors = model.load_v1_state(tensors)
+        load_state(model, tensors, "policy weights")
+        return cls(spec, model)
 
 
 def _as_batch(values: Any, name: str, width: int) -> torch.Tensor:

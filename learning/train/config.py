@@ -2,63 +2,22 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
+from learning.checks import check_bool as _check_bool
+from learning.checks import check_int as _check_int
+from learning.checks import check_real as _check_real
+from learning.checks import fail as _fail
+from learning.checks import int_tuple as _int_tuple
+from learning.models.base import FamilyConfig
+from learning.models.mlp import ACTIVATIONS
+from learning.models.registry import DEFAULT_POLICY_TYPE, get_family
+
 Activation = Literal["relu", "tanh", "elu"]
-ACTIVATIONS: tuple[str, ...] = ("relu", "tanh", "elu")
 MAX_ENSEMBLE_SIZE = 64
 MAX_LAYER_WIDTH = 8192
 MAX_LAYERS = 16
-
-
-def _fail(name: str, allowed: str, value: Any) -> None:
-    raise ValueError(f"{name}: must be {allowed}, got {value!r}")
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _check_int(name: str, value: Any, low: int, high: int | None = None) -> None:
-    if not _is_int(value) or value < low or (high is not None and value > high):
-        _fail(name, f"an integer in [{low}, {high}]" if high else f"an integer >= {low}", value)
-
-
-def _check_real(
-    name: str,
-    value: Any,
-    low: float,
-    high: float | None = None,
-    *,
-    low_open: bool = False,
-    high_open: bool = True,
-) -> None:
-    ok = _is_real(value) and (value > low if low_open else value >= low)
-    if ok and high is not None:
-        ok = value < high if high_open else value <= high
-    if not ok:
-        lb, rb = "(" if low_open else "[", ")" if high_open else "]"
-        _fail(name, f"a finite number in {lb}{low}, {high if high is not None else 'inf'}{rb}", value)
-
-
-def _check_bool(name: str, value: Any) -> None:
-    if not isinstance(value, bool):
-        _fail(name, "true or false", value)
-
-
-def _int_tuple(name: str, value: Any) -> tuple[int, ...]:
-    if isinstance(value, str | bytes) or not hasattr(value, "__iter__"):
-        _fail(name, "a list of integers", value)
-    items = tuple(value)
-    if not all(_is_int(v) for v in items):
-        _fail(name, "a list of integers", value)
-    return items
 
 
 @dataclass(frozen=True)
@@ -129,8 +88,15 @@ class TrainConfig:
     """Stop after this many epochs without a better validation loss; None trains all epochs."""
     seed: int = 0
     """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout."""
+    policy_type: str = DEFAULT_POLICY_TYPE
+    """The policy family (``learning.models.registry``): mlp, ..."""
+    options: Any = None
+    """The family's own options: a ``FamilyConfig`` of ``policy_type`` (a dict is parsed; None
+    gives its defaults). In ``from_dict``/``to_dict`` they sit next to the common keys."""
 
     def __post_init__(self) -> None:
+        family = get_family(self.policy_type)
+        object.__setattr__(self, "options", family.config.from_dict(self.options or {}))
         # Accept lists and dicts (JSON) for the composite fields, store them frozen.
         dims = _int_tuple("hidden_dims", self.hidden_dims)
         object.__setattr__(self, "hidden_dims", dims)
@@ -182,21 +148,31 @@ class TrainConfig:
             _fail("preset", " | ".join(PRESETS), preset)
         base = PRESETS[preset]
         d = dict(d or {})
-        names = {f.name for f in fields(cls)}
+        family = get_family(d.get("policy_type", base.policy_type))
+        common = {f.name for f in fields(cls)} - {"options"}
+        names = common | set(family.config.option_names())
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"{unknown[0]}: unknown config key (allowed: {', '.join(sorted(names))})")
+        options = {k: d.pop(k) for k in set(d) - common}
         if "augmentation" in d:
             d["augmentation"] = Augmentation.from_dict(d["augmentation"], base.augmentation)
-        return replace(base, **d)
+        return replace(base, **d, options=family.config.from_dict(options))
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready: tuples become lists."""
+        """JSON-ready (tuples become lists); the family's options next to the common keys."""
         d = asdict(self)
+        del d["options"]
         d["hidden_dims"] = list(self.hidden_dims)
         d["observation_mask"] = list(self.observation_mask)
         d["augmentation"] = self.augmentation.to_dict()
-        return d
+        return d | self.family_options.to_dict()
+
+    @property
+    def family_options(self) -> FamilyConfig:
+        """``options``, typed (``__post_init__`` made it the family's config)."""
+        assert isinstance(self.options, FamilyConfig)
+        return self.options
 
 
 PRESETS: dict[str, TrainConfig] = {

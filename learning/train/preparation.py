@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
-from learning.models.mlp import PolicyNetwork
+from learning.models.base import PolicyModel
 from learning.serving.policy import PolicySpec
 from learning.train.config import TrainConfig
 
@@ -129,8 +129,8 @@ def _action_spec(
 
 def prepare(
     config: TrainConfig, demos: Demonstrations, goal_dims: tuple[int, ...], generator: torch.Generator
-) -> tuple[PolicySpec, PolicyNetwork, TrainingData]:
-    """The policy spec, its freshly initialised network (normalisation buffers filled from the
+) -> tuple[PolicySpec, PolicyModel, TrainingData]:
+    """The policy spec, its freshly initialised model (normalisation buffers filled from the
     training rows) and the training-ready tensors; ``generator`` draws the initial weights."""
     train_rows, val_rows, notes = _split(demos, config.val_split, config.seed)
     action = _action_spec(config, demos, train_rows, notes)
@@ -145,8 +145,11 @@ def prepare(
         goal_dims=goal_dims,
         observation_mask=config.observation_mask,
         bound_actions=config.bound_actions and action.type == "continuous",
+        policy_type=config.policy_type,
+        options=config.family_options.to_dict(),
     )
-    network = spec.build_network(generator)
+    model = spec.build_model(train=config, generator=generator)
+    network = model.normalizer
     obs = torch.from_numpy(np.ascontiguousarray(demos.observations, dtype=np.float32))
     goals = torch.from_numpy(_final_step_goals(demos, goal_dims).astype(np.float32))
     raw = torch.cat([obs.index_select(1, network.observation_index), goals], 1).numpy()
@@ -156,7 +159,7 @@ def prepare(
         network.input_std.copy_(torch.from_numpy(std))
         if len(constant):
             notes.append(f"constant input features (not scaled): {constant.tolist()}")
-    x = network.normalize_inputs(obs, goals if goal_dims else None)  # (T, input_dim)
+    x = network.inputs(obs, goals if goal_dims else None)  # (T, input_dim)
     assert demos.actions is not None
     if network.discrete:
         y = torch.from_numpy(demos.actions.reshape(-1).astype(np.int64))
@@ -178,7 +181,7 @@ def prepare(
         observation_features=kept,
         notes=tuple(notes),
     )
-    return spec, network, data
+    return spec, model, data
 
 
 def _augment(config: TrainConfig, x: Tensor, y: Tensor, kept: int, notes: list[str]) -> tuple[Tensor, Tensor]:

@@ -30,7 +30,7 @@ def make_demos(kind="continuous", *, episodes=10, steps=200, obs_dim=6, act_dim=
 
 
 def weights(result):
-    return [p.detach().clone() for p in result.policy.network.mlp.parameters()]
+    return [p.detach().clone() for p in result.policy.model.mlp.parameters()]
 
 
 FAST = dict(hidden_dims=(32, 32), epochs=3, batch_size=64)
@@ -62,9 +62,9 @@ class TestLearning:
         config = TrainConfig(hidden_dims=(16, 16), max_steps=1, ensemble_size=members)
         result = train_bc(config, make_demos(kind, episodes=3, steps=100))
         assert result.steps == 1
-        initial = result.policy.spec.build_network(torch.Generator().manual_seed(config.seed))
+        initial = result.policy.spec.build_model(generator=torch.Generator().manual_seed(config.seed))
         for before, after in zip(
-            initial.mlp.parameters(), result.policy.network.mlp.parameters(), strict=True
+            initial.mlp.parameters(), result.policy.model.mlp.parameters(), strict=True
         ):
             assert not torch.equal(before, after)
 
@@ -192,7 +192,7 @@ class TestEnsemble:
         result = train_bc(TrainConfig(**FAST, ensemble_size=4), demos)
         for w in weights(result):
             assert not torch.equal(w[0], w[1])
-        net = result.policy.network
+        net = result.policy.model
         with torch.no_grad():
             per_member = net(torch.from_numpy(demos.observations[:10]))  # (E, B, A)
         assert not torch.allclose(per_member[0], per_member[1])

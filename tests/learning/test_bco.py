@@ -44,7 +44,7 @@ def expert_demos() -> Demonstrations:
 
 
 def weights(policy) -> list[torch.Tensor]:
-    return [t.clone() for t in policy.network.state_dict().values()]
+    return [t.clone() for t in policy.model.state_dict().values()]
 
 
 class TestInverseDynamics:

@@ -71,7 +71,7 @@ class TestTrainDagger:
         dagger = train_dagger(CONFIG, few_demos, CARTPOLE, iterations=1)
         bc = train_bc(CONFIG, few_demos)
         for a, b in zip(
-            dagger.policy.network.state_dict().values(), bc.policy.network.state_dict().values(), strict=True
+            dagger.policy.model.state_dict().values(), bc.policy.model.state_dict().values(), strict=True
         ):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
 

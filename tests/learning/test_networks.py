@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from learning.data.demonstrations import ActionSpec
-from learning.models.mlp import EnsembleMLP, PolicyNetwork, reduce_ensemble
+from learning.models.mlp import EnsembleMLP, MLPPolicy, reduce_ensemble
+from learning.serving.policy import PolicySpec
 
 
 def make_mlp(members=3, in_dim=5, out_dim=4, hidden=(8, 6), activation="relu", seed=0):
@@ -74,31 +75,32 @@ class TestEnsembleMLP:
 
 
 def continuous_net(**kw):
-    spec = ActionSpec("continuous", dim=2, low=[-1.0, -2.0], high=[1.0, 3.0])
-    return PolicyNetwork(observation_dim=6, action=spec, hidden_dims=(8,), **kw)
+    action = ActionSpec("continuous", dim=2, low=[-1.0, -2.0], high=[1.0, 3.0])
+    return MLPPolicy(PolicySpec(observation_dim=6, action=action, hidden_dims=(8,), **kw))
 
 
-class TestPolicyNetwork:
+class TestMLPPolicy:
     def test_mask_and_goal_form_the_input(self):
         net = continuous_net(observation_mask=(1, 4), goal_dims=(0, 5))
-        assert net.input_dim == 4 + 2
+        assert net.normalizer.input_dim == 4 + 2
         obs, goals = torch.randn(3, 6), torch.randn(3, 2)
-        x = net.normalize_inputs(obs, goals)
+        x = net.normalizer.inputs(obs, goals)
         torch.testing.assert_close(x, torch.cat([obs[:, [0, 2, 3, 5]], goals], 1))
 
     def test_normalisation_buffers_are_applied(self):
         net = continuous_net()
-        net.input_mean.fill_(2.0)
-        net.input_std.fill_(4.0)
+        net.normalizer.input_mean.fill_(2.0)
+        net.normalizer.input_std.fill_(4.0)
         obs = torch.randn(3, 6)
-        torch.testing.assert_close(net.normalize_inputs(obs), (obs - 2.0) / 4.0)
+        torch.testing.assert_close(net.normalizer.inputs(obs), (obs - 2.0) / 4.0)
 
     def test_outputs_are_destandardised(self):
         net = continuous_net()
-        net.action_mean.copy_(torch.tensor([10.0, -5.0]))
-        net.action_std.copy_(torch.tensor([2.0, 0.5]))
+        norm = net.normalizer
+        norm.action_mean.copy_(torch.tensor([10.0, -5.0]))
+        norm.action_std.copy_(torch.tensor([2.0, 0.5]))
         z = torch.randn(1, 4, 2)
-        torch.testing.assert_close(net.head(z), z * net.action_std + net.action_mean)
+        torch.testing.assert_close(net.head(z), z * norm.action_std + norm.action_mean)
 
     def test_bounded_actions_stay_in_the_box(self):
         net = continuous_net(bound_actions=True)
@@ -108,18 +110,20 @@ class TestPolicyNetwork:
 
     def test_bounded_standardised_head_and_its_derivative(self):
         net = continuous_net(bound_actions=True).double()
-        net.action_mean.copy_(torch.tensor([0.2, 0.3]))
-        net.action_std.copy_(torch.tensor([0.5, 2.0]))
+        norm = net.normalizer
+        norm.action_mean.copy_(torch.tensor([0.2, 0.3]))
+        norm.action_std.copy_(torch.tensor([0.5, 2.0]))
         z = torch.randn(2, 5, 2, dtype=torch.float64, requires_grad=True)
-        s, ds_dz = net.standardized_actions(z)
-        torch.testing.assert_close(s, (net.head(z) - net.action_mean) / net.action_std)
+        s, ds_dz = norm.standardized(z)
+        torch.testing.assert_close(s, (net.head(z) - norm.action_mean) / norm.action_std)
         (grad,) = torch.autograd.grad(s.sum(), z)
         torch.testing.assert_close(ds_dz, grad)
 
     def test_discrete_outputs_logits(self):
-        net = PolicyNetwork(
+        spec = PolicySpec(
             observation_dim=3, action=ActionSpec("discrete", 1, 5), hidden_dims=(4,), ensemble_size=2
         )
+        net = MLPPolicy(spec)
         assert net(torch.randn(7, 3)).shape == (2, 7, 5)
 
 

@@ -51,7 +51,7 @@ class TestPredict:
         policy, demos = trained("continuous", 3)
         obs = demos.observations[:5]
         with torch.no_grad():
-            members = policy.network(torch.from_numpy(obs)).numpy()  # (E, B, A)
+            members = policy.model(torch.from_numpy(obs)).numpy()  # (E, B, A)
         p = policy.predict(obs)
         np.testing.assert_allclose(p.actions, members.mean(0), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(p.std, members.std(0), rtol=1e-4, atol=1e-6)
@@ -107,13 +107,15 @@ class TestFiles:
         assert d["action"]["type"] == "discrete" and d["action"]["num_actions"] == 3
         assert d["goal_dims"] == [1] and d["observation_mask"] == [3]
         assert d["hidden_dims"] == [16] and d["activation"] == "relu"
-        assert d["bound_actions"] is False and d["format_version"] == 1
+        assert d["bound_actions"] is False and d["format_version"] == 2
+        assert d["policy_type"] == "mlp" and d["options"] == {}
 
     def test_weights_are_plain_safetensors(self):
         policy, _ = trained("continuous", 2)
         tensors = safetensors.torch.load(policy.to_files()[0])
         assert tensors["mlp.weights.0"].shape == (2, 6, 16)
-        assert {"input_mean", "input_std", "action_mean", "action_std"} <= set(tensors)
+        names = {"input_mean", "input_std", "action_mean", "action_std"}
+        assert {f"normalizer.{n}" for n in names} <= set(tensors)
 
     def test_corrupted_or_mismatched_files_raise_value_error(self):
         policy, _ = trained("continuous", 2)
@@ -128,6 +130,8 @@ class TestFiles:
             (weights, json.dumps({**d, "ensemble_size": 3})),
             (weights, json.dumps({**d, "observation_dim": 7})),
             (weights, json.dumps({**d, "activation": "swish"})),
+            (weights, json.dumps({**d, "policy_type": "gmm-xl"})),
+            (weights, json.dumps({**d, "options": {"chunk_size": 3}})),
             (weights, json.dumps({k: v for k, v in d.items() if k != "action"})),
             (weights, json.dumps([1, 2])),
         ]
@@ -135,6 +139,6 @@ class TestFiles:
             with pytest.raises(ValueError):
                 Policy.from_files(w, c)
         tensors = safetensors.torch.load(weights)
-        tensors["input_std"][0] = float("nan")
+        tensors["normalizer.input_std"][0] = float("nan")
         with pytest.raises(ValueError, match="NaN"):
             Policy.from_files(safetensors.torch.save(tensors), config)
