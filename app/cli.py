@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -87,6 +88,13 @@ def migrate(data_dir: Annotated[Path | None, typer.Option()] = None) -> None:
     typer.echo("database is at the newest schema")
 
 
+def _metrics_dir(directory: Path) -> None:
+    """A fresh folder where each API process keeps its metric values, so /metrics sums them."""
+    shutil.rmtree(directory, ignore_errors=True)
+    directory.mkdir(parents=True)
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(directory)  # read by the spawned processes
+
+
 @cli.command()
 def api(
     host: Annotated[str, typer.Option()] = "127.0.0.1",
@@ -98,6 +106,8 @@ def api(
     settings = _settings(_env(data_dir, host, port))
     if not settings.parsed_api_keys():
         typer.echo(f"bcserve: no BCSERVE_API_KEYS: no authentication, bound to {host} only", err=True)
+    if processes > 1 and "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
+        _metrics_dir(settings.data_dir / "prometheus")
     import gc
 
     import uvicorn

@@ -3,13 +3,18 @@
 HTTP requests and latency by route template (a plain ASGI middleware); predictions by
 policy and version; loaded policies; build info; and the job metrics that
 ``app.job_metrics`` reads from the database at scrape time.
+
+With several API processes (``bcserve api --processes N``) the counters and histograms go
+through prometheus_client's multiprocess files (``PROMETHEUS_MULTIPROC_DIR``, set by the
+CLI), so a scrape of any one process reports the sum over all of them.
 """
 
 from __future__ import annotations
 
+import os
 import platform
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -19,10 +24,10 @@ from prometheus_client import (
     CollectorRegistry,
     Counter,
     Histogram,
-    Info,
     generate_latest,
 )
 from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -97,13 +102,21 @@ class PredictMetrics:
         children[2].observe(seconds)
 
 
-class CacheCollector(Collector):
-    def __init__(self, size: Callable[[], int]) -> None:
-        self.size = size
+class ProcessCollector(Collector):
+    """Build info and the size of this process's policy cache, computed at scrape time."""
+
+    def __init__(self, app: FastAPI) -> None:
+        self.app = app
+        self.build = {"version": app.version, "python": platform.python_version(), "torch": torch.__version__}
 
     def collect(self) -> Iterator[GaugeMetricFamily]:
+        info = GaugeMetricFamily("bcserve_build_info", "Versions of bcserve and its main components",
+                                 labels=list(self.build))
+        info.add_metric(list(self.build.values()), 1)
+        yield info
         yield GaugeMetricFamily(
-            "bcserve_policy_cache_policies", "Policies loaded in this API process's cache", value=self.size()
+            "bcserve_policy_cache_policies", "Policies loaded in this API process's cache",
+            value=len(self.app.state.policy_cache),
         )
 
 
@@ -120,13 +133,14 @@ def install_metrics(app: FastAPI) -> None:
     )
     app.state.metrics_registry = registry
     app.state.predict_metrics = PredictMetrics(registry)
-    Info("bcserve_build", "Versions of bcserve and its main components", registry=registry).info({
-        "version": app.version, "python": platform.python_version(), "torch": torch.__version__,
-    })
-    registry.register(CacheCollector(lambda: len(app.state.policy_cache)))
-    registry.register(JobsCollector(lambda: app.state.connect()))
+    scraped = registry
+    if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):  # every process's values, summed from the files
+        scraped = CollectorRegistry()
+        MultiProcessCollector(scraped)
+    scraped.register(ProcessCollector(app))
+    scraped.register(JobsCollector(lambda: app.state.connect()))
     app.add_middleware(MetricsMiddleware, requests=requests, latency=latency)
 
     @app.get("/metrics", include_in_schema=False)
     def metrics() -> Response:
-        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+        return Response(generate_latest(scraped), media_type=CONTENT_TYPE_LATEST)

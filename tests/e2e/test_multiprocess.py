@@ -44,7 +44,8 @@ def register_versions(database_url: str, artifact_url: str, count: int) -> None:
     engine.dispose()
 
 
-def test_alias_moves_are_seen_by_every_process(tmp_path):
+def start_api(tmp_path, processes: int = 2) -> tuple[str, subprocess.Popen]:
+    """``bcserve api --processes N`` on two registered versions of policy ``multi``."""
     data_dir = tmp_path / "var"
     database_url = f"sqlite:///{tmp_path / 'multi.db'}"
     upgrade(database_url)
@@ -52,22 +53,36 @@ def test_alias_moves_are_seen_by_every_process(tmp_path):
     port = _free_port()
     env = {**os.environ, "BCSERVE_DATA_DIR": str(data_dir), "BCSERVE_DATABASE_URL": database_url,
            "OMP_NUM_THREADS": "1"}
+    env.pop("PROMETHEUS_MULTIPROC_DIR", None)
     api = subprocess.Popen([sys.executable, "-m", "app.cli", "api", "--port", str(port),
-                            "--processes", "2"], cwd=ROOT, env=env, start_new_session=True,
+                            "--processes", str(processes)], cwd=ROOT, env=env, start_new_session=True,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(300):
-            try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        ask = {"policy": "multi", "observation": [0.1, 0.2, 0.3]}
+    for _ in range(300):
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    return url, api
 
-        def versions_seen(n: int) -> set[int]:  # a new connection each time: any process answers
-            return {httpx.post(f"{url}/v1/predict", json=ask, headers={"Connection": "close"})
-                    .json()["version"] for _ in range(n)}
+
+def stop_api(api: subprocess.Popen) -> None:
+    os.killpg(api.pid, signal.SIGTERM)
+    api.wait(20)
+
+
+ASK = {"policy": "multi", "observation": [0.1, 0.2, 0.3]}
+FRESH = {"Connection": "close"}
+"""A new connection each time: any process may answer."""
+
+
+def test_alias_moves_are_seen_by_every_process(tmp_path):
+    url, api = start_api(tmp_path)
+    try:
+        def versions_seen(n: int) -> set[int]:
+            return {httpx.post(f"{url}/v1/predict", json=ASK, headers=FRESH).json()["version"]
+                    for _ in range(n)}
 
         assert versions_seen(20) == {2}  # latest, every process has it cached now
         for target in (1, 2, 1):
@@ -75,5 +90,22 @@ def test_alias_moves_are_seen_by_every_process(tmp_path):
             assert r.status_code == 200
             assert versions_seen(20) == {target}
     finally:
-        os.killpg(api.pid, signal.SIGTERM)
-        api.wait(20)
+        stop_api(api)
+
+
+def test_metrics_of_any_process_count_every_process(tmp_path):
+    from prometheus_client.parser import text_string_to_metric_families
+
+    url, api = start_api(tmp_path)
+    try:
+        for _ in range(30):
+            assert httpx.post(f"{url}/v1/predict", json=ASK, headers=FRESH).status_code == 200
+        for _ in range(8):
+            text = httpx.get(f"{url}/metrics", headers=FRESH).text
+            samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+                       for family in text_string_to_metric_families(text) for s in family.samples}
+            assert samples[("bcserve_predictions_total", (("policy", "multi"), ("version", "2")))] == 30
+            assert samples[("bcserve_predict_duration_seconds_count", (("policy", "multi"),))] == 30
+            assert any(name == "bcserve_build_info" for name, _ in samples)
+    finally:
+        stop_api(api)
