@@ -6,7 +6,6 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-import torch
 from fastapi import APIRouter, Depends, FastAPI
 
 from app.api import datasets, evaluations, health, jobs, policies, predict, training
@@ -21,6 +20,7 @@ from app.observability import install_metrics
 from app.queue import make_celery
 from app.services.policies import PolicyCache
 from app.storage import open_store
+from learning.runtime import configure_torch
 
 log = logging.getLogger("bcserve")
 
@@ -28,7 +28,7 @@ log = logging.getLogger("bcserve")
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_dirs()
-    torch.set_num_threads(settings.torch_threads)  # predict shares the cores with workers
+    configure_torch(settings.torch_threads)  # predict shares the cores with workers
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -38,6 +38,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from learning.algos.bc import TrainResult, train_bc
 from learning.envs.experts import get_expert
 from learning.envs.rollout import EvalResult, collect, evaluate, normalized_score, random_baseline
+from learning.runtime import configure_torch
 from learning.train.config import PRESETS, TrainConfig
 
 DEMO_SEED = 0
@@ -143,7 +144,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="skip the ensemble rows (under a minute)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    configure_torch(args.threads)
 
     started = time.perf_counter()
     rows: list[Row] = []

@@ -27,7 +27,6 @@ sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 from app.db.migrate import upgrade  # noqa: E402
 from app.db.registry import add_policy_version  # noqa: E402
@@ -35,6 +34,7 @@ from app.db.session import make_engine, make_sessionmaker  # noqa: E402
 from app.storage import LocalArtifactStore  # noqa: E402
 from learning.algos.bc import train_bc  # noqa: E402
 from learning.data.demonstrations import ActionSpec, Demonstrations  # noqa: E402
+from learning.runtime import configure_torch  # noqa: E402
 from learning.train.config import TrainConfig  # noqa: E402
 
 OBS_DIM, ACT_DIM = 17, 6
@@ -164,7 +164,7 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    configure_torch(args.threads)
     print(f"predict latency: obs {OBS_DIM} -> {ACT_DIM} actions, [256, 256], torch threads {args.threads}")
     policies = {"single": trained_policy(1), "ensemble5": trained_policy(5)}
     with tempfile.TemporaryDirectory() as tmp:

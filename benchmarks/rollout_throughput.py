@@ -23,6 +23,7 @@ from torch import nn
 from learning.data.demonstrations import ActionSpec
 from learning.envs.registry import action_spec, describe_env, make_env
 from learning.envs.rollout import ActFn, evaluate
+from learning.runtime import configure_torch
 
 WORKLOADS = [("CartPole-v1", 3000), ("HalfCheetah-v5", 32)]
 """(env id, episodes): a random MLP ends CartPole in ~10 steps, HalfCheetah runs 1000."""
@@ -103,7 +104,7 @@ def benchmark(env_id: str, episodes: int) -> None:
 
 
 def main() -> None:
-    torch.set_num_threads(1)
+    configure_torch(1)
     print(f"rollout throughput: MLP [256, 256], torch threads {torch.get_num_threads()}")
     for env_id, episodes in WORKLOADS:
         benchmark(env_id, episodes)

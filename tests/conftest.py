@@ -15,9 +15,10 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
-import torch
 
-torch.set_num_threads(1)
+from learning.runtime import configure_torch
+
+configure_torch(1)  # as every bcserve process does: one thread, subnormals flushed
 
 PG_ADMIN_URL = os.environ.get(
     "BCSERVE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"

@@ -32,21 +32,17 @@ def resources():  # type: ignore[no-untyped-def]
     return _resources["factory"], _resources["store"]
 
 
-def set_torch_threads() -> None:
-    import torch
-
-    torch.set_num_threads(settings.torch_threads)
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # already set in this process
-        pass
-
-
 @worker_process_init.connect
 def _init_process(**_: object) -> None:
     # In each pool process, after fork: never in the parent, whose threads would not survive.
+    from learning.runtime import configure_torch, subnormals_flushed
+
     os.environ["OMP_NUM_THREADS"] = str(settings.torch_threads)
-    set_torch_threads()
+    configure_torch(settings.torch_threads)
+    log.info(
+        "pool process %d: torch threads %d, subnormals flushed: %s",
+        os.getpid(), settings.torch_threads, "yes" if subnormals_flushed() else "NO",
+    )
 
 
 @worker_ready.connect
