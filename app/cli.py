@@ -56,7 +56,10 @@ def _settings(env: dict):  # type: ignore[no-untyped-def]
         raise typer.Exit(2) from None
 
 
-def worker_command(concurrency: int) -> list[str]:
+def worker_command(concurrency: int, queues: str = "") -> list[str]:
+    """The Celery worker command line; ``queues`` like ``train,evaluate`` (empty: all)."""
+    from app.queue import QUEUES, parse_queues
+
     return [
         sys.executable,
         "-m",
@@ -71,7 +74,7 @@ def worker_command(concurrency: int) -> list[str]:
         "--concurrency",
         str(concurrency),
         "-Q",
-        "bcserve",
+        ",".join(parse_queues(queues) if queues else QUEUES),
         "--without-gossip",
         "--without-mingle",
     ]
@@ -133,10 +136,18 @@ def api(
 def worker(
     concurrency: Annotated[int, typer.Option(help="jobs run at once")] = 1,
     data_dir: Annotated[Path | None, typer.Option()] = None,
+    queues: Annotated[
+        str, typer.Option(help="comma-separated queues to take jobs from: train, evaluate, collect")
+    ] = "",
 ) -> None:
-    """Start one Celery worker."""
+    """Start one Celery worker (it also runs the job reaper, see worker.reaper)."""
     settings = _settings(_env(data_dir))
     settings.ensure_dirs()
+    try:
+        command = worker_command(concurrency, queues)
+    except ValueError as exc:
+        typer.echo(f"bcserve: {exc}", err=True)
+        raise typer.Exit(2) from None
     from sqlalchemy.exc import OperationalError
 
     from app.db.migrate import schema_problem
@@ -153,7 +164,7 @@ def worker(
     if problem:
         typer.echo(f"bcserve: {problem}", err=True)
         raise typer.Exit(2)
-    os.execvpe(sys.executable, worker_command(concurrency), _env(data_dir))
+    os.execvpe(sys.executable, command, _env(data_dir))
 
 
 @cli.command()

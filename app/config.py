@@ -52,7 +52,16 @@ class Settings(BaseSettings):
     policy_cache_size: int = 32
     torch_threads: int = 1
     job_visibility_timeout_s: int = 6 * 3600
-    stale_job_after_s: float = 120.0
+    heartbeat_every_s: float = 5.0
+    """A running job's heartbeat period (a thread in the worker, whatever the job does)."""
+    stale_job_after_s: float = 30.0
+    """A running job whose heartbeat is older than this has lost its worker: it is re-sent."""
+    reap_every_s: float = 5.0
+    """How often every worker's job reaper looks for stale running and unclaimed queued jobs."""
+    queued_job_resend_after_s: float = 120.0
+    """A queued job no worker claimed within this long is sent again (its message was lost)."""
+    db_retry_s: float = 60.0
+    """How long the worker retries its database writes through an outage before giving up."""
     checkpoint_every_s: float = 10.0
 
     @model_validator(mode="after")
@@ -66,6 +75,11 @@ class Settings(BaseSettings):
             self.result_backend_url = f"db+sqlite:///{data / 'results.db'}"
         if not self.artifact_url:
             self.artifact_url = f"file://{data / 'artifacts'}"
+        if not 0 < 2 * self.heartbeat_every_s <= self.stale_job_after_s:
+            raise ValueError(
+                f"BCSERVE_STALE_JOB_AFTER_S ({self.stale_job_after_s}) must be at least twice "
+                f"BCSERVE_HEARTBEAT_EVERY_S ({self.heartbeat_every_s}), or live jobs look dead"
+            )
         if not self.parsed_api_keys() and not is_loopback(self.host):
             raise ValueError(
                 f"refusing to bind {self.host!r} without API keys: set BCSERVE_API_KEYS "

@@ -1,16 +1,17 @@
-"""The Celery worker application: shared config, per-process torch threads, recovery sweep."""
+"""The Celery worker application: shared config, per-process torch threads, the job reaper."""
 
 from __future__ import annotations
 
 import logging
 import os
 
-from celery.signals import worker_process_init, worker_ready
+from celery.signals import worker_process_init, worker_ready, worker_shutdown
 
 from app.config import get_settings
 from app.db.session import make_engine, make_sessionmaker
 from app.queue import make_celery, send_job
 from app.storage import open_store
+from worker.reaper import Reaper
 
 log = logging.getLogger(__name__)
 settings = get_settings()
@@ -18,6 +19,7 @@ celery_app = make_celery(settings)
 celery_app.conf.include = ["worker.tasks"]
 
 _resources: dict = {}
+_reaper: list[Reaper] = []
 
 
 def resources():  # type: ignore[no-untyped-def]
@@ -46,11 +48,20 @@ def _init_process(**_: object) -> None:
 
 
 @worker_ready.connect
-def _requeue_stale_jobs(**_: object) -> None:
-    """Re-send running jobs whose heartbeat stopped: their worker was killed with them."""
-    from worker.runner import stale_running_jobs
+def _start_reaper(**_: object) -> None:
+    """In the worker's main process, for as long as it runs (its first sweep is at once)."""
+    reaper = Reaper(settings, lambda kind, job_id: send_job(celery_app, kind, job_id))
+    reaper.start()
+    _reaper.append(reaper)
+    log.info(
+        "job reaper: every %gs, re-sends running jobs silent for %gs and queued jobs unclaimed for %gs",
+        settings.reap_every_s,
+        settings.stale_job_after_s,
+        settings.queued_job_resend_after_s,
+    )
 
-    factory, _store = resources()
-    for job_id, kind in stale_running_jobs(factory, settings):
-        log.warning("re-sending job %s (%s): its worker stopped sending heartbeats", job_id, kind)
-        send_job(celery_app, kind, job_id)
+
+@worker_shutdown.connect
+def _stop_reaper(**_: object) -> None:
+    while _reaper:
+        _reaper.pop().stop()

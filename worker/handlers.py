@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 from app.db.models import Dataset, Evaluation, PolicyVersion
 from app.db.registry import add_policy_version
 from app.storage import ArtifactStore
+from learning.algos import dagger_state
 from learning.algos.bc import train_bc
 from learning.algos.bco import train_bco
 from learning.algos.dagger import train_dagger
@@ -26,8 +27,7 @@ from worker.runner import JobContext
 
 
 def load_dataset(ctx: JobContext, dataset_id: str) -> tuple[Dataset, Demonstrations]:
-    with ctx.factory() as session:
-        dataset = session.get(Dataset, dataset_id)
+    dataset = ctx.transaction("load dataset", lambda session: session.get(Dataset, dataset_id))
     if dataset is None:
         raise LookupError(f"dataset {dataset_id} was deleted before the job ran")
     return dataset, read_demos(ctx.store, dataset)
@@ -120,7 +120,8 @@ def publish_version(
 
 
 def _fit(ctx: JobContext, config: TrainConfig, demos: Demonstrations, goal_dims: tuple, reporter):  # type: ignore[no-untyped-def]
-    """Run the job's algorithm; BC and BCO resume from the checkpoint, DAgger reruns."""
+    """Run the job's algorithm, resuming from the job's checkpoint if it has one (BC and BCO
+    at the last checkpointed epoch, DAgger after its last finished iteration)."""
     params, options = ctx.params, ctx.params.get("options") or {}
     algorithm, env_id = params["algorithm"], params.get("env_id")
     if algorithm == "bco":
@@ -134,16 +135,40 @@ def _fit(ctx: JobContext, config: TrainConfig, demos: Demonstrations, goal_dims:
             **options,
         )
     if algorithm == "dagger":
-        reporter.rounds, reporter.checkpointing = options.get("iterations", 5), False
-
-        def on_iteration(figures: dict[str, Any]) -> None:
-            reporter.metrics.setdefault("dagger", []).append(figures)
-            reporter.round = figures["iteration"] + 1
-
-        return train_dagger(
-            config, demos, env_id, seed=config.seed, on_epoch=reporter, on_iteration=on_iteration, **options
-        )
+        return _dagger(ctx, config, demos, reporter)
     return train_bc(config, demos, goal_dims=goal_dims, on_epoch=reporter, resume=ctx.load_checkpoint())
+
+
+def _dagger(ctx: JobContext, config: TrainConfig, demos: Demonstrations, reporter: EpochReporter):  # type: ignore[no-untyped-def]
+    """DAgger, checkpointed after every iteration (not within one: each retrains from scratch)."""
+    params, options = ctx.params, ctx.params.get("options") or {}
+    reporter.rounds, reporter.checkpointing = options.get("iterations", 5), False
+    resume = ctx.load_checkpoint()
+    if resume is not None:
+        reporter.round = dagger_state.resume_point(resume) + 1
+        reporter.metrics.setdefault("resumed_at_iteration", []).append(reporter.round)
+
+    def on_iteration(figures: dict[str, Any]) -> None:
+        done = [f for f in reporter.metrics.get("dagger", []) if f["iteration"] < figures["iteration"]]
+        reporter.metrics["dagger"] = [*done, figures]  # a rerun iteration replaces its old figures
+        reporter.round = figures["iteration"] + 1
+
+    def on_checkpoint(data: bytes) -> None:
+        # Metrics are stored before the checkpoint, so they never lag behind what a resume replays.
+        ctx.report(0.98 * reporter.round / reporter.rounds, reporter.metrics, force=True)
+        ctx.save_checkpoint(data)
+
+    return train_dagger(
+        config,
+        demos,
+        params["env_id"],
+        seed=config.seed,
+        on_epoch=reporter,
+        on_iteration=on_iteration,
+        on_checkpoint=on_checkpoint,
+        resume=resume,
+        **options,
+    )
 
 
 def train_policy(ctx: JobContext) -> dict[str, Any]:
@@ -152,8 +177,7 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
     config = TrainConfig.from_dict(params["config"])
     by_steps = config.max_steps is not None
     reporter = EpochReporter(ctx, config.max_steps if by_steps else config.epochs, by_steps)
-    if params["algorithm"] != "dagger":  # a redelivered DAgger job starts over
-        reporter.metrics = dict(ctx.metrics)
+    reporter.metrics = dict(ctx.metrics)  # a redelivered job continues its metrics
     result = _fit(ctx, config, demos, tuple(dataset.goal_dims), reporter)
     metrics = {**reporter.metrics, "best_val_loss": result.best_val_loss, "notes": result.notes}
     ctx.report(0.99, metrics, force=True)
@@ -165,13 +189,21 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
 
 
 # --- evaluation and collection -------------------------------------------------------
+# A redelivered evaluation or collection restarts from zero rather than resuming: its
+# rollouts are seeded, so the rerun gives the same numbers (and the same arrays, stored under
+# the same content hash), and its one row (Evaluation, Dataset) is written only by the
+# delivery holding the lease, in the transaction that marks the job succeeded.
 
 
 def evaluate_policy(ctx: JobContext) -> dict[str, Any]:
     params = ctx.params
-    with ctx.factory() as session:
+
+    def read(session: Session) -> tuple[PolicyVersion | None, Dataset | None]:
         version = session.get(PolicyVersion, params["policy_version_id"])
         dataset = session.get(Dataset, version.dataset_id) if version and version.dataset_id else None
+        return version, dataset
+
+    version, dataset = ctx.transaction("load policy", read)
     if version is None:
         raise LookupError(f"policy version {params['policy_version_id']} no longer exists")
     policy = load_policy(ctx.store, version)

@@ -113,6 +113,10 @@ class Job(Base):
     lease: Mapped[str | None] = mapped_column(String(32))
     """Token of the delivery that owns the job now; writes by older deliveries are refused."""
     heartbeat_at: Mapped[datetime | None] = mapped_column(Timestamp)
+    sent_at: Mapped[datetime | None] = mapped_column(Timestamp)
+    """When the job reaper last re-sent the job's task (None: only the API sent it)."""
+    worker: Mapped[str | None] = mapped_column(String(200))
+    """``host:pid`` of the worker process that holds the lease."""
     created_at: Mapped[datetime] = mapped_column(Timestamp, default=utcnow, index=True)
     started_at: Mapped[datetime | None] = mapped_column(Timestamp)
     finished_at: Mapped[datetime | None] = mapped_column(Timestamp)

@@ -21,7 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from learning.algos import dagger_state
 from learning.algos.bc import EpochMetrics, TrainResult, TrainState, train_bc
+from learning.algos.dagger_state import DaggerState
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
 from learning.envs.interactive import aggregate, check_counts, check_observations
@@ -48,6 +50,8 @@ def train_dagger(
     seed: int = 0,
     on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
+    on_checkpoint: Callable[[bytes], None] | None = None,
+    resume: bytes | None = None,
 ) -> TrainResult:
     """Train a policy for ``env_id`` by DAgger, starting from ``demos`` (which have actions).
 
@@ -60,14 +64,33 @@ def train_dagger(
     of the dataset trained on, ``rollout_episodes``, ``mean_return`` of the rollouts and
     ``expert_step_fraction`` (None for iteration 0, which has no rollouts) and
     ``best_val_loss``. Returns the last iteration's result.
+
+    ``on_checkpoint`` gets, after each iteration (after ``on_iteration``), bytes that
+    ``resume`` takes to continue the same run after that iteration: the aggregated dataset,
+    the iteration's policy and the figures so far (``learning.algos.dagger_state``). A resumed
+    run draws the same rollouts as an uninterrupted one: every iteration's seeds are fixed.
     """
     spec = _check_inputs(demos, env_id, iterations, episodes_per_iteration, beta)
     expert = get_expert(env_id)
-    dataset = replace(demos, action_spec=spec)
-    result = train_bc(config, dataset, on_epoch=on_epoch)
-    _report(on_iteration, _figures(0, 1.0, dataset, None, None, result))
+    options = {"iterations": iterations, "episodes_per_iteration": episodes_per_iteration,
+               "beta": beta, "seed": seed}
+    fingerprint = dagger_state.fingerprint(config, demos, env_id, options)
+
+    def checkpoint(i: int) -> None:
+        if on_checkpoint is not None:
+            on_checkpoint(dagger_state.encode(DaggerState(i, dataset, result, returns), fingerprint))
+
     returns: list[float] = []
-    for i in range(1, iterations):
+    if resume is not None:
+        state = dagger_state.decode(resume, fingerprint)
+        dataset, result, returns, first = state.dataset, state.result, state.returns, state.iteration + 1
+    else:
+        dataset = replace(demos, action_spec=spec)
+        result = train_bc(config, dataset, on_epoch=on_epoch)
+        _report(on_iteration, _figures(0, 1.0, dataset, None, None, result))
+        checkpoint(0)
+        first = 1
+    for i in range(first, iterations):
         mixture = MixturePolicy(expert, result.policy, beta**i, np.random.default_rng([seed, i]))
         start = seed + ROLLOUT_SEED_OFFSET + (i - 1) * episodes_per_iteration
         rollouts = collect(mixture, env_id, episodes=episodes_per_iteration, seed=start, num_envs=NUM_ENVS)
@@ -77,6 +100,7 @@ def train_dagger(
         assert episode_returns is not None  # collect records rewards
         returns.append(float(episode_returns.mean()))
         _report(on_iteration, _figures(i, beta**i, dataset, rollouts, mixture.expert_fraction, result))
+        checkpoint(i)
     note = (
         f"dagger: {iterations} iterations, dataset grew from {demos.num_transitions} to "
         f"{dataset.num_transitions} transitions; rollout mean returns "

@@ -39,14 +39,20 @@ class Service:
     def client(self) -> httpx.Client:
         return httpx.Client(base_url=self.url, timeout=60)
 
-    def start_worker(self) -> subprocess.Popen:
+    def start_worker(self, *args: str, **env: str) -> subprocess.Popen:
+        """Another ``bcserve worker ARGS`` (e.g. ``--queues train``), with ``env`` overrides."""
         log = (self.directory / f"worker-{len(self.workers)}.log").open("wb")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "worker"], env=self.env, cwd=ROOT,
+            [sys.executable, "-m", "app.cli", "worker", *args], env={**self.env, **env}, cwd=ROOT,
             stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
         )
         self.workers.append(proc)
         return proc
+
+    def kill_worker(self, proc: subprocess.Popen) -> None:
+        """SIGKILL a whole worker: its main process and its pool, at once."""
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(20)
 
     def stop_workers(self) -> None:
         for proc in self.workers:
@@ -92,7 +98,9 @@ def start_service(
         "BCSERVE_RESULT_BACKEND_URL": f"db+sqlite:///{directory / 'results.db'}",
         "BCSERVE_PORT": str(port),
         "BCSERVE_CHECKPOINT_EVERY_S": "0.5",
+        "BCSERVE_HEARTBEAT_EVERY_S": "0.5",
         "BCSERVE_STALE_JOB_AFTER_S": "3",
+        "BCSERVE_REAP_EVERY_S": "0.5",
         "OMP_NUM_THREADS": "1",
         "PYTHONUNBUFFERED": "1",
         **extra,

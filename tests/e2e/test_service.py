@@ -61,8 +61,16 @@ def running_at_epoch(client, job_id: str, epoch: int):
     return job if job["status"] == "running" and job["metrics"].get("epoch", 0) >= epoch else None
 
 
-# Long enough (a few seconds per epoch batch on 2 cores) that a kill lands mid-training.
-LONG_TRAINING = {"epochs": 100, "hidden_dims": [512, 512]}
+# Long enough (0.1-0.5 s an epoch on 2 busy cores) that a kill lands mid-training, short
+# enough to finish well within the waits on a loaded machine.
+LONG_TRAINING = {"epochs": 40, "hidden_dims": [256, 256]}
+
+
+def random_episodes(count: int, *, length: int, obs_dim: int, num_actions: int, seed: int = 0) -> list:
+    """JSON episodes of random observations and discrete actions."""
+    rng = np.random.default_rng(seed)
+    return [{"observations": rng.normal(size=(length, obs_dim)).tolist(),
+             "actions": rng.integers(0, num_actions, length).tolist()} for _ in range(count)]
 
 
 def wait_for(predicate, timeout: float = 120, what: str = "condition"):
@@ -77,9 +85,7 @@ def wait_for(predicate, timeout: float = 120, what: str = "condition"):
 
 class TestEmbeddedBroker:
     def test_job_goes_queued_running_succeeded(self, embedded_service):
-        rng = np.random.default_rng(0)
-        episodes = [{"observations": rng.normal(size=(40, 3)).tolist(),
-                     "actions": rng.integers(0, 3, 40).tolist()} for _ in range(6)]
+        episodes = random_episodes(6, length=40, obs_dim=3, num_actions=3)
         with embedded_service.client() as client:
             dataset = client.post("/v1/datasets", json={"name": "e", "episodes": episodes}).json()
         statuses: list = []
@@ -163,7 +169,7 @@ class TestRedisBroker:
         print(f"\nCartPole BCO (10 observation-only demos): mean return {result['mean_return']:.1f}")
         assert result["mean_return"] >= 450
 
-    def test_dagger_from_one_demonstration(self, redis_service):
+    def test_dagger_from_one_demonstration_killed_and_resumed(self, redis_service):
         one = collect(redis_service, "CartPole-v1", episodes=1, seed=60)
         with redis_service.client() as client:
             r = client.post("/v1/training-jobs", json={
@@ -173,8 +179,21 @@ class TestRedisBroker:
             })
             assert r.status_code == 202, r.text
             assert r.json()["kind"] == "dagger"
-        job = redis_service.wait_job(r.json()["id"])
+            job_id = r.json()["id"]
+
+            def two_iterations_done():
+                job = client.get(f"/v1/jobs/{job_id}").json()
+                assert job["status"] not in ("succeeded", "failed", "cancelled"), job
+                return len(job["metrics"].get("dagger", [])) >= 2
+
+            wait_for(two_iterations_done, what="two DAgger iterations")
+            for pid in pool_children(redis_service.workers[-1].pid):  # the job's process dies
+                os.kill(pid, signal.SIGKILL)
+        job = redis_service.wait_job(job_id)
         assert job["status"] == "succeeded", job
+        assert job["attempts"] == 2
+        (resumed_at,) = job["metrics"]["resumed_at_iteration"]
+        assert resumed_at >= 2  # after its last finished iteration, not from iteration 0
         rounds = job["metrics"]["dagger"]
         assert [x["iteration"] for x in rounds] == [0, 1, 2, 3]
         assert rounds[-1]["transitions"] > rounds[0]["transitions"]
@@ -230,30 +249,29 @@ class TestRedisBroker:
         final = redis_service.wait_job(job["id"], timeout=300)
         assert final["status"] == "succeeded", (final, redis_service.logs())
         assert final["attempts"] == 2
-        assert final["metrics"]["epoch"] == 100
-        assert len(final["metrics"]["train_loss"]) == 100
+        epochs = LONG_TRAINING["epochs"]
+        assert final["metrics"]["epoch"] == epochs
+        assert len(final["metrics"]["train_loss"]) == epochs
         (resumed_at,) = final["metrics"]["resumed_at_epoch"]
-        assert 1 < resumed_at < 100  # continued from a checkpoint, not from epoch 1
+        assert 1 < resumed_at < epochs  # continued from a checkpoint, not from epoch 1
         print(f"\nkilled after epoch {before['metrics']['epoch']}, resumed at epoch {resumed_at}, "
-              "finished at 100")
+              f"finished at {epochs}")
         with redis_service.client() as client:
             versions = client.get("/v1/policies/survivor/versions").json()
         assert [v["job_id"] for v in versions] == [job["id"]]
 
-    def test_whole_worker_killed_job_is_resent_at_next_start(self, redis_service):
+    def test_whole_worker_killed_and_restarted_at_once_finishes(self, redis_service):
         dataset = collect(redis_service, "CartPole-v1", episodes=10, seed=40)
         with redis_service.client() as client:
             job = client.post("/v1/training-jobs", json={
                 "dataset_id": dataset["id"], "policy_name": "phoenix", "config": LONG_TRAINING,
             }).json()
             wait_for(lambda: running_at_epoch(client, job["id"], 3), what="a few epochs")
-        worker = redis_service.workers[-1]
-        os.killpg(worker.pid, signal.SIGKILL)
-        worker.wait()
-        time.sleep(float(redis_service.env["BCSERVE_STALE_JOB_AFTER_S"]) + 1)
-        redis_service.start_worker()
+        redis_service.kill_worker(redis_service.workers[-1])
+        redis_service.start_worker()  # at once: its reaper re-sends the job once it is silent
         final = redis_service.wait_job(job["id"], timeout=300)
         assert final["status"] == "succeeded", (final, redis_service.logs())
+        assert final["attempts"] == 2
         with redis_service.client() as client:
             versions = client.get("/v1/policies/phoenix/versions").json()
         assert [v["job_id"] for v in versions] == [job["id"]]

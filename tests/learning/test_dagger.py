@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from learning.algos import dagger_state
 from learning.algos.bc import train_bc
 from learning.algos.dagger import MixturePolicy, aggregate, relabel, train_dagger
 from learning.data.demonstrations import ActionSpec
@@ -88,6 +89,47 @@ class TestTrainDagger:
         )
         assert [f["transitions"] for f in figures] == [20, 20 + 2 * 200]
         assert result.policy.predict(demos.observations[:3]).actions.shape == (3, 1)
+
+
+class TestResume:
+    OPTIONS = {"iterations": 3, "episodes_per_iteration": 2}
+
+    def run(self, demos, **kwargs):
+        config = replace(CONFIG, max_steps=60)
+        return train_dagger(config, demos, CARTPOLE, **self.OPTIONS, **kwargs)
+
+    def test_resumed_after_an_iteration_ends_as_the_uninterrupted_run(self, few_demos):
+        checkpoints: list[bytes] = []
+        whole = self.run(few_demos, on_checkpoint=checkpoints.append)
+        assert [dagger_state.resume_point(c) for c in checkpoints] == [0, 1, 2]
+        figures: list[dict] = []
+        epochs: list[int] = []
+        resumed = self.run(few_demos, resume=checkpoints[1], on_iteration=figures.append,
+                           on_epoch=lambda metrics, state: epochs.append(metrics.epoch))
+        assert [f["iteration"] for f in figures] == [2]  # iterations 0 and 1 are not rerun
+        assert epochs.count(1) == 1
+        for a, b in zip(whole.policy.model.state_dict().values(),
+                        resumed.policy.model.state_dict().values(), strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        assert resumed.notes == whole.notes  # the dataset grew the same, same rollout returns
+
+    def test_resumed_after_the_last_iteration_trains_nothing(self, few_demos):
+        checkpoints: list[bytes] = []
+        whole = self.run(few_demos, on_checkpoint=checkpoints.append)
+        epochs: list[int] = []
+        done = self.run(few_demos, resume=checkpoints[-1], on_epoch=lambda m, s: epochs.append(1))
+        assert epochs == []
+        obs = few_demos.observations
+        assert (done.policy.predict(obs).actions == whole.policy.predict(obs).actions).all()
+
+    def test_checkpoint_of_another_run_is_refused(self, few_demos):
+        checkpoints: list[bytes] = []
+        self.run(few_demos, on_checkpoint=checkpoints.append)
+        with pytest.raises(ValueError, match="different DAgger run"):
+            train_dagger(replace(CONFIG, max_steps=60), few_demos, CARTPOLE, iterations=3,
+                         episodes_per_iteration=2, seed=1, resume=checkpoints[0])
+        with pytest.raises(ValueError, match="not a bcserve DAgger checkpoint"):
+            self.run(few_demos, resume=b"\x08\x00\x00\x00\x00\x00\x00\x00{}      ")
 
 
 class TestPieces:
