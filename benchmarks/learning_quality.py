@@ -143,8 +143,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the ensemble rows (under a minute)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    parser.add_argument(
+        "--keep-subnormals", action="store_true",
+        help="torch's default float mode instead of bcserve's flushing (to compare scores)",
+    )
     args = parser.parse_args()
     configure_torch(args.threads)
+    if args.keep_subnormals:
+        torch.set_flush_denormal(False)
 
     started = time.perf_counter()
     rows: list[Row] = []
@@ -159,7 +165,8 @@ def main() -> None:
     print(
         f"BC learning quality ({'quick' if args.quick else 'full'}): demos on reset seeds "
         f"{DEMO_SEED}..N-1, evaluation on {EVAL_EPISODES} episodes, seeds {EVAL_SEED}.."
-        f"{EVAL_SEED + EVAL_EPISODES - 1}; torch threads {torch.get_num_threads()}"
+        f"{EVAL_SEED + EVAL_EPISODES - 1}; torch threads {torch.get_num_threads()}, subnormals "
+        f"{'kept (torch default)' if args.keep_subnormals else 'flushed (as bcserve runs)'}"
     )
     print(
         f"config: standard preset (hidden {list(standard.hidden_dims)}, lr {standard.lr}, "

@@ -12,6 +12,18 @@ small (obs 4, 2 discrete actions, [64, 64]) and standard (obs 17, 6 continuous a
 - the share of this CPU's fp32 matmul throughput (a large square matmul, measured here with
   the same thread count) that a training step reaches, counting 3x the forward FLOPs.
 Every figure is the best of ``--repeats`` runs: the machine may be shared.
+
+Real data (``--section real``, also run by default): the demonstration files users upload,
+collected from the built-in experts: 10 CartPole-v1 episodes (discrete, 5000 transitions),
+10 InvertedPendulum-v5 and 20 Pendulum-v1 episodes (continuous, narrow LQR data), the
+standard preset (batch 256, [256, 256], validation every epoch) trained to convergence
+(``--real-steps``, 2000 gradient steps). The naive loop takes as many steps on the same
+transitions. Each runs with subnormal floats kept (torch's default: "before") and flushed
+(what every bcserve process sets, ``learning.runtime.configure_torch``: "after"). Printed:
+wall times and the engine's ratio to the naive loop with default settings (targets: >= 5x
+discrete, >= 3x continuous); the per-epoch overhead (wall time minus the gradient steps'
+time, over the epochs: data preparation, validation and bookkeeping); and per-epoch step
+throughput, whose slowest epoch should take at most 1.5x the first's time.
 """
 
 from __future__ import annotations
@@ -31,6 +43,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.envs.experts import get_expert
+from learning.envs.rollout import collect
+from learning.runtime import configure_torch
 from learning.train.config import TrainConfig
 
 TRANSITIONS = 100_000
@@ -87,25 +102,39 @@ class ItemDataset(torch.utils.data.Dataset):
 
 def naive_samples_per_s(case: Case, demos: Demonstrations) -> float:
     """One epoch of the textbook loop over all transitions."""
+    samples, seconds = naive_train(demos, case.hidden, steps=None)
+    return samples / seconds
+
+
+def naive_train(demos: Demonstrations, hidden: tuple[int, ...], steps: int | None) -> tuple[int, float]:
+    """(samples, seconds) of the textbook loop: ``steps`` batches (reshuffled each epoch), or one epoch."""
     assert demos.actions is not None
+    discrete = demos.action_spec.type == "discrete"
     obs, actions = torch.from_numpy(demos.observations), torch.from_numpy(demos.actions)
-    dims = [case.obs_dim, *case.hidden]
+    out = demos.action_spec.num_actions if discrete else actions.shape[1]
+    dims = [obs.shape[1], *hidden]
     layers: list[nn.Module] = []
     for fan_in, fan_out in pairwise(dims):
         layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
-    model = nn.Sequential(*layers, nn.Linear(dims[-1], case.act_dim))
+    model = nn.Sequential(*layers, nn.Linear(dims[-1], out))
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    loss_fn = nn.CrossEntropyLoss() if case.discrete else nn.MSELoss()
+    loss_fn = nn.CrossEntropyLoss() if discrete else nn.MSELoss()
     loader = torch.utils.data.DataLoader(ItemDataset(obs, actions), batch_size=BATCH, shuffle=True)
-    started, seen, total = time.perf_counter(), 0, 0.0
-    for x, y in loader:
-        optimizer.zero_grad()
-        loss = loss_fn(model(x), y)
-        loss.backward()
-        optimizer.step()
-        total += loss.item()
-        seen += len(x)
-    return seen / (time.perf_counter() - started)
+    started, seen, taken, total = time.perf_counter(), 0, 0, 0.0
+    while steps is None or taken < steps:
+        for x, y in loader:
+            optimizer.zero_grad()
+            loss = loss_fn(model(x), y)
+            loss.backward()
+            optimizer.step()
+            total += loss.item()
+            seen += len(x)
+            taken += 1
+            if steps is not None and taken == steps:
+                break
+        if steps is None:
+            break
+    return seen, time.perf_counter() - started
 
 
 # ------------------------------------------------------------------------------ engine
@@ -147,13 +176,22 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--epochs", type=int, default=3, help="engine epochs per run")
     parser.add_argument("--repeats", type=int, default=3, help="runs per figure, best kept")
+    parser.add_argument("--section", choices=("all", "synthetic", "real"), default="all")
+    parser.add_argument("--real-steps", type=int, default=2000, help="gradient steps on real data")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    configure_torch(args.threads)
     print(
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
         f"{TRANSITIONS} transitions, batch {BATCH}, engine epochs {args.epochs}, "
         f"best of {args.repeats}"
     )
+    if args.section in ("all", "synthetic"):
+        synthetic(args)
+    if args.section in ("all", "real"):
+        real_data(args.real_steps)
+
+
+def synthetic(args: argparse.Namespace) -> None:
     peaks = [matmul_gflops()]
     results = []
     for case in CASES:
@@ -184,6 +222,62 @@ def report(case: Case, naive: float, runs1: list, runs5: list, peak: float) -> N
     print(f"  engine steps only : {step_rate:12,.0f} samples/s   ratio {step_rate / naive:.2f}x")
     print(f"  5-member ensemble : {wall5:.2f} s vs 1 member {wall1:.2f} s   ratio {wall5 / wall1:.2f}x")
     print(f"  training step     : {achieved:.1f} GFLOP/s = {achieved / peak:.0%} of matmul")
+
+
+# ---------------------------------------------------------------------------- real data
+
+REAL_CASES = (("CartPole-v1", 10), ("InvertedPendulum-v5", 10), ("Pendulum-v1", 20))
+REAL_HIDDEN = (256, 256)
+TARGETS = {"discrete": 5.0, "continuous": 3.0}
+SAG_LIMIT = 1.5
+
+
+def real_data(steps: int) -> None:
+    """Expert demos of the sizes users upload, ``steps`` gradient steps, before/after flushing."""
+    print(f"\n== real data: {steps} gradient steps, batch {BATCH}, hidden {list(REAL_HIDDEN)}, "
+          "standard preset (validation every epoch)")
+    try:
+        for env_id, episodes in REAL_CASES:
+            demos = collect(get_expert(env_id), env_id, episodes=episodes, seed=0)
+            kind = demos.action_spec.type
+            print(f"\n[{env_id}] {episodes} expert episodes, {demos.num_transitions} transitions, {kind}")
+            runs = {}
+            for flushed in (False, True):  # before / after: the same data, config and seed
+                torch.set_flush_denormal(flushed)
+                runs[flushed] = (naive_train(demos, REAL_HIDDEN, steps)[1], real_engine_run(demos, steps))
+            report_real(kind, runs)
+    finally:
+        torch.set_flush_denormal(True)
+
+
+def real_engine_run(demos: Demonstrations, steps: int) -> tuple[float, list[dict]]:
+    """(wall seconds of the whole train_bc call, its per-epoch history)."""
+    config = TrainConfig(hidden_dims=REAL_HIDDEN, batch_size=BATCH, max_steps=steps)
+    started = time.perf_counter()
+    result = train_bc(config, demos)
+    return time.perf_counter() - started, result.history
+
+
+def report_real(kind: str, runs: dict[bool, tuple[float, tuple[float, list[dict]]]]) -> None:
+    naive_default = runs[False][0]  # the textbook loop as a user runs it: torch's defaults
+    for flushed, (naive, (wall, history)) in runs.items():
+        label = "after (flushed)" if flushed else "before (kept)  "
+        ratio = naive_default / wall
+        verdict = f"target >= {TARGETS[kind]:.0f}x: {'met' if ratio >= TARGETS[kind] else 'NOT met'}"
+        print(f"  subnormals {label}: engine {wall:6.2f} s, naive {naive:6.2f} s; "
+              f"engine vs naive-default {ratio:5.2f}x ({verdict}), vs naive same setting "
+              f"{naive / wall:5.2f}x")
+        rates = [h["samples_per_s"] for h in history]
+        steps = [b["step"] - a for a, b in zip([0] + [h["step"] for h in history], history, strict=False)]
+        step_s = sum(n * BATCH / r for n, r in zip(steps, rates, strict=True))
+        overhead = (wall - step_s) / len(history)
+        sag = rates[0] / min(rates)
+        print(f"      {len(history)} epochs of ~{steps[0]} steps; "
+              f"per-epoch overhead {overhead * 1e3:6.2f} ms "
+              f"({(wall - step_s) / wall:4.0%} of wall: preparation, validation, bookkeeping)")
+        print(f"      epoch step throughput: first {rates[0]:,.0f}, slowest {min(rates):,.0f}, last "
+              f"{rates[-1]:,.0f} samples/s; slowest epoch {sag:.2f}x the first's time "
+              f"(limit {SAG_LIMIT}x: {'met' if sag <= SAG_LIMIT else 'NOT met'})")
 
 
 if __name__ == "__main__":
