@@ -4,14 +4,19 @@ Run: ``python benchmarks/train_throughput.py [--threads 1] [--epochs 2] [--repea
 
 Two configurations on the same kind of synthetic data (100k transitions, 100 episodes):
 small (obs 4, 2 discrete actions, [64, 64]) and standard (obs 17, 6 continuous actions,
-[256, 256]), batch 256. Printed per configuration:
-- samples/s of the engine (whole ``train_bc`` wall time: preparation, training, validation)
-  and of a naive reference (per-item ``Dataset``, shuffling ``DataLoader``, ``nn.Sequential``,
-  ``torch.optim.Adam``, ``loss.item()`` every batch), and their ratio;
-- wall time of a 5-member ensemble divided by one member's (same data, same epochs);
+[256, 256]), batch 256. Printed per configuration, for 1 and 5 members:
+- samples/s (member-samples/s for the ensemble: every member trains on its own batch) of
+  four loops, each the whole wall time of preparation, training and validation:
+  the naive reference (per-item ``Dataset``, shuffling ``DataLoader``, ``nn.Sequential``,
+  ``torch.optim.Adam``, ``loss.item()`` every batch; one member), the engine's loop with
+  a plain-autograd step (``engine_references.train_plain_autograd``), the previous engine
+  (frozen copy of the pre-autograd ``_Trainer``, ``engine_references.train_previous``) and
+  the new loop (``train_bc``); ratios to the naive loop and new/previous;
+- one AdamW step on the network's parameters: ``learning.train.optim.FusedAdamW`` (the
+  fused kernel called directly) against ``torch.optim.AdamW(fused=True)`` (step + zero_grad);
 - the share of this CPU's fp32 matmul throughput (a large square matmul, measured here with
   the same thread count) that a training step reaches, counting 3x the forward FLOPs.
-Every figure is the best of ``--repeats`` runs: the machine may be shared.
+Every figure is the best of ``--repeats`` interleaved runs: the machine may be shared.
 
 Real data (``--section real``, also run by default): the demonstration files users upload,
 collected from the built-in experts: 10 CartPole-v1 episodes (discrete, 5000 transitions),
@@ -29,6 +34,7 @@ throughput, whose slowest epoch should take at most 1.5x the first's time.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -41,12 +47,14 @@ from torch import nn
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from benchmarks.engine_references import train_plain_autograd, train_previous
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import get_expert
 from learning.envs.rollout import collect
 from learning.runtime import configure_torch
 from learning.train.config import TrainConfig
+from learning.train.optim import FusedAdamW
 
 TRANSITIONS = 100_000
 EPISODES = 100
@@ -140,15 +148,51 @@ def naive_train(demos: Demonstrations, hidden: tuple[int, ...], steps: int | Non
 # ------------------------------------------------------------------------------ engine
 
 
-def engine_run(case: Case, demos: Demonstrations, epochs: int, members: int) -> tuple[float, int, float]:
-    """(wall seconds of train_bc, training samples, best epoch's step-only samples/s)."""
+LOOPS = ("plain autograd", "previous engine", "new loop")
+
+
+def engine_run(
+    loop: str, case: Case, demos: Demonstrations, epochs: int, members: int
+) -> tuple[float, int, float]:
+    """(wall seconds, member-samples trained, best epoch's step-only samples/s) of one loop."""
     config = TrainConfig(
         hidden_dims=case.hidden, batch_size=BATCH, epochs=epochs, ensemble_size=members, lr=1e-3
     )
     started = time.perf_counter()
-    result = train_bc(config, demos)
+    if loop == "new loop":
+        result = train_bc(config, demos)
+        steps, rates = result.steps, [h["samples_per_s"] for h in result.history]
+    else:
+        steps, rates = (train_plain_autograd if loop == "plain autograd" else train_previous)(config, demos)
     wall = time.perf_counter() - started
-    return wall, result.steps * BATCH, max(h["samples_per_s"] for h in result.history)
+    return wall, steps * BATCH * members, max(rates)
+
+
+def optimizer_step_us(case: Case, members: int, fused_direct: bool, reps: int = 200) -> float:
+    """Microseconds per AdamW step (and grad reset) on the case's network parameters."""
+    dims = [case.obs_dim, *case.hidden, case.act_dim]
+    params = [torch.zeros(members, i, o, requires_grad=True) for i, o in pairwise(dims)]
+    params += [torch.zeros(members, 1, o, requires_grad=True) for o in dims[1:]]
+    grads = [torch.randn_like(p) for p in params]
+    if fused_direct:
+        optimizer = FusedAdamW(params, lr=1e-3, weight_decay=0.0)
+        step = optimizer.step
+    else:
+        torch_optimizer = torch.optim.AdamW(params, lr=1e-3, fused=True)
+
+        def step() -> None:
+            torch_optimizer.step()
+            torch_optimizer.zero_grad()
+
+    best = math.inf
+    for _ in range(5):
+        started = time.perf_counter()
+        for _ in range(reps):
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g
+            step()
+        best = min(best, (time.perf_counter() - started) / reps)
+    return best * 1e6
 
 
 def matmul_gflops(size: int = 2048, reps: int = 3) -> float:
@@ -196,32 +240,47 @@ def synthetic(args: argparse.Namespace) -> None:
     results = []
     for case in CASES:
         demos = make_demos(case)
-        naive, runs1, runs5 = [], [], []
+        naive: list[float] = []
+        runs: dict[tuple[str, int], list] = {(loop, m): [] for loop in LOOPS for m in (1, 5)}
         for _ in range(args.repeats):  # interleaved, so a busy spell hits every figure alike
             naive.append(naive_samples_per_s(case, demos))
-            runs1.append(engine_run(case, demos, args.epochs, 1))
-            runs5.append(engine_run(case, demos, args.epochs, 5))
+            for (loop, members), found in runs.items():
+                found.append(engine_run(loop, case, demos, args.epochs, members))
             peaks.append(matmul_gflops())
-        results.append((case, max(naive), runs1, runs5))
+        adam = {m: (optimizer_step_us(case, m, True), optimizer_step_us(case, m, False)) for m in (1, 5)}
+        results.append((case, max(naive), runs, adam))
     peak = max(peaks)
     print(f"fp32 matmul 2048^3: {peak:.1f} GFLOP/s (best of {len(peaks)} measurements)")
     for result in results:
         report(*result, peak)
 
 
-def report(case: Case, naive: float, runs1: list, runs5: list, peak: float) -> None:
-    wall1, samples, _ = min(runs1)
-    wall5 = min(r[0] for r in runs5)
-    engine = samples / wall1
-    step_rate = max(r[2] for r in runs1)  # samples/s of the gradient steps alone
-    achieved = step_flops(case) * step_rate / BATCH / 1e9
+def report(case: Case, naive: float, runs: dict, adam: dict, peak: float) -> None:
     kind = "discrete" if case.discrete else "continuous"
     print(f"\n[{case.name}] obs {case.obs_dim}, {case.act_dim} {kind} actions, hidden {list(case.hidden)}")
-    print(f"  naive reference   : {naive:12,.0f} samples/s")
-    print(f"  engine (train_bc) : {engine:12,.0f} samples/s   ratio {engine / naive:.2f}x")
-    print(f"  engine steps only : {step_rate:12,.0f} samples/s   ratio {step_rate / naive:.2f}x")
-    print(f"  5-member ensemble : {wall5:.2f} s vs 1 member {wall1:.2f} s   ratio {wall5 / wall1:.2f}x")
-    print(f"  training step     : {achieved:.1f} GFLOP/s = {achieved / peak:.0%} of matmul")
+    print(f"  naive reference (1 member)  : {naive:12,.0f} samples/s")
+    for members in (1, 5):
+        rate = {}
+        for loop in LOOPS:
+            wall, samples, _ = min(runs[loop, members])
+            rate[loop] = samples / wall
+            print(
+                f"  {loop:15s} {members} member{'s' if members > 1 else ' '}: {rate[loop]:12,.0f} samples/s"
+                f"   {rate[loop] / naive:.2f}x naive   ({wall:.2f} s)"
+            )
+        ratio = rate["new loop"] / rate["previous engine"]
+        print(f"  new loop / previous engine, {members} member(s): {ratio:.2f}")
+    for members, (direct, torch_adamw) in adam.items():
+        print(
+            f"  AdamW step, {members} member(s): FusedAdamW {direct:.0f} us, "
+            f"torch.optim.AdamW(fused=True) {torch_adamw:.0f} us"
+        )
+    step_rate = max(r[2] for r in runs["new loop", 1])  # samples/s of the gradient steps alone
+    achieved = step_flops(case) * step_rate / BATCH / 1e9
+    print(
+        f"  new loop steps only: {step_rate:12,.0f} samples/s = {achieved:.1f} GFLOP/s"
+        f" = {achieved / peak:.0%} of matmul"
+    )
 
 
 # ---------------------------------------------------------------------------- real data

@@ -19,13 +19,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from learning.algos.bc import EpochMetrics, TrainResult, TrainState, train_bc
+from learning.algos.bc import TrainResult, train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.interactive import aggregate, check_counts, check_observations
 from learning.envs.registry import action_spec, check_env_id
 from learning.envs.rollout import collect
 from learning.serving.policy import Policy
 from learning.train.config import Augmentation, TrainConfig
+from learning.train.loop import EpochMetrics, TrainState
 
 IDM_STEPS = 2000
 """Gradient steps of the default inverse-dynamics training (exploration data is small)."""

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from learning.algos import dagger_state
-from learning.algos.bc import EpochMetrics, TrainResult, TrainState, train_bc
+from learning.algos.bc import TrainResult, train_bc
 from learning.algos.dagger_state import DaggerState
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
@@ -31,6 +31,7 @@ from learning.envs.registry import action_spec, check_env_id
 from learning.envs.rollout import collect
 from learning.serving.policy import Policy
 from learning.train.config import TrainConfig
+from learning.train.loop import EpochMetrics, TrainState
 
 ROLLOUT_SEED_OFFSET = 10_000
 """Rollout episodes reset with seeds from ``seed + ROLLOUT_SEED_OFFSET`` on, so DAgger does

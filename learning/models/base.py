@@ -13,7 +13,8 @@ training config next to the common ones (``TrainConfig.options``) and in the art
 **Model** - a subclass of :class:`PolicyModel` (an ``nn.Module``), built as
 ``Model(spec, train=config, generator=g)``: ``spec`` is the ``PolicySpec`` (sizes, action,
 goal dims, mask, ``options``), ``train`` the ``TrainConfig`` while training (``dropout``,
-``action_reg_coef``...; None when served), ``generator`` draws the initial weights. It has
+``action_reg_coef``...; None when served), ``generator`` draws the initial weights (draw
+them all from it: a seed must give the same model, or resume is not bit-identical). It has
 
 - ``normalizer``: the shared :class:`~learning.models.normalizer.Normalizer`; data
   preparation fills its statistics and hands ``loss`` normalised inputs and standardised

@@ -1,10 +1,14 @@
 """The ``mlp`` family: a batched ensemble MLP and the policy model around it.
 
 An ensemble of E MLPs is one module whose weights are stacked along a leading member axis
-and evaluated with one ``baddbmm`` per layer. Training does not use autograd: an MLP's
-backward pass is a handful of batched matmuls, and writing it out (``EnsembleMLP.backward``)
-removes the autograd engine's per-node overhead, which dominates small networks on a CPU.
-``tests/learning/test_networks.py`` checks it against autograd.
+and evaluated with one ``baddbmm`` per layer. Its training step is a hand-written kernel:
+an MLP's backward pass, with the loss (MSE on standardised actions or cross-entropy, and
+the action regulariser), is a handful of batched matmuls, and writing it out removes the
+autograd engine's per-node overhead, which dominates small networks on a CPU. The kernel
+is one ``torch.autograd.Function`` (``MLPLoss``), so the training loop is plain autograd
+(``loss.backward()`` fills every parameter's ``.grad``) and other families compose
+``EnsembleMLP`` with ordinary autograd ops. ``tests/learning/test_networks.py`` checks
+both against plain autograd.
 """
 
 from __future__ import annotations
@@ -13,12 +17,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import pairwise
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-from learning.models.base import FamilyConfig, PolicyModel
+from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
 
 if TYPE_CHECKING:
@@ -85,6 +89,7 @@ class EnsembleMLP(nn.Module):
             b = torch.empty(ensemble_size, 1, fan_out).uniform_(-bound, bound, generator=generator)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
+        self._operands: Operands | None = None
 
     @property
     def num_layers(self) -> int:
@@ -132,37 +137,52 @@ class EnsembleMLP(nn.Module):
             cache[0].append(h)
         return torch.baddbmm(ops.biases[last], h, ops.forward[last])  # (E, B, out)
 
+    def cached_operands(self) -> Operands:
+        """``operands()`` of detached parameters, built once (the training kernel's layouts)."""
+        if self._operands is None:
+            with torch.no_grad():
+                self._operands = self.operands()
+        return self._operands
+
+    def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
+        self._operands = None  # .double(), .to(): the parameters get new storage
+        return super()._apply(fn, recurse)
+
     def backward(
         self,
         grad_out: Tensor,
         cache: tuple[list[Tensor], list[Tensor]],
-        weight_grads: Sequence[Tensor],
-        bias_grads: Sequence[Tensor],
         dropout_masks: Sequence[Tensor] | None = None,
         operands: Operands | None = None,
-    ) -> None:
-        """Write d(loss)/d(parameters) into ``weight_grads``/``bias_grads`` (overwritten).
+        *,
+        input_grad: bool = False,
+    ) -> tuple[list[Tensor], list[Tensor], Tensor | None]:
+        """(weight grads, bias grads, input grad or None): d(loss)/d(parameters [, input]).
 
         ``grad_out`` (E, B, out) is d(loss)/d(output) of the ``forward`` that filled ``cache``
-        with the same ``dropout_masks``. No gradient is computed for the network input.
+        with the same ``dropout_masks``. The input gradient is computed when ``input_grad``.
         """
         ops = operands or self.operands()
         inputs, activations = cache
-        g = grad_out  # (E, B, out)
         last = len(ops.backward) - 1
+        weight_grads: list[Tensor] = [grad_out] * (last + 1)
+        bias_grads: list[Tensor] = [grad_out] * (last + 1)
+        g = grad_out  # (E, B, out)
         for k in range(last, -1, -1):
             h = inputs[k]  # (E, B, in_k)
             if k == last:
-                torch.bmm(g.transpose(1, 2), h, out=weight_grads[k])  # (E, out, in)
+                weight_grads[k] = torch.bmm(g.transpose(1, 2), h)  # (E, out, in)
             else:
-                torch.bmm(h.transpose(1, 2), g, out=weight_grads[k])  # (E, in, out)
-            torch.sum(g, dim=1, keepdim=True, out=bias_grads[k])  # (E, 1, out)
+                weight_grads[k] = torch.bmm(h.transpose(1, 2), g)  # (E, in, out)
+            bias_grads[k] = g.sum(dim=1, keepdim=True)  # (E, 1, out)
             if k == 0:
                 break
             g = torch.bmm(g, ops.backward[k])  # (E, B, in_k) = d(loss)/d(h)
             if dropout_masks is not None:
                 g = g.mul_(dropout_masks[k - 1])
             g = _activation_backward(g, activations[k - 1], self.activation)
+        grad_x = torch.bmm(g, ops.backward[0]) if input_grad else None  # (E, B, in)
+        return weight_grads, bias_grads, grad_x
 
 
 class Operands(NamedTuple):
@@ -174,6 +194,69 @@ class Operands(NamedTuple):
     """(E, in, out) per layer: the right operand of the forward ``baddbmm``."""
     backward: list[Tensor]
     """(E, out, in) per layer: the right operand of the input-gradient ``bmm``."""
+
+
+class MLPLoss(torch.autograd.Function):
+    """The MLP family's training loss as one autograd node with a hand-written backward.
+
+    ``MLPLoss.apply(model, x, y, dropout_masks, *parameters)`` -> (loss, mean loss[, accuracy]):
+    ``loss`` is the members' summed mean losses (so each member gets its own mean's
+    gradient) plus ``action_reg_coef`` * mean(prediction^2) per member; ``mean loss`` is the
+    un-regularised loss averaged over members (MSE on standardised actions, or cross-entropy
+    in nats), ``accuracy`` the fraction of ids predicted (discrete only).
+    x (E, B, in), y (E, B, A) standardised actions or (E, B, 1) int64 ids.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, model: MLPPolicy, x: Tensor, y: Tensor, masks: list[Tensor] | None, *params: Tensor
+    ) -> tuple[Tensor, ...]:
+        mlp, ops = model.mlp, model.mlp.cached_operands()
+        cache: tuple[list[Tensor], list[Tensor]] = ([], [])
+        z = mlp.forward(x, dropout_masks=masks, cache=cache, operands=ops)  # (E, B, out)
+        members, batch, width = z.shape
+        reg = model.train_config.action_reg_coef if model.train_config else 0.0
+        if model.discrete:
+            logp = torch.log_softmax(z, dim=-1)  # (E, B, K)
+            nll = logp.gather(-1, y).sum().neg_()
+            accuracy = (z.argmax(dim=-1, keepdim=True) == y).sum() / (members * batch)
+            grad = logp.exp_().scatter_add_(-1, y, model.minus_ones(y, z.dtype))  # softmax - onehot
+            loss = nll / batch
+            if reg:
+                loss = loss + torch.dot(z.view(-1), z.view(-1)) * (reg / (width * batch))
+                grad.add_(z, alpha=2 * reg / width)
+            ctx.grad = grad.mul_(1.0 / batch)
+            mean = nll / (members * batch)
+            ctx.mark_non_differentiable(mean, accuracy)
+            ctx.model, ctx.cache, ctx.masks = model, cache, masks
+            return loss, mean, accuracy
+        else:
+            s, ds_dz = model.normalizer.standardized(z)
+            err = s - y  # (E, B, A)
+            sse = torch.dot(err.view(-1), err.view(-1))
+            loss = sse / (batch * width)
+            if reg:
+                loss = loss + torch.dot(s.reshape(-1), s.reshape(-1)) * (reg / (batch * width))
+                err.add_(s, alpha=reg)
+            grad = err.mul_(2.0 / (batch * width))
+            ctx.grad = grad if ds_dz is None else grad.mul_(ds_dz)
+            mean = sse / (members * batch * width)
+        ctx.mark_non_differentiable(mean)
+        ctx.model, ctx.cache, ctx.masks = model, cache, masks
+        return loss, mean
+
+    @staticmethod
+    def backward(ctx: Any, grad_loss: Tensor, *_: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        mlp = ctx.model.mlp
+        weights, biases, grad_x = mlp.backward(
+            ctx.grad.mul_(grad_loss),
+            ctx.cache,
+            ctx.masks,
+            mlp.cached_operands(),
+            input_grad=ctx.needs_input_grad[1],
+        )
+        ctx.cache = ctx.grad = None
+        return (None, grad_x, None, None, *weights, *biases)
 
 
 @dataclass(frozen=True)
@@ -213,6 +296,43 @@ class MLPPolicy(PolicyModel):
             activation=spec.activation,
             generator=generator,
         )
+        self._params = [*self.mlp.weights, *self.mlp.biases]
+        self._minus_ones: Tensor | None = None
+
+    def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        if not batch.training:
+            return self._validation_loss(batch.observations, batch.actions)
+        masks = self._dropout_masks(batch)
+        out = MLPLoss.apply(self, batch.observations, batch.actions, masks, *self._params)
+        return out[0], ({"loss": out[1], "accuracy": out[2]} if self.discrete else {"loss": out[1]})
+
+    def _validation_loss(self, x: Tensor, y: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        z = self.mlp(x)  # (E, b, out)
+        if self.discrete:
+            mean = -torch.log_softmax(z, dim=-1).gather(-1, y).mean()
+            accuracy = (z.argmax(dim=-1, keepdim=True) == y).float().mean()
+            return mean, {"loss": mean, "accuracy": accuracy}
+        s, _ = self.normalizer.standardized(z)
+        mean = (s - y).square().mean()
+        return mean, {"loss": mean}
+
+    def _dropout_masks(self, batch: Batch) -> list[Tensor] | None:
+        """(E, B, hidden_k) per hidden layer, scaled by 1/(1-p), from the training stream."""
+        p = self.train_config.dropout if self.train_config else 0.0
+        if p == 0:
+            return None
+        members, size = batch.observations.shape[:2]
+        return [
+            torch.empty(members, size, h).bernoulli_(1 - p, generator=batch.generator).div_(1 - p)
+            for h in self.spec.hidden_dims
+        ]
+
+    def minus_ones(self, like: Tensor, dtype: torch.dtype) -> Tensor:
+        """A cached tensor of -1 shaped like ``like`` (the one-hot subtraction)."""
+        cached = self._minus_ones
+        if cached is None or cached.shape != like.shape or cached.dtype != dtype:
+            self._minus_ones = cached = torch.full(like.shape, -1.0, dtype=dtype)
+        return cached
 
     def head(self, z: Tensor) -> Tensor:
         """Raw MLP output (E, B, out) -> actions in env units (continuous) or logits (discrete)."""

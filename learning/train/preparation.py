@@ -2,8 +2,9 @@
 
 ``prepare`` runs once per training: the episode train/validation split, hindsight goals,
 the normalisation statistics (computed on the training rows only and written into the
-network's buffers), and the augmentation's noisy copies. The trainer in ``learning.algos.bc``
-only ever sees the resulting ``TrainingData``.
+model's ``normalizer``), the augmentation's noisy copies and, for a model with a
+``history`` or a ``chunk_size`` > 1, the sequence windows of every row (``Windows``).
+The loop in ``learning.train.loop`` only ever sees the resulting ``TrainingData``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,15 @@ from learning.train.config import TrainConfig
 
 
 @dataclass(frozen=True)
+class Windows:
+    """Per row of a split, the rows that form its sequence window (within its episode)."""
+
+    history: Tensor  # (N, history + 1) int64, oldest first; before the start: the first row
+    chunk: Tensor  # (N, chunk) int64, from the row on; past the end: the last row
+    mask: Tensor  # (N, chunk) bool, False past the episode's end
+
+
+@dataclass(frozen=True)
 class TrainingData:
     """Training-ready tensors: normalised network inputs and (standardised) targets."""
 
@@ -31,6 +41,25 @@ class TrainingData:
     val_y: Tensor | None
     observation_features: int  # the first columns of x that come from observations
     notes: tuple[str, ...]
+    train_windows: Windows | None = None  # None: the model takes rows
+    val_windows: Windows | None = None
+
+
+def windows(episode_ids: np.ndarray, history: int, chunk: int) -> Windows:
+    """Windows of rows whose episodes are contiguous runs of ``episode_ids``, in time order."""
+    n = len(episode_ids)
+    rows = np.arange(n)
+    first = np.r_[True, episode_ids[1:] != episode_ids[:-1]]
+    last = np.r_[episode_ids[1:] != episode_ids[:-1], True]
+    start = np.maximum.accumulate(np.where(first, rows, 0))  # (N,) first row of the episode
+    end = np.minimum.accumulate(np.where(last, rows, n - 1)[::-1])[::-1]  # (N,) its last row
+    past = np.maximum(rows[:, None] + np.arange(-history, 1), start[:, None])  # (N, h + 1)
+    ahead = rows[:, None] + np.arange(chunk)  # (N, chunk)
+    return Windows(
+        history=torch.from_numpy(past.astype(np.int64)),
+        chunk=torch.from_numpy(np.minimum(ahead, end[:, None]).astype(np.int64)),
+        mask=torch.from_numpy(ahead <= end[:, None]),
+    )
 
 
 def check_inputs(config: TrainConfig, demos: Demonstrations, goal_dims: Sequence[int]) -> tuple[int, ...]:
@@ -173,6 +202,14 @@ def prepare(
     kept = int(network.observation_index.numel())
     train_x, train_y = _augment(config, x[train_rows], y[train_rows], kept, notes)
     has_val = len(val_rows) > 0
+    train_windows = val_windows = None
+    if model.history > 0 or model.chunk_size > 1:
+        train_windows = _copied(
+            windows(demos.episode_ids[train_rows], model.history, model.chunk_size), len(train_rows),
+            config.augmentation.copies,
+        )  # fmt: skip
+        if has_val:
+            val_windows = windows(demos.episode_ids[val_rows], model.history, model.chunk_size)
     data = TrainingData(
         train_x=train_x.contiguous(),
         train_y=train_y.contiguous(),
@@ -180,8 +217,22 @@ def prepare(
         val_y=y[val_rows].contiguous() if has_val else None,
         observation_features=kept,
         notes=tuple(notes),
+        train_windows=train_windows,
+        val_windows=val_windows,
     )
     return spec, model, data
+
+
+def _copied(w: Windows, rows: int, copies: int) -> Windows:
+    """The windows of the augmentation's copies point into their own copy of the rows."""
+    if copies == 0:
+        return w
+    offsets = [k * rows for k in range(copies + 1)]
+    return Windows(
+        history=torch.cat([w.history + o for o in offsets]),
+        chunk=torch.cat([w.chunk + o for o in offsets]),
+        mask=w.mask.repeat(copies + 1, 1),
+    )
 
 
 def _augment(config: TrainConfig, x: Tensor, y: Tensor, kept: int, notes: list[str]) -> tuple[Tensor, Tensor]:

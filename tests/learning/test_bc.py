@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from learning.algos import bc
-from learning.algos.bc import EpochMetrics, TrainState, train_bc
+from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.train import preparation
 from learning.train.config import PRESETS, TrainConfig
+from learning.train.loop import EpochMetrics, Trainer, TrainState
 
 
 def make_demos(kind="continuous", *, episodes=10, steps=200, obs_dim=6, act_dim=3, seed=0, noise=0.0):
@@ -213,8 +213,8 @@ class TestEnsemble:
             observation_features=1,
             notes=(),
         )
-        trainer = bc._Trainer(config, network, data, generator, "")
-        rows = torch.cat([x[..., 0] for x, _ in trainer._batches(10)], dim=1).long()  # (E, 500)
+        trainer = Trainer(config, network, data, generator, "")
+        rows = torch.cat([b.observations[..., 0] for b in trainer._batches(10)], dim=1).long()  # (E, 500)
         assert rows.shape == (3, 500)
         assert not torch.equal(rows[0], rows[1]) and not torch.equal(rows[1], rows[2])
         for member in rows:
@@ -233,8 +233,8 @@ class TestEnsemble:
             observation_features=1,
             notes=(),
         )
-        trainer = bc._Trainer(config, network, data, generator, "")
-        rows = torch.cat([x[0, :, 0] for x, _ in trainer._batches(10)]).long()
+        trainer = Trainer(config, network, data, generator, "")
+        rows = torch.cat([b.observations[0, :, 0] for b in trainer._batches(10)]).long()
         assert sorted(rows.tolist()) == list(range(500))
 
 
@@ -286,7 +286,7 @@ class TestCheckpoint:
         header = json.loads(saved[-1][8 : 8 + header_len])
         state = json.loads(header["__metadata__"]["state"])
         assert state["epoch"] == 3 and len(state["history"]) == 3
-        assert "model.weights.0" in header and "adam.exp_avg.weights.0" in header
+        assert "model.mlp.weights.0" in header and "adam.exp_avg.mlp.weights.0" in header
 
     def test_resume_rejects_other_config_or_garbage(self):
         demos = make_demos(episodes=3, steps=50)
@@ -465,25 +465,3 @@ class TestTrainConfig:
         d = json.loads(json.dumps(config.to_dict()))
         assert d["hidden_dims"] == [3, 4] and d["augmentation"] == {"copies": 1, "noise_std": 0.1}
         assert TrainConfig.from_dict(d) == config
-
-
-class TestOptimizer:
-    @pytest.mark.parametrize("weight_decay", [0.0, 0.1])
-    def test_fused_step_equals_torch_adamw(self, weight_decay):
-        demos = make_demos(episodes=2, steps=50)
-        config = TrainConfig(hidden_dims=(8,), lr=0.01, weight_decay=weight_decay)
-        generator = torch.Generator().manual_seed(0)
-        _, network, data = preparation.prepare(config, demos, (), generator)
-        trainer = bc._Trainer(config, network, data, generator, "")
-        reference = [p.detach().clone().requires_grad_() for p in trainer.params]
-        optimizer = torch.optim.AdamW(reference, lr=0.01, weight_decay=weight_decay)
-        for step in range(3):
-            grads = [torch.randn_like(p) * (step + 1) for p in trainer.params]
-            for g, buf, ref in zip(grads, trainer.grads, reference, strict=True):
-                buf.copy_(g)
-                ref.grad = g.clone()
-            with torch.no_grad():
-                trainer._adamw_step()
-            optimizer.step()
-        for p, ref in zip(trainer.params, reference, strict=True):
-            torch.testing.assert_close(p.detach(), ref.detach())

@@ -1,11 +1,13 @@
-"""EnsembleMLP (batched members, hand-written backward) and PolicyNetwork."""
+"""EnsembleMLP (batched members, hand-written backward), the MLPLoss kernel, MLPPolicy."""
 
 import pytest
 import torch
 
 from learning.data.demonstrations import ActionSpec
+from learning.models.base import Batch
 from learning.models.mlp import EnsembleMLP, MLPPolicy, reduce_ensemble
 from learning.serving.policy import PolicySpec
+from learning.train.config import TrainConfig
 
 
 def make_mlp(members=3, in_dim=5, out_dim=4, hidden=(8, 6), activation="relu", seed=0):
@@ -60,12 +62,10 @@ class TestEnsembleMLP:
         (mlp(x, dropout_masks=masks) * upstream).sum().backward()
         expected = [p.grad.clone() for p in [*mlp.weights, *mlp.biases]]
 
-        weight_grads = [torch.full_like(w, float("nan")) for w in mlp.weights]
-        bias_grads = [torch.full_like(b, float("nan")) for b in mlp.biases]
         with torch.no_grad():
             cache = ([], [])
             mlp(x, dropout_masks=masks, cache=cache)
-            mlp.backward(upstream, cache, weight_grads, bias_grads, masks)
+            weight_grads, bias_grads, _ = mlp.backward(upstream, cache, masks)
         for got, want in zip(weight_grads + bias_grads, expected, strict=True):
             torch.testing.assert_close(got, want)
 
@@ -77,6 +77,102 @@ class TestEnsembleMLP:
 def continuous_net(**kw):
     action = ActionSpec("continuous", dim=2, low=[-1.0, -2.0], high=[1.0, 3.0])
     return MLPPolicy(PolicySpec(observation_dim=6, action=action, hidden_dims=(8,), **kw))
+
+
+def kernel_case(kind, members, hidden, activation, bounded=False):
+    """An MLPPolicy in float64 with non-trivial normalisation, and a batch for its loss."""
+    torch.manual_seed(2)
+    if kind == "discrete":
+        action = ActionSpec("discrete", 1, 4)
+    else:
+        action = ActionSpec("continuous", dim=3, low=[-1.0, -2.0, 0.0], high=[1.0, 3.0, 0.5])
+    spec = PolicySpec(
+        observation_dim=5, action=action, hidden_dims=hidden, activation=activation,
+        ensemble_size=members, bound_actions=bounded,
+    )  # fmt: skip
+    model = MLPPolicy(spec, generator=torch.Generator().manual_seed(0)).double()
+    if kind == "continuous":
+        model.normalizer.action_mean.copy_(torch.tensor([0.1, 0.2, 0.3]))
+        model.normalizer.action_std.copy_(torch.tensor([0.5, 1.5, 0.2]))
+    x = torch.randn(members, 11, 5, dtype=torch.float64)
+    if kind == "discrete":
+        y = torch.randint(4, (members, 11, 1))
+    else:
+        y = torch.randn(members, 11, 3, dtype=torch.float64)
+    return model, x, y
+
+
+def reference_loss(model, x, y, masks, reg):
+    """The MLP family's loss written with plain autograd ops (what MLPLoss must equal)."""
+    z = model.mlp(x, dropout_masks=masks)  # (E, B, out)
+    size, width = z.shape[1], z.shape[2]
+    if model.discrete:
+        logp = torch.log_softmax(z, dim=-1)
+        nll = -logp.gather(-1, y).sum()
+        mean = nll / y.numel()
+        penalty = z.square().sum() / (width * size)
+        return nll / size + reg * penalty, mean
+    s, _ = model.normalizer.standardized(z)
+    sse = (s - y).square().sum()
+    return sse / (size * width) + reg * s.square().sum() / (size * width), sse / (s.numel())
+
+
+class TestMLPLossKernel:
+    """``MLPLoss`` (hand-written forward and backward) against plain autograd."""
+
+    @pytest.mark.parametrize(
+        "kind,bounded", [("discrete", False), ("continuous", False), ("continuous", True)]
+    )
+    @pytest.mark.parametrize("activation", ["relu", "tanh", "elu"])
+    @pytest.mark.parametrize("members,hidden", [(1, (8, 6)), (3, (8, 6)), (2, ()), (2, (9,))])
+    @pytest.mark.parametrize("dropout", [0.0, 0.3])
+    @pytest.mark.parametrize("reg", [0.0, 0.05])
+    def test_loss_and_gradients_match_autograd(
+        self, kind, bounded, activation, members, hidden, dropout, reg
+    ):
+        model, x, y = kernel_case(kind, members, hidden, activation, bounded)
+        model.train_config = TrainConfig(hidden_dims=hidden, dropout=dropout, action_reg_coef=reg)
+        params = [*model.mlp.weights, *model.mlp.biases]
+        gen_a, gen_b = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+        x_a = x.clone().requires_grad_()
+        loss, metrics = model.loss(Batch(x_a, y, None, gen_a))
+        upstream = torch.tensor(1.7, dtype=torch.float64)
+        got = torch.autograd.grad(loss * upstream, [*params, x_a])
+
+        masks = model._dropout_masks(Batch(x, y, None, gen_b))
+        x_b = x.clone().requires_grad_()
+        want_loss, want_mean = reference_loss(model, x_b, y, masks, reg)
+        want = torch.autograd.grad(want_loss * upstream, [*params, x_b])
+        torch.testing.assert_close(loss, want_loss)
+        torch.testing.assert_close(metrics["loss"], want_mean)
+        for g, w in zip(got, want, strict=True):
+            torch.testing.assert_close(g, w)
+        if kind == "discrete":
+            z = model.mlp(x, dropout_masks=masks)
+            hits = (z.argmax(-1, keepdim=True) == y).double().mean()
+            torch.testing.assert_close(metrics["accuracy"].double(), hits)
+
+    @pytest.mark.parametrize("kind", ["discrete", "continuous"])
+    def test_validation_loss_is_the_training_loss_without_dropout(self, kind):
+        model, x, y = kernel_case(kind, 2, (8,), "relu")
+        model.train_config = TrainConfig(hidden_dims=(8,), action_reg_coef=0.1)
+        _, train = model.loss(Batch(x, y, None, torch.Generator()))
+        _, val = model.loss(Batch(x, y, None, None, training=False))
+        torch.testing.assert_close(val["loss"], train["loss"])
+
+    def test_parameters_change_after_one_step(self):
+        from learning.train.optim import FusedAdamW
+
+        model, x, y = kernel_case("continuous", 2, (8,), "tanh")
+        model.train_config = TrainConfig(hidden_dims=(8,))
+        before = [p.detach().clone() for p in model.parameters()]
+        optimizer = FusedAdamW(list(model.parameters()), lr=0.01, weight_decay=0.0)
+        loss, _ = model.loss(Batch(x, y, None, torch.Generator()))
+        loss.backward()
+        optimizer.step()
+        for b, p in zip(before, model.parameters(), strict=True):
+            assert not torch.equal(b, p)
+            assert p.grad is None
 
 
 class TestMLPPolicy:

@@ -1,0 +1,324 @@
+"""The one training loop: every family, BCO's inverse model and DAgger's retraining.
+
+Per step: ``loss, metrics = model.loss(batch)`` -> ``loss.backward()`` -> one fused AdamW
+step (``learning.train.optim``). Batches are slices of a per-epoch gathered permutation
+(one member) or of one bootstrap draw per member, as rows or as sequence windows
+(``learning.models.base.Batch``). Metrics are reduced once per epoch (one sync); the
+best-validation weights are kept; ``checkpoint``/``restore`` make training resumable
+bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import Tensor
+
+from learning.models.base import Batch, PolicyModel
+from learning.train import checkpoints
+from learning.train.config import TrainConfig
+from learning.train.optim import FusedAdamW
+from learning.train.preparation import TrainingData, Windows
+
+GATHER_BLOCK_FLOATS = 1 << 23
+"""Training rows are gathered in blocks of at most this many floats (32 MiB) per member set."""
+EVAL_CHUNK = 8192
+"""Validation rows per forward pass."""
+
+
+@dataclass(frozen=True)
+class EpochMetrics:
+    """Plain numbers after one epoch, ready to store (``to_dict``)."""
+
+    epoch: int
+    """1-based epoch number."""
+    step: int
+    """Gradient steps taken so far."""
+    train_loss: float
+    """Mean training loss over the epoch's steps and members (MSE on standardised actions, or
+    cross-entropy in nats, for ``mlp``; the family's loss otherwise), without regularisers."""
+    val_loss: float | None
+    """Same loss on the validation split, averaged over members; None without validation."""
+    best_val_loss: float | None
+    """Lowest val_loss so far (the kept weights)."""
+    samples_per_s: float
+    """Training transitions per second of the epoch's gradient steps (per member)."""
+    train_accuracy: float | None = None
+    """Discrete only: fraction of training batch actions predicted, averaged over members."""
+    val_accuracy: float | None = None
+    """Discrete only: the same on the validation split."""
+    terms: dict[str, float] = field(default_factory=dict)
+    """Any other metric the family reports (training means), stored as ``train_<name>``."""
+
+    def to_dict(self) -> dict[str, float | int | None]:
+        d = asdict(self)
+        for key in ("train_accuracy", "val_accuracy"):
+            if d[key] is None:
+                del d[key]
+        return d | {f"train_{k}": v for k, v in d.pop("terms").items()}
+
+
+class TrainState:
+    """Where training stands, handed to ``on_epoch``; ``to_bytes()`` snapshots it.
+
+    Call ``to_bytes`` inside the callback (it reads the live trainer). ``checkpoint_due`` is
+    True every ``checkpoint_every`` epochs and on the final epoch.
+    """
+
+    def __init__(self, trainer: Trainer, *, checkpoint_due: bool, finished: bool) -> None:
+        self._trainer = trainer
+        self.epoch = trainer.epoch
+        self.step = trainer.step
+        self.best_val_loss = trainer.best_val_loss
+        self.checkpoint_due = checkpoint_due
+        self.finished = finished
+
+    def to_bytes(self) -> bytes:
+        """Checkpoint: safetensors (weights, optimiser, best weights, RNG) + JSON metadata."""
+        return self._trainer.checkpoint()
+
+
+OnEpoch = Callable[[EpochMetrics, TrainState], None]
+
+
+class Trainer:
+    """The optimisation loop over prepared tensors, with its resumable state."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        model: PolicyModel,
+        data: TrainingData,
+        generator: torch.Generator,
+        fingerprint: str,
+    ) -> None:
+        self.config, self.model, self.data = config, model, data
+        self.generator = generator
+        self.fingerprint = fingerprint
+        self.members = config.ensemble_size
+        n = data.train_x.shape[0]
+        self.batch = min(config.batch_size, n)
+        self.steps_per_epoch = n // self.batch
+        self.total_steps = config.max_steps or config.epochs * self.steps_per_epoch
+        named = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
+        self.names = [name for name, _ in named]
+        self.params = [p for _, p in named]
+        self.optimizer = FusedAdamW(self.params, lr=config.lr, weight_decay=config.weight_decay)
+        self._one = torch.ones(())
+        # Action ids get a trailing axis so batches gather straight into (E, B, 1).
+        self.train_targets = data.train_y[:, None] if model.discrete else data.train_y
+        self.best = [p.detach().clone() for p in self.params]
+        self.epoch = 0  # epochs completed
+        self.step = 0
+        self.best_val_loss: float | None = None
+        self.best_epoch = 0
+        self.epochs_since_best = 0
+        self.history: list[dict] = []
+        self.notes: list[str] = []
+        if self.batch < config.batch_size:
+            self.notes.append(f"batch_size capped at the {n} training transitions")
+        if data.val_x is None and config.early_stopping_patience is not None:
+            self.notes.append("no validation data: early stopping is off")
+
+    # -- loop ---------------------------------------------------------------------------
+
+    def run(self, on_epoch: OnEpoch | None, checkpoint_every: int) -> None:
+        self.model.train()
+        while not self._done():
+            started = time.perf_counter()
+            steps = min(self.steps_per_epoch, self.total_steps - self.step)
+            metrics: list[dict[str, Tensor]] = []
+            for batch in self._batches(steps):
+                metrics.append(self._train_step(batch))
+            elapsed = time.perf_counter() - started
+            self.step += steps
+            self.epoch += 1
+            epoch = self._end_epoch(steps, metrics, elapsed)
+            self.history.append(epoch.to_dict())
+            finished = self._done()
+            if finished and self._early_stopped():
+                self.notes.append(f"early stopping after epoch {self.epoch} (best epoch {self.best_epoch})")
+            if on_epoch is not None:
+                due = finished or self.epoch % checkpoint_every == 0
+                on_epoch(epoch, TrainState(self, checkpoint_due=due, finished=finished))
+        self.model.eval()
+
+    def _train_step(self, batch: Batch) -> dict[str, Tensor]:
+        loss, metrics = self.model.loss(batch)
+        loss.backward(self._one if loss.dtype == self._one.dtype else None)  # no ones_like per step
+        self.optimizer.step()
+        return metrics
+
+    def _done(self) -> bool:
+        return self.step >= self.total_steps or self._early_stopped()
+
+    def _early_stopped(self) -> bool:
+        patience = self.config.early_stopping_patience
+        return patience is not None and self.data.val_x is not None and self.epochs_since_best >= patience
+
+    def _batches(self, steps: int) -> Iterator[Batch]:
+        """Training batches: contiguous slices of gathered blocks of sampled rows.
+
+        One member: a permutation (each transition once per epoch). Several: every member
+        draws its own bootstrap resample; both are one gather per block of steps.
+        """
+        n, batch, members = self.data.train_x.shape[0], self.batch, self.members
+        if members == 1:
+            index = torch.randperm(n, generator=self.generator)[None, : steps * batch]  # (1, S*B)
+        else:
+            index = torch.randint(n, (members, steps * batch), generator=self.generator)
+        width = self.data.train_x.shape[1] * (self.model.history + 1)
+        rows = max(batch, GATHER_BLOCK_FLOATS // (members * width) // batch * batch)
+        for start in range(0, steps * batch, rows):
+            block = index[:, start : start + rows]  # (E, rows)
+            xs, ys, mask = self._gather(self.data.train_x, self.train_targets, self.data.train_windows, block)
+            for s in range(0, block.shape[1], batch):
+                x = self._inject_noise(xs[:, s : s + batch])
+                m = None if mask is None else mask[:, s : s + batch]
+                yield Batch(x, ys[:, s : s + batch], m, self.generator)
+
+    def _gather(
+        self, x: Tensor, y: Tensor, windows: Windows | None, index: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Rows ``index`` (E, R) of x/y as (E, R, ...) tensors; windows when the model takes them."""
+        flat, shape = index.reshape(-1), index.shape
+        if windows is None:
+            return (
+                x.index_select(0, flat).view(*shape, *x.shape[1:]),  # (E, R, in)
+                y.index_select(0, flat).view(*shape, *y.shape[1:]),  # (E, R, ...)
+                None,
+            )
+        past = windows.history.index_select(0, flat)  # (E*R, h+1)
+        xs = x.index_select(0, past.view(-1)).view(*shape, past.shape[1], x.shape[1])  # (E, R, h+1, in)
+        if self.model.history == 0:
+            xs = xs.squeeze(2)  # (E, R, in)
+        ahead = windows.chunk.index_select(0, flat)  # (E*R, c)
+        ys = y.index_select(0, ahead.view(-1)).view(*shape, ahead.shape[1], *y.shape[1:])  # (E, R, c, ...)
+        mask = windows.mask.index_select(0, flat).view(*shape, ahead.shape[1])  # (E, R, c)
+        if self.model.chunk_size == 1:
+            return xs, ys.squeeze(2), None
+        return xs, ys, mask
+
+    def _inject_noise(self, x: Tensor) -> Tensor:
+        """Gaussian noise on the normalised observation columns (not the goal columns)."""
+        std = self.config.noise_injection_std
+        if std == 0:
+            return x
+        k = self.data.observation_features
+        noise = torch.randn((*x.shape[:-1], k), generator=self.generator).mul_(std)
+        if k == x.shape[-1]:
+            return x + noise
+        return torch.cat([x[..., :k] + noise, x[..., k:]], dim=-1)
+
+    # -- evaluation and bookkeeping -----------------------------------------------------
+
+    def _evaluate(self) -> dict[str, Tensor]:
+        """Validation metrics: row-weighted means over chunks, all members."""
+        x, y = self.data.val_x, self.data.val_y
+        assert x is not None and y is not None
+        y = y[:, None] if self.model.discrete else y
+        sums: dict[str, Tensor] = {}
+        with torch.no_grad():
+            for start in range(0, x.shape[0], EVAL_CHUNK):
+                index = torch.arange(start, min(start + EVAL_CHUNK, x.shape[0]))[None]  # (1, b)
+                xs, ys, mask = self._gather(x, y, self.data.val_windows, index)
+                xs = xs.expand(self.members, *xs.shape[1:])  # (E, b, ...): every member
+                ys = ys.expand(self.members, *ys.shape[1:])
+                mask = None if mask is None else mask.expand(self.members, *mask.shape[1:])
+                _, metrics = self.model.loss(Batch(xs, ys, mask, None, training=False))
+                for name, value in metrics.items():
+                    weighted = value.double() * index.shape[1]
+                    sums[name] = sums[name] + weighted if name in sums else weighted
+        return {name: total / x.shape[0] for name, total in sums.items()}
+
+    def _end_epoch(self, steps: int, metrics: list[dict[str, Tensor]], elapsed: float) -> EpochMetrics:
+        names = sorted(metrics[0]) if metrics else ["loss"]
+        stats = [torch.stack([m[name] for m in metrics]).double().mean() for name in names]
+        val_names: list[str] = []
+        if self.data.val_x is not None:
+            val = self._evaluate()
+            val_names = sorted(val)
+            stats.extend(val[name] for name in val_names)
+        values = torch.stack(stats).tolist()  # the epoch's single sync
+        train = dict(zip(names, values[: len(names)], strict=True))
+        val_metrics = dict(zip(val_names, values[len(names) :], strict=True))
+        train_loss = train.pop("loss")
+        if not math.isfinite(train_loss):
+            raise FloatingPointError(
+                f"training diverged: loss {train_loss} at epoch {self.epoch}; try a lower lr"
+            )
+        val_loss = val_metrics.get("loss")
+        if val_loss is not None and not math.isfinite(val_loss):
+            raise FloatingPointError(f"validation loss is {val_loss} at epoch {self.epoch}")
+        if val_loss is None or self.best_val_loss is None or val_loss < self.best_val_loss:
+            self.best_val_loss, self.best_epoch, self.epochs_since_best = val_loss, self.epoch, 0
+            for b, p in zip(self.best, self.params, strict=True):
+                b.copy_(p.detach())
+        else:
+            self.epochs_since_best += 1
+        return EpochMetrics(
+            epoch=self.epoch,
+            step=self.step,
+            train_loss=train_loss,
+            val_loss=val_loss,
+            best_val_loss=self.best_val_loss,
+            samples_per_s=steps * self.batch / max(elapsed, 1e-9),
+            train_accuracy=train.pop("accuracy", None),
+            val_accuracy=val_metrics.get("accuracy"),
+            terms=train,
+        )
+
+    def load_best(self) -> None:
+        with torch.no_grad():
+            for p, b in zip(self.params, self.best, strict=True):
+                p.copy_(b)
+
+    # -- checkpoints --------------------------------------------------------------------
+
+    def checkpoint(self) -> bytes:
+        opt = self.optimizer
+        tensors: dict[str, Tensor] = {
+            "rng": self.generator.get_state(),
+            "adam.step": opt.step_count.reshape(1).clone(),
+        }
+        state_tensors = zip(self.names, self.params, self.best, opt.exp_avg, opt.exp_avg_sq, strict=True)
+        for name, p, b, m, v in state_tensors:
+            tensors[f"model.{name}"] = p.detach().clone()
+            tensors[f"best.{name}"] = b.clone()
+            tensors[f"adam.exp_avg.{name}"] = m.clone()
+            tensors[f"adam.exp_avg_sq.{name}"] = v.clone()
+        state = {
+            "epoch": self.epoch,
+            "step": self.step,
+            "best_val_loss": self.best_val_loss,
+            "best_epoch": self.best_epoch,
+            "epochs_since_best": self.epochs_since_best,
+            "history": self.history,
+            "notes": self.notes,
+        }
+        return checkpoints.encode(tensors, state, self.fingerprint)
+
+    def restore(self, data: bytes) -> None:
+        tensors, state = checkpoints.decode(data, self.fingerprint)
+        opt = self.optimizer
+        try:
+            with torch.no_grad():
+                for name, p, b, m, v in zip(
+                    self.names, self.params, self.best, opt.exp_avg, opt.exp_avg_sq, strict=True
+                ):
+                    p.copy_(tensors[f"model.{name}"])
+                    b.copy_(tensors[f"best.{name}"])
+                    m.copy_(tensors[f"adam.exp_avg.{name}"])
+                    v.copy_(tensors[f"adam.exp_avg_sq.{name}"])
+                opt.step_count.copy_(tensors["adam.step"][0])
+            self.generator.set_state(tensors["rng"])
+            self.epoch, self.step = int(state["epoch"]), int(state["step"])
+            self.best_val_loss, self.best_epoch = state["best_val_loss"], int(state["best_epoch"])
+            self.epochs_since_best = int(state["epochs_since_best"])
+            self.history, self.notes = list(state["history"]), list(state["notes"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            raise ValueError(f"resume: checkpoint is incomplete or mismatched ({e!r})") from None

@@ -1,0 +1,160 @@
+"""The one training loop: its optimiser, sequence windows, and a family trained through it."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from learning.algos.bc import train_bc
+from learning.models import registry
+from learning.models.base import Batch, FamilyConfig, PolicyModel
+from learning.models.normalizer import Normalizer
+from learning.train.config import TrainConfig
+from learning.train.optim import FusedAdamW
+from learning.train.preparation import windows
+from tests.learning.test_bc import make_demos
+
+
+class TestFusedAdamW:
+    """The one private torch call (``torch._fused_adamw_``): fails here if torch changes it."""
+
+    @pytest.mark.parametrize("weight_decay", [0.0, 0.1])
+    def test_steps_equal_torch_adamw_fused(self, weight_decay):
+        torch.manual_seed(0)
+        params = [torch.randn(2, 5, 3, requires_grad=True), torch.randn(2, 1, 3, requires_grad=True)]
+        reference = [p.detach().clone().requires_grad_() for p in params]
+        ours = FusedAdamW(params, lr=0.01, weight_decay=weight_decay)
+        theirs = torch.optim.AdamW(reference, lr=0.01, weight_decay=weight_decay, fused=True)
+        for step in range(4):
+            for p, r in zip(params, reference, strict=True):
+                g = torch.randn_like(p) * (step + 1)
+                p.grad, r.grad = g, g.clone()
+            ours.step()
+            theirs.step()
+            assert all(p.grad is None for p in params)
+        for p, r in zip(params, reference, strict=True):
+            torch.testing.assert_close(p.detach(), r.detach())
+        state = theirs.state[reference[0]]
+        torch.testing.assert_close(ours.exp_avg[0], state["exp_avg"])
+        torch.testing.assert_close(ours.exp_avg_sq[0], state["exp_avg_sq"])
+
+    def test_a_parameter_without_grad_stays_put(self):
+        params = [torch.ones(3, requires_grad=True), torch.ones(2, requires_grad=True)]
+        optimizer = FusedAdamW(params, lr=0.1, weight_decay=0.0)
+        params[0].grad = torch.ones(3)
+        optimizer.step()
+        assert not torch.equal(params[0].detach(), torch.ones(3))
+        assert torch.equal(params[1].detach(), torch.ones(2))
+
+
+class TestWindows:
+    def test_history_repeats_the_first_row_and_chunks_are_masked_at_the_end(self):
+        w = windows(np.array([0, 0, 0, 1, 1]), history=2, chunk=3)
+        assert w.history.tolist() == [[0, 0, 0], [0, 0, 1], [0, 1, 2], [3, 3, 3], [3, 3, 4]]
+        assert w.chunk.tolist() == [[0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4]]
+        assert w.mask.tolist() == [
+            [True, True, True], [True, True, False], [True, False, False],
+            [True, True, False], [True, False, False],
+        ]  # fmt: skip
+
+    def test_rows_without_history_or_chunk_are_themselves(self):
+        w = windows(np.array([3, 3, 7]), history=0, chunk=1)
+        assert w.history.tolist() == [[0], [1], [2]] and w.chunk.tolist() == [[0], [1], [2]]
+        assert w.mask.all()
+
+
+@dataclass(frozen=True)
+class WindowConfig(FamilyConfig):
+    history: int = 2
+    chunk_size: int = 3
+
+
+class WindowModel(PolicyModel):
+    """A linear chunk predictor from a window: enough to see what the loop hands a family."""
+
+    seen: list[Batch]
+
+    def __init__(self, spec, *, train=None, generator=None):
+        super().__init__(spec, train=train, generator=generator)
+        options = WindowConfig.from_dict(spec.options)
+        self.history, self.chunk_size = options.history, options.chunk_size
+        self.normalizer = Normalizer(observation_dim=spec.observation_dim, action=spec.action)
+        n_in, act = self.normalizer.input_dim, spec.action.dim
+        self.linear = nn.Linear(n_in * (self.history + 1), act * self.chunk_size)
+        with torch.no_grad():  # from the generator, so the same seed gives the same model
+            for p in self.linear.parameters():
+                p.uniform_(-0.1, 0.1, generator=generator)
+        self.seen = []
+
+    def loss(self, batch):
+        self.seen.append(batch)
+        e, b = batch.observations.shape[:2]
+        pred = self.linear(batch.observations.reshape(e, b, -1)).view(e, b, self.chunk_size, -1)
+        err = ((pred - batch.actions).abs().mean(-1) * batch.mask).sum() / batch.mask.sum()
+        return err * e, {"loss": err.detach()}
+
+    def serve(self, observations, goals=None, history=None, generator=None):
+        window = torch.cat([history, observations[:, None]], 1)
+        x = self.normalizer.inputs(window).reshape(len(observations), -1)
+        chunks = self.linear(x).view(len(observations), self.chunk_size, -1)
+        return {"actions": self.normalizer.to_env(chunks[:, 0])}
+
+
+@pytest.fixture
+def window_family(monkeypatch):
+    monkeypatch.setitem(registry.FAMILIES, "window", registry.Family(WindowConfig, WindowModel))
+
+
+class TestAFamilyThroughTheLoop:
+    def test_windows_reach_the_loss_and_the_family_learns(self, window_family):
+        demos = make_demos("continuous", episodes=6, steps=40)
+        config = TrainConfig.from_dict(
+            {"policy_type": "window", "history": 2, "chunk_size": 3, "epochs": 30, "batch_size": 32,
+             "hidden_dims": [8], "lr": 0.01}
+        )  # fmt: skip
+        result = train_bc(config, demos)
+        model = result.policy.model
+        batch = model.seen[0]
+        assert batch.observations.shape == (1, 32, 3, 6) and batch.actions.shape == (1, 32, 3, 3)
+        assert batch.mask.shape == (1, 32, 3) and batch.mask.dtype == torch.bool
+        assert not batch.mask.all() and batch.mask[..., 0].all()  # chunks run past episode ends
+        history = result.history
+        assert history[-1]["train_loss"] < 0.8 * history[0]["train_loss"]
+        assert history[-1]["val_loss"] is not None
+        assert result.policy.spec.policy_type == "window"
+        assert result.policy.spec.options == {"history": 2, "chunk_size": 3}
+
+    def test_a_history_policy_checks_the_history_it_is_given(self, window_family):
+        demos = make_demos("continuous", episodes=3, steps=20)
+        config = TrainConfig.from_dict({"policy_type": "window", "epochs": 1, "hidden_dims": [4]})
+        policy = train_bc(config, demos).policy
+        obs = demos.observations[:4]
+        with pytest.raises(ValueError, match="history: this policy needs the last 2"):
+            policy.predict(obs)
+        with pytest.raises(ValueError, match=r"history: expected shape \(4, 2, 6\)"):
+            policy.predict(obs, history=np.zeros((4, 3, 6)))
+        p = policy.predict(obs, history=np.zeros((4, 2, 6), np.float32))
+        assert p.actions.shape == (4, 3)
+
+    def test_resume_is_bit_identical_for_a_family(self, window_family):
+        demos = make_demos("continuous", episodes=4, steps=30)
+        config = TrainConfig.from_dict({"policy_type": "window", "epochs": 4, "hidden_dims": [4]})
+        full = train_bc(config, demos)
+        saved = []
+
+        def stop(metrics, state):
+            saved.append(state.to_bytes())
+            if metrics.epoch == 2:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            train_bc(config, demos, on_epoch=stop)
+        resumed = train_bc(config, demos, resume=saved[-1])
+        for a, b in zip(full.policy.model.parameters(), resumed.policy.model.parameters(), strict=True):
+            assert torch.equal(a, b)
+        def numbers(history):
+            return [{k: v for k, v in h.items() if k != "samples_per_s"} for h in history]
+
+        assert numbers(resumed.history) == numbers(full.history)
