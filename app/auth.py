@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import secrets
 from typing import Annotated
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app.db.models import ApiKeyRow
 from app.errors import Forbidden, Unauthorized
@@ -28,12 +30,21 @@ def hash_key(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
+def create_key(session: Session, *, name: str | None, role: str) -> tuple[ApiKeyRow, str]:
+    """A new key and its row; only the key's sha256 is stored, so it is shown once."""
+    key = "bcs_" + secrets.token_urlsafe(24)
+    row = ApiKeyRow(key_sha256=hash_key(key), role=role, name=name)
+    session.add(row)
+    session.flush()
+    return row, key
+
+
 def _identify(request: Request, key: str) -> tuple[str, str] | None:
     """(role, name) of a key: a database key's own name, ``BCSERVE_API_KEYS[i]`` otherwise."""
     for i, configured in enumerate(request.app.state.settings.parsed_api_keys()):
         if hmac.compare_digest(configured.key.encode(), key.encode()):
             return configured.role, f"BCSERVE_API_KEYS[{i}]"
-    with request.app.state.sessionmaker() as session:
+    with request.app.state.read_sessionmaker() as session:
         row = session.scalar(select(ApiKeyRow).where(ApiKeyRow.key_sha256 == hash_key(key)))
         return (row.role, row.name or f"key {row.id}") if row else None
 
@@ -59,6 +70,13 @@ def require_key(request: Request, _declared: BearerDep = None) -> None:
     if identity is None:
         raise Unauthorized("the API key is not valid")
     role, request.state.key_name = identity
+    request.state.role = role
     is_read = request.method in ("GET", "HEAD", "OPTIONS")
     if role != "admin" and not is_read and (request.method, request.url.path) not in READ_ONLY_WRITES:
         raise Forbidden("this API key is read-only; this route needs an admin key")
+
+
+def require_admin(request: Request) -> None:
+    """Route dependency (after ``require_key``) for what only admin keys may even read."""
+    if auth_enabled(request) and request.state.role != "admin":
+        raise Forbidden("this route needs an admin key")

@@ -239,17 +239,13 @@ def keys_add(
     if role not in ("admin", "read"):
         typer.echo("bcserve: --role must be admin or read", err=True)
         raise typer.Exit(2)
-    import secrets
-
-    from app.auth import hash_key
-    from app.db.models import ApiKeyRow
+    from app.auth import create_key
     from app.db.session import make_engine, make_sessionmaker
 
     settings = _settings(_env(data_dir))
-    key = "bcs_" + secrets.token_urlsafe(24)
     engine = make_engine(settings.database_url)
     with make_sessionmaker(engine).begin() as session:
-        session.add(ApiKeyRow(key_sha256=hash_key(key), role=role, name=name))
+        _, key = create_key(session, name=name, role=role)
     engine.dispose()
     typer.echo(key)
 

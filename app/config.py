@@ -63,6 +63,8 @@ class Settings(BaseSettings):
     db_retry_s: float = 60.0
     """How long the worker retries its database writes through an outage before giving up."""
     checkpoint_every_s: float = 10.0
+    sweep_orphans_after_s: float = 3600.0
+    """At API start, temp files and unreferenced artifacts older than this are removed."""
 
     @model_validator(mode="after")
     def _fill_defaults_and_refuse_unsafe(self) -> Settings:

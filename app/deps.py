@@ -10,20 +10,21 @@ from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
 from app.config import Settings
+from app.db.session import Transaction
 from app.storage import ArtifactStore
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    """One transaction per request: commit on success, roll back on any error."""
-    session: Session = request.app.state.sessionmaker()
-    try:
+    """One transaction per request, committed *before* the response is sent.
+
+    ``SessionDep`` uses ``scope="function"``: FastAPI leaves this generator as soon as the
+    handler has returned (and its result is serialised), so a failed commit becomes the
+    error response and a 2xx means committed. With the default request scope, FastAPI 0.16x
+    would run the commit after the response had gone out."""
+    state = request.app.state
+    factory = state.read_sessionmaker if request.method in ("GET", "HEAD") else state.sessionmaker
+    with Transaction(factory) as session:
         yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
-    finally:
-        session.close()
 
 
 def get_settings_dep(request: Request) -> Settings:
@@ -38,7 +39,7 @@ def get_celery(request: Request) -> Celery:
     return request.app.state.celery
 
 
-SessionDep = Annotated[Session, Depends(get_session)]
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 StoreDep = Annotated[ArtifactStore, Depends(get_store)]
 CeleryDep = Annotated[Celery, Depends(get_celery)]

@@ -9,6 +9,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy import exc as db
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,24 @@ def install_handlers(app: FastAPI) -> None:
         title = HTTPStatus(exc.status_code).phrase
         detail = exc.detail if isinstance(exc.detail, str) else title
         return problem(exc.status_code, title, detail, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(db.OperationalError)
+    @app.exception_handler(db.InterfaceError)
+    @app.exception_handler(db.TimeoutError)
+    async def _database_unavailable(request: Request, exc: Exception) -> JSONResponse:
+        # Refused or dropped connections, a server shutting down, a locked SQLite file, an
+        # exhausted pool: nothing was committed, and the same request may succeed later.
+        log.warning("database unavailable on %s %s: %s", request.method, request.url.path, exc)
+        return problem(
+            503, "Service unavailable", "the database is unavailable; nothing was stored, retry shortly",
+            headers={"Retry-After": "1"},
+        )
+
+    @app.exception_handler(db.SQLAlchemyError)
+    async def _database_error(request: Request, exc: Exception) -> JSONResponse:
+        # e.g. a commit the database refuses: answered here, so the connection stays usable
+        log.error("database error on %s %s", request.method, request.url.path, exc_info=exc)
+        return problem(500, "Internal server error", "the database refused the change; nothing was stored")
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -8,16 +8,18 @@ from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, Depends, FastAPI
 
-from app.api import datasets, evaluations, health, jobs, policies, predict, training
+from app.api import datasets, evaluations, health, jobs, keys, policies, predict, training
 from app.auth import require_key
 from app.config import Settings, get_settings
 from app.dashboard.routes import install_dashboard
 from app.db.migrate import schema_problem
-from app.db.session import make_engine, make_sessionmaker
+from app.db.session import Transaction, make_engine, make_sessionmaker, reader
 from app.docs import install_docs
 from app.errors import install_handlers
 from app.observability import install_metrics
+from app.openapi import V1_PROBLEMS, install_problem_schema, problems
 from app.queue import make_celery
+from app.services.artifacts import sweep_orphans
 from app.services.policies import PolicyCache
 from app.storage import open_store
 from learning.runtime import configure_torch
@@ -40,6 +42,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         else:
             if problem:
                 raise RuntimeError(problem)  # refuse to serve on a schema the code does not match
+            try:  # what a killed process left behind
+                with Transaction(app.state.sessionmaker) as session:
+                    sweep_orphans(
+                        session=session, store=app.state.store, older_than_s=settings.sweep_orphans_after_s
+                    )
+            except Exception as exc:  # e.g. the store is unreachable now: /readyz says so
+                log.warning("orphan sweep skipped: %s", exc)
         if not app.state.auth_enabled:
             log.warning("BCSERVE_API_KEYS is not set: no authentication, loopback only")
         yield
@@ -57,7 +66,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.auth_enabled = bool(settings.parsed_api_keys())
     app.state.engine = make_engine(settings.database_url)
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
-    app.state.connect = app.state.engine.connect  # Core connections for the predict hot path
+    app.state.read_sessionmaker = make_sessionmaker(reader(app.state.engine))  # GETs, key lookups
+    app.state.connect = reader(app.state.engine).connect  # Core connections for the predict hot path
     app.state.store = open_store(settings.artifact_url, data_dir=settings.data_dir)
     app.state.celery = make_celery(settings)
     app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)
@@ -66,13 +76,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_metrics(app)
     install_docs(app)
     app.include_router(health.router)
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)])
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)], responses=problems(*V1_PROBLEMS))
     v1.include_router(evaluations.router)  # before datasets: /datasets/collect
     v1.include_router(datasets.router)
     v1.include_router(jobs.router)
     v1.include_router(training.router)
     v1.include_router(policies.router)
     v1.include_router(predict.router)
+    v1.include_router(keys.router)
     app.include_router(v1)
     install_dashboard(app)
+    install_problem_schema(app)
     return app

@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 from urllib.parse import urlparse
@@ -124,6 +124,22 @@ class ArtifactStore:
     def total_bytes(self) -> int:
         raise NotImplementedError
 
+    def artifacts_older_than(self, before: float) -> Iterator[str]:
+        """The sha256 of every artifact last written before ``before`` (a Unix time)."""
+        raise NotImplementedError
+
+    def remove_temp_files_older_than(self, before: float) -> int:
+        """Remove staged files last written before ``before``: what a killed process left."""
+        removed = 0
+        for path in self.tmp_dir.glob("*"):
+            try:
+                if path.is_file() and path.stat().st_mtime < before:
+                    path.unlink()
+                    removed += 1
+            except FileNotFoundError:  # finished (or swept) by another process meanwhile
+                pass
+        return removed
+
     def _check_staging(self) -> None:
         probe = self.temp_file()
         probe.write_bytes(b"ok")
@@ -163,6 +179,7 @@ class LocalArtifactStore(ArtifactStore):
         final = self._path(sha256)
         if final.exists():
             staged.unlink(missing_ok=True)
+            os.utime(final)  # in use again: not an old orphan for the sweep (app.services.artifacts)
             return sha256
         final.parent.mkdir(parents=True, exist_ok=True)
         with staged.open("rb") as f:
@@ -178,6 +195,14 @@ class LocalArtifactStore(ArtifactStore):
 
     def total_bytes(self) -> int:
         return sum(p.stat().st_size for p in self.root.glob("??/??/*") if p.is_file())
+
+    def artifacts_older_than(self, before: float) -> Iterator[str]:
+        for path in self.root.glob("??/??/*"):
+            try:
+                if len(path.name) == 64 and _HEX.issuperset(path.name) and path.stat().st_mtime < before:
+                    yield path.name
+            except FileNotFoundError:
+                pass
 
 
 def hash_file(path: Path) -> str:

@@ -27,6 +27,7 @@ import re
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 from urllib.parse import parse_qs, urlparse
@@ -293,13 +294,20 @@ class S3ArtifactStore(ArtifactStore):
             raise
         self._check_staging()
 
-    def total_bytes(self) -> int:
+    def _objects(self) -> Iterator[dict[str, Any]]:
+        """The bucket's artifact objects (keys of the ``prefix/ab/cd/<sha256>`` form)."""
         paginator = self._client().get_paginator("list_objects_v2")
         kwargs = {"Bucket": self.bucket, **({"Prefix": f"{self.prefix}/"} if self.prefix else {})}
         own = re.compile(re.escape(f"{self.prefix}/" if self.prefix else "") + _KEY)
-        total = 0
         for page in paginator.paginate(**kwargs):
             for obj in page.get("Contents", []):
                 if own.fullmatch(obj["Key"]):
-                    total += obj["Size"]
-        return total
+                    yield obj
+
+    def total_bytes(self) -> int:
+        return sum(obj["Size"] for obj in self._objects())
+
+    def artifacts_older_than(self, before: float) -> Iterator[str]:
+        for obj in self._objects():
+            if obj["LastModified"].timestamp() < before:
+                yield obj["Key"][-64:]

@@ -84,15 +84,18 @@ def app_factory(settings_factory):
     """Apps whose sessions all join one outer transaction, rolled back after the test."""
     from sqlalchemy.orm import sessionmaker
 
+    from app.db.session import reader
     from app.main import create_app
 
     made = []
 
     def make(**overrides):
         app = create_app(settings_factory(**overrides))
-        connection = app.state.engine.connect()
+        # A reader's connection: on SQLite the outer transaction takes the write lock only
+        # once the test writes, so other connections may write before that (e.g. the CLI).
+        connection = reader(app.state.engine).connect()
         outer = connection.begin()
-        app.state.sessionmaker = sessionmaker(
+        app.state.sessionmaker = app.state.read_sessionmaker = sessionmaker(
             bind=connection, expire_on_commit=False, join_transaction_mode="create_savepoint"
         )
         app.state.connect = lambda: nullcontext(connection)

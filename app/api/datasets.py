@@ -16,6 +16,7 @@ from app.db.models import Dataset
 from app.deps import SessionDep, SettingsDep, StoreDep
 from app.docs import body_schema
 from app.errors import InvalidInput, Unavailable, UnsupportedMediaType
+from app.openapi import binary, problems
 from app.schemas.datasets import DatasetCreate, DatasetDeleted, DatasetPublic, DatasetsPublic
 from app.services import datasets as service
 from app.storage import ArtifactNotFound, hash_file
@@ -82,7 +83,9 @@ async def _stage_form(request: Request, store, limit: int) -> service.Upload:  #
     )
 
 
-@router.post("", status_code=201, response_model=DatasetPublic, openapi_extra=UPLOAD_DOC)
+@router.post(
+    "", status_code=201, response_model=DatasetPublic, openapi_extra=UPLOAD_DOC, responses=problems(413, 415)
+)
 async def upload_dataset(
     request: Request, session: SessionDep, store: StoreDep, settings: SettingsDep
 ) -> Dataset:
@@ -125,7 +128,11 @@ def get_dataset(dataset_id: str, session: SessionDep) -> Dataset:
     return service.get_dataset(session, dataset_id)
 
 
-@router.get("/{dataset_id}/download", response_class=FileResponse)
+@router.get(
+    "/{dataset_id}/download",
+    response_class=FileResponse,
+    responses=binary(*sorted({media for media, _ in service.FORMAT_FILES.values()}), description="Upload"),
+)
 def download_dataset(dataset_id: str, session: SessionDep, store: StoreDep) -> FileResponse:
     """The file exactly as uploaded (JSON bodies come back as JSON Lines)."""
     dataset = service.get_dataset(session, dataset_id)

@@ -10,6 +10,7 @@ from app.deps import CeleryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.evaluations import CollectCreate, EvaluationCreate
 from app.schemas.jobs import JobPublic
+from app.schemas.operations import EnvPublic
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
 from app.services.policies import get_version
@@ -18,7 +19,7 @@ from learning.envs.registry import list_envs
 router = APIRouter(tags=["evaluation"])
 
 
-@router.get("/envs")
+@router.get("/envs", response_model=list[EnvPublic])
 async def get_envs() -> list[dict]:
     """Supported environments, their spaces, and whether a built-in expert exists."""
     return await run_in_threadpool(list_envs)

@@ -8,11 +8,13 @@ from sqlalchemy import text
 
 from app.db.migrate import schema_problem
 from app.errors import problem
+from app.openapi import problems
+from app.schemas.operations import Health, Ready
 
 router = APIRouter(tags=["operations"])
 
 
-@router.get("/healthz")
+@router.get("/healthz", response_model=Health)
 def healthz() -> dict:
     return {"status": "ok"}
 
@@ -33,7 +35,7 @@ def _check_store(request: Request) -> None:
     request.app.state.store.check()
 
 
-@router.get("/readyz", response_model=None)
+@router.get("/readyz", response_model=Ready, responses=problems(503))
 def readyz(request: Request) -> dict | JSONResponse:
     checks = {"database": _check_database, "broker": _check_broker, "artifact_store": _check_store}
     failed = {}

@@ -10,6 +10,7 @@ from app.curves import render_curves
 from app.db.models import Job, utcnow
 from app.deps import SessionDep
 from app.errors import Conflict, NotFound
+from app.openapi import binary, problems
 from app.schemas.jobs import TERMINAL, JobKind, JobPublic, JobsPublic, JobStatus
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -45,7 +46,7 @@ def get_job(job_id: str, session: SessionDep) -> Job:
     return get_job_or_404(session, job_id)
 
 
-@router.post("/{job_id}/cancel", response_model=JobPublic)
+@router.post("/{job_id}/cancel", response_model=JobPublic, responses=problems(409))
 def cancel_job(job_id: str, session: SessionDep) -> Job:
     """A queued job is cancelled at once; a running one stops at its next progress report."""
     job = get_job_or_404(session, job_id)
@@ -58,7 +59,7 @@ def cancel_job(job_id: str, session: SessionDep) -> Job:
     return job
 
 
-@router.get("/{job_id}/curves.png", response_class=Response)
+@router.get("/{job_id}/curves.png", response_class=Response, responses=binary("image/png"))
 def job_curves(job_id: str, session: SessionDep) -> Response:
     job = get_job_or_404(session, job_id)
     if job.kind not in ("train", "dagger"):

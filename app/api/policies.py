@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from app.auth import key_name
 from app.db.models import Policy, PolicyAlias, PolicyVersion
 from app.deps import SessionDep
+from app.openapi import binary
 from app.schemas.policies import (
     ALIAS,
     AliasChangePublic,
@@ -97,7 +98,11 @@ def delete_alias(name: str, alias: str, session: SessionDep, request: Request) -
     return Response(status_code=204)
 
 
-@router.get("/{name}/versions/{version}/artifact", response_class=Response)
+@router.get(
+    "/{name}/versions/{version}/artifact",
+    response_class=Response,
+    responses=binary("application/octet-stream", "application/json", description="Weights, config or ONNX"),
+)
 async def get_artifact(
     name: str,
     version: str,

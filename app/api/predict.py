@@ -18,7 +18,8 @@ from starlette.concurrency import run_in_threadpool
 from app.db.models import PolicyVersion
 from app.docs import body_schema
 from app.errors import InvalidInput
-from app.schemas.policies import PREDICT_EXAMPLES, PredictRequest
+from app.openapi import problems
+from app.schemas.policies import PREDICT_EXAMPLES, PredictRequest, PredictResponse
 from app.services.policies import resolve_version
 from learning.models.base import Prediction
 
@@ -62,7 +63,7 @@ def _parse(raw: bytes) -> PredictRequest:
 
 
 def _row(state, version_id: int) -> PolicyVersion:  # type: ignore[no-untyped-def]
-    with state.sessionmaker() as session:
+    with state.read_sessionmaker() as session:
         return session.get_one(PolicyVersion, version_id)
 
 
@@ -95,15 +96,15 @@ def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
     return answer
 
 
-PROBLEM = {"application/problem+json": {"schema": {"type": "object"}}}
 PREDICT_RESPONSES: dict = {
-    200: {"description": "Actions for the observations", "content": {"application/json": {"example": {
+    200: {"description": "Actions for the observations", "model": PredictResponse,
+          "content": {"application/json": {"example": {
         "policy": "cartpole", "version": 1, "actions": [1, 0],
         "uncertainty": {"probabilities": [[0.1, 0.9], [0.8, 0.2]], "entropy": [0.33, 0.5],
                         "agreement": [1.0, 1.0]},
     }}}},
-    404: {"description": "Unknown policy, version or alias", "content": PROBLEM},
-    422: {"description": "Bad body: wrong observation length, NaN, batch over the limit", "content": PROBLEM},
+    **problems(404, 422, s404="Unknown policy, version or alias",
+               s422="Bad body: wrong observation length, NaN, batch over the limit"),
 }
 
 

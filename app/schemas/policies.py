@@ -114,3 +114,23 @@ class PredictRequest(BaseModel):
     return_uncertainty: bool | None = Field(
         default=None, description="Default: true for ensembles, false for single policies."
     )
+
+
+class Uncertainty(BaseModel):
+    """Continuous: ``std`` per action dimension. Discrete: ``probabilities``, ``entropy``,
+    ``agreement`` (of ensemble members). One value per observation for a batch."""
+
+    std: list[float] | list[list[float]] | None = None
+    probabilities: list[float] | list[list[float]] | None = None
+    entropy: float | list[float] | None = None
+    agreement: float | list[float] | None = None
+
+
+class PredictResponse(BaseModel):
+    """``action`` answers ``observation``; ``actions`` answers ``observations``."""
+
+    policy: str
+    version: int
+    action: int | list[float] | None = None
+    actions: list[int] | list[list[float]] | None = None
+    uncertainty: Uncertainty | None = None

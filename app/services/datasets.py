@@ -105,7 +105,9 @@ def get_dataset(session: Session, dataset_id: str) -> Dataset:
 
 
 def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -> dict:
-    """Delete the row; keep the files while a policy version or another dataset needs them."""
+    """Delete the row; keep the files while a policy version or another dataset needs them.
+
+    The deletion is committed before any file goes: a failed commit leaves row and files."""
     dataset = get_dataset(session, dataset_id)
     trained_on = session.scalar(select(func.count()).where(PolicyVersion.dataset_id == dataset_id))
     active = session.scalars(
@@ -114,32 +116,23 @@ def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -
     training_now = sum(1 for params in active if params.get("dataset_id") == dataset_id)
     session.delete(dataset)
     session.flush()
-    if trained_on or training_now:
-        return {
-            "id": dataset_id,
-            "deleted": True,
-            "artifact_kept": True,
-            "detail": f"dataset deleted; its files are kept because {trained_on} policy "
-            f"version(s) were trained on it and {training_now} training job(s) are using it, "
-            "and versions must stay reproducible",
-        }
     shared = session.scalar(
         select(func.count()).where(
             (Dataset.sha256 == dataset.sha256) | (Dataset.arrays_sha256 == dataset.arrays_sha256)
         )
     )
-    if shared:
-        return {
-            "id": dataset_id,
-            "deleted": True,
-            "artifact_kept": True,
-            "detail": "dataset deleted; its files are kept because another dataset has the same content",
-        }
-    store.delete(dataset.sha256)
-    store.delete(dataset.arrays_sha256)
-    return {
-        "id": dataset_id,
-        "deleted": True,
-        "artifact_kept": False,
-        "detail": "dataset and its files deleted",
-    }
+    session.commit()
+    if trained_on or training_now:
+        detail = (
+            f"dataset deleted; its files are kept because {trained_on} policy "
+            f"version(s) were trained on it and {training_now} training job(s) are using it, "
+            "and versions must stay reproducible"
+        )
+    elif shared:
+        detail = "dataset deleted; its files are kept because another dataset has the same content"
+    else:
+        store.delete(dataset.sha256)
+        store.delete(dataset.arrays_sha256)
+        detail = "dataset and its files deleted"
+    kept = bool(trained_on or training_now or shared)
+    return {"id": dataset_id, "deleted": True, "artifact_kept": kept, "detail": detail}

@@ -7,11 +7,9 @@ import numpy as np
 import pytest
 
 from app.db.models import Dataset, Job
-from app.db.registry import add_policy_version
-from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.train.config import TrainConfig
-from tests.helpers import assert_problem
+from tests.helpers import assert_problem, register_version
 
 BUILT_IN_EXPERTS = ("CartPole-v1", "Pendulum-v1", "InvertedPendulum-v5", "Reacher-v5")
 
@@ -24,8 +22,6 @@ def job_count(client) -> int:
 @pytest.fixture
 def add_version(client):
     """Register a tiny policy trained in-process on random data of the given shape."""
-    store = client.app.state.store
-
     def add(name="p", obs_dim=4, action="discrete", env_id=None, dataset_id=None):
         rng = np.random.default_rng(0)
         obs = rng.normal(size=(60, obs_dim)).astype(np.float32)
@@ -36,25 +32,9 @@ def add_version(client):
         else:
             spec = ActionSpec("continuous", 1, None, [-3.0], [3.0])
             actions = obs[:, :1].copy()
-        config = TrainConfig(hidden_dims=(8,), epochs=1)
-        policy = train_bc(config, Demonstrations(obs, actions, ids, action_spec=spec)).policy
-        weights, config_json = policy.to_files()
-        with client.app.state.sessionmaker.begin() as session:
-            add_policy_version(
-                session,
-                policy_name=name,
-                algorithm="bc",
-                config=config.to_dict(),
-                observation_dim=obs_dim,
-                action=policy.spec.action.to_dict(),
-                goal_dims=[],
-                ensemble_size=1,
-                env_id=env_id,
-                dataset_id=dataset_id,
-                weights_sha256=store.put_bytes(weights),
-                config_sha256=store.put_bytes(config_json.encode()),
-                metrics={},
-            )
+        demos = Demonstrations(obs, actions, ids, action_spec=spec)
+        register_version(client.app, name=name, demos=demos, config=TrainConfig(hidden_dims=(8,), epochs=1),
+                         env_id=env_id, dataset_id=dataset_id)
 
     return add
 

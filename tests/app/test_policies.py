@@ -14,7 +14,7 @@ from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.serving.policy import Policy as LoadedPolicy
 from learning.train.config import TrainConfig
-from tests.helpers import assert_problem
+from tests.helpers import assert_problem, register_version
 
 
 def demos(kind: str, n=400, obs_dim=4, seed=0) -> Demonstrations:
@@ -35,18 +35,9 @@ def add_version_to():
 
     def add(app, name: str, kind: str = "continuous", ensemble_size: int = 1, goal_dims=(),
             seed: int = 0) -> LoadedPolicy:
-        store = app.state.store
         config = TrainConfig(hidden_dims=(16, 16), epochs=3, ensemble_size=ensemble_size, seed=seed)
-        policy = train_bc(config, demos(kind, seed=seed), goal_dims=goal_dims).policy
-        weights, config_json = policy.to_files()
-        with app.state.sessionmaker.begin() as session:
-            add_policy_version(
-                session, policy_name=name, algorithm="bc", config=config.to_dict(),
-                observation_dim=4, action=policy.spec.action.to_dict(), goal_dims=list(goal_dims),
-                ensemble_size=ensemble_size, weights_sha256=store.put_bytes(weights),
-                config_sha256=store.put_bytes(config_json.encode()), metrics={},
-            )
-        return policy
+        return register_version(app, name=name, demos=demos(kind, seed=seed), config=config,
+                                goal_dims=goal_dims)[0]
 
     return add
 
