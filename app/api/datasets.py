@@ -6,14 +6,14 @@ import json
 import re
 from typing import Any
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse
 from pydantic import ValidationError
 from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Dataset
-from app.deps import SessionDep, SettingsDep, StoreDep
+from app.deps import Limit, Offset, SessionDep, SettingsDep, StoreDep
 from app.docs import body_schema
 from app.errors import InvalidInput, Unavailable, UnsupportedMediaType
 from app.openapi import binary, problems
@@ -113,8 +113,8 @@ async def upload_dataset(
 @router.get("", response_model=DatasetsPublic)
 def list_datasets(
     session: SessionDep,
-    limit: int = Query(50, ge=1, le=500),
-    offset: int = Query(0, ge=0),
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> DatasetsPublic:
     count = session.scalar(select(func.count()).select_from(Dataset)) or 0
     rows = session.scalars(

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter
 from fastapi.responses import Response
 from sqlalchemy import func, select
 
 from app.curves import render_curves
 from app.db.models import Job, utcnow
-from app.deps import SessionDep
+from app.deps import Limit, Offset, SessionDep
 from app.errors import Conflict, NotFound
 from app.openapi import binary, problems
 from app.schemas.jobs import TERMINAL, JobKind, JobPublic, JobsPublic, JobStatus
@@ -28,8 +28,8 @@ def list_jobs(
     session: SessionDep,
     status: JobStatus | None = None,
     kind: JobKind | None = None,
-    limit: int = Query(50, ge=1, le=500),
-    offset: int = Query(0, ge=0),
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> JobsPublic:
     query = select(Job)
     if status:
