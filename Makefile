@@ -51,6 +51,7 @@ bench: install
 	$(PY) benchmarks/rollout_throughput.py
 	$(PY) benchmarks/ingest.py
 	$(PY) benchmarks/learning_quality.py
+	$(PY) benchmarks/load.py
 
 clean:
 	rm -rf $(VENV) var .pytest_cache .mypy_cache .ruff_cache
