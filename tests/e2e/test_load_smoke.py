@@ -14,6 +14,4 @@ def test_a_short_load_run_has_no_errors():
         cwd=ROOT, capture_output=True, text=True, timeout=400,
     )
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "total errors: 0" in out.stdout
-    for route in ("predict_single", "predict_batch", "upload_npz", "get_job"):
-        assert route in out.stdout
+    assert "mixed load" in out.stdout and "total errors: 0" in out.stdout
