@@ -26,6 +26,8 @@ CHROMIUM_ARGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
+WAIT_MS = 30_000
+"""Longest wait for an element or an action: 2 shared cores parse Swagger UI's 1.8 MB slowly."""
 ADMIN_KEY = "browser-admin-key"
 READ_KEY = "browser-read-key"
 
@@ -77,8 +79,9 @@ def live_service(start_live_service) -> Service:
 def browser() -> Iterator:
     if not Path(CHROMIUM).exists():
         pytest.fail(f"{CHROMIUM} is missing: `make test` installs it (apt-get install chromium)")
-    from playwright.sync_api import sync_playwright
+    from playwright.sync_api import expect, sync_playwright
 
+    expect.set_options(timeout=WAIT_MS)
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
         yield browser
@@ -101,7 +104,7 @@ def page_errors() -> list[str]:
 def page(browser, outside_requests, page_errors) -> Iterator:
     """A fresh page whose network ends at loopback; fails the test if it tried to go further."""
     context = browser.new_context(viewport={"width": 1280, "height": 900})
-    context.set_default_timeout(15_000)
+    context.set_default_timeout(WAIT_MS)
 
     def record(request) -> None:
         if not is_loopback(request.url):
