@@ -18,7 +18,9 @@ from learning.algos.dagger import train_dagger
 from learning.data import loading, quality
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs import rollout
+from learning.envs.chunk_execution import Execution
 from learning.envs.experts import get_expert
+from learning.serving.actor import policy_actor
 from learning.serving.policy import Policy as LoadedPolicy
 from learning.train.config import TrainConfig
 from worker.runner import JobContext
@@ -210,13 +212,13 @@ def evaluate_policy(ctx: JobContext) -> dict[str, Any]:
     env_id, episodes = params["env_id"], params["episodes"]
     seed, max_steps = params["seed"], params.get("max_steps")
 
-    def act(observations):  # type: ignore[no-untyped-def]
-        goal_dims = list(policy.spec.goal_dims)
-        goals = observations[:, goal_dims] if goal_dims else None
-        return policy.predict(observations, goals).actions
-
+    execution = None
+    if params.get("execute_steps") is not None or params.get("temporal_ensemble") is not None:
+        execution = Execution(params.get("execute_steps") or 1, params.get("temporal_ensemble"))
+    actor = policy_actor(policy, execution=execution, seed=seed)
+    used = getattr(actor, "execution", None)  # chunked policies: how their chunks were executed
     result = rollout.evaluate(
-        act,
+        actor,
         env_id,
         episodes=episodes,
         seed=seed,
@@ -231,6 +233,7 @@ def evaluate_policy(ctx: JobContext) -> dict[str, Any]:
         "env_id": env_id,
         "episodes": episodes,
         "seed": seed,
+        "execution": None if used is None else dataclasses.asdict(used),
         "random_return": random.mean_return,
         "expert_return": expert,
         "normalized_score": None

@@ -48,6 +48,7 @@ def create_evaluation(
             errors=[{"loc": ["body", "env_id"], "msg": "required for this policy"}],
         )
     require_env(env_id, observation_dim=version.observation_dim, action=version.action)
+    _check_execution(body, version.config or {})
     params = {
         "policy": version.policy_name,
         "version": version.version,
@@ -56,8 +57,25 @@ def create_evaluation(
         "episodes": body.episodes,
         "seed": body.seed,
         "max_steps": body.max_steps,
+        "execute_steps": body.execute_steps,
+        "temporal_ensemble": body.temporal_ensemble,
     }
     return submit_job(session=session, celery=celery, kind="evaluate", params=params)
+
+
+def _check_execution(body: EvaluationCreate, config: dict) -> None:
+    """execute_steps / temporal_ensemble must fit the version's chunk size (1 for single-step ones)."""
+    if body.execute_steps is None and body.temporal_ensemble is None:
+        return
+    chunk = int(config.get("chunk_size") or config.get("horizon") or 1)
+    field = "execute_steps" if body.execute_steps is not None else "temporal_ensemble"
+    if chunk == 1 or (body.execute_steps or 1) > chunk:
+        problem = (
+            f"policy_type {config.get('policy_type', 'mlp')!r} predicts one action per step"
+            if chunk == 1
+            else f"must be at most the policy's chunk of {chunk} actions"
+        )
+        raise InvalidInput(f"{field}: {problem}", errors=[{"loc": ["body", field], "msg": problem}])
 
 
 @router.post("/datasets/collect", status_code=202, response_model=JobPublic, tags=["datasets"])

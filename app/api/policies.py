@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from app.auth import key_name
 from app.db.models import Policy, PolicyAlias, PolicyVersion
 from app.deps import SessionDep
+from app.errors import InvalidInput
 from app.openapi import binary
 from app.schemas.policies import (
     ALIAS,
@@ -123,6 +124,9 @@ async def get_artifact(
             headers={"Content-Disposition": f'attachment; filename="{filename}.safetensors"'},
         )
     policy = request.app.state.policy_cache.get(row)
+    if not policy.model.exports_onnx:
+        problem = f"policy_type {policy.spec.policy_type} is offered as safetensors only (no ONNX export)"
+        raise InvalidInput(problem, errors=[{"loc": ["query", "format"], "msg": problem}])
     onnx_bytes = await run_in_threadpool(to_onnx, policy)
     return Response(
         onnx_bytes,

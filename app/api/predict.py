@@ -50,7 +50,21 @@ def _uncertainty(prediction: Prediction, single: bool) -> dict:
             "entropy": pick(prediction.entropy),
             "agreement": pick(prediction.agreement),
         }
-    return {"std": pick(prediction.std)}
+    out = {"std": pick(prediction.std)}
+    if prediction.mode_weights is not None:
+        out["mode_weights"] = pick(prediction.mode_weights)
+    return out
+
+
+def _history(body: PredictRequest, single: bool) -> np.ndarray | None:
+    """The request's history as (B, H, obs_dim); a single observation may send (H, obs_dim)."""
+    if body.history is None:
+        return None
+    try:
+        history = np.asarray(body.history, dtype=np.float32)
+    except ValueError:
+        raise InvalidInput("'history' rows must all have the same length") from None
+    return history[None] if single and history.ndim == 2 else history
 
 
 def _parse(raw: bytes) -> PredictRequest:
@@ -83,13 +97,16 @@ def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
         version_id, number = resolve_version(conn, body.policy, body.version)
     policy = state.policy_cache.get_by_id(version_id, lambda: _row(state, version_id))
     try:
-        prediction = policy.predict(observations, goals)
+        prediction = policy.predict(observations, goals, history=_history(body, single), seed=body.seed)
     except ValueError as exc:
         raise InvalidInput(str(exc)) from None
     out: dict = {"policy": body.policy, "version": number}
     out["action" if single else "actions"] = prediction.actions[0] if single else prediction.actions
+    if prediction.action_chunks is not None:
+        out["action_chunks"] = prediction.action_chunks  # (B, chunk, act_dim), B = 1 for one observation
     wants = body.return_uncertainty
-    if wants or (wants is None and policy.spec.ensemble_size > 1):
+    uncertain_family = policy.spec.policy_type in ("gmm", "diffusion")  # their spread is the point
+    if wants or (wants is None and (policy.spec.ensemble_size > 1 or uncertain_family)):
         out["uncertainty"] = _uncertainty(prediction, single)
     answer = orjson.dumps(out, option=DUMPS)
     state.predict_metrics.record(body.policy, number, len(observations), time.perf_counter() - start)

@@ -13,6 +13,7 @@ from app.schemas.training import OPTIONS, TrainingJobCreate
 from app.services.datasets import get_dataset
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
+from learning.models.registry import get_family
 from learning.train.config import TrainConfig
 
 router = APIRouter(tags=["jobs"])
@@ -65,14 +66,21 @@ def _check_mask(mask: tuple[int, ...], dataset: Dataset) -> None:
     )
 
 
+def _config_loc(message: str) -> list[str]:
+    """The error location of a config ValueError, whose message starts with the field's name."""
+    field = message.split(":", 1)[0].split(".", 1)[0]
+    return ["body", "config", field] if field.isidentifier() else ["body", "config"]
+
+
 @router.post("/training-jobs", status_code=202, response_model=JobPublic)
 def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: CeleryDep) -> Job:
     """Train a policy version from a dataset; watch it at /v1/jobs/{id}."""
     dataset = get_dataset(session, body.dataset_id)
     try:
         config = TrainConfig.from_dict(body.config, preset=body.preset)
+        get_family(config.policy_type).check_actions(config.policy_type, dataset.action["type"])
     except ValueError as exc:
-        raise InvalidInput(str(exc), errors=[{"loc": ["body", "config"], "msg": str(exc)}]) from None
+        raise InvalidInput(str(exc), errors=[{"loc": _config_loc(str(exc)), "msg": str(exc)}]) from None
     _check_mask(config.observation_mask, dataset)
     env_id = _check_algorithm(body, dataset)
     try:

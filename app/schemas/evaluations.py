@@ -15,6 +15,12 @@ class EvaluationCreate(BaseModel):
     episodes: int = Field(20, ge=1)
     seed: int = Field(0, ge=0, le=INT32_MAX)
     max_steps: int | None = Field(None, ge=1)
+    execute_steps: int | None = Field(
+        None, ge=1, description="Chunked policies: receding horizon (actions per chunk before re-planning)."
+    )
+    temporal_ensemble: float | None = Field(
+        None, ge=0, le=10, description="Chunked policies: ACT temporal ensembling with weight exp(-m i)."
+    )
 
 
 class CollectCreate(BaseModel):

@@ -28,6 +28,7 @@ class PolicyVersionPublic(BaseModel):
     job_id: str | None
     dataset_id: str | None
     algorithm: str
+    policy_type: str = Field(description="The policy family: mlp, gmm, act or diffusion.")
     config: dict[str, Any]
     observation_dim: int
     action: dict[str, Any]
@@ -111,6 +112,14 @@ class PredictRequest(BaseModel):
     )
     goal: list[float] | None = Field(default=None, description="Goal-conditioned policies: one goal.")
     goals: list[list[float]] | None = Field(default=None, description="One goal per observation.")
+    history: list[list[float]] | list[list[list[float]]] | None = Field(
+        default=None,
+        description="Past observations, oldest first, for policies that take a history: "
+        "(B, history, obs_dim), or (history, obs_dim) with a single 'observation'.",
+    )
+    seed: int | None = Field(
+        default=None, ge=0, le=2**63 - 1, description="Seeds stochastic sampling (gmm samples)."
+    )
     return_uncertainty: bool | None = Field(
         default=None, description="Default: true for ensembles, false for single policies."
     )

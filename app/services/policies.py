@@ -90,6 +90,7 @@ def version_public(session: Session, version: PolicyVersion) -> dict:
                 "description",
             )
         },
+        "policy_type": (version.config or {}).get("policy_type", "mlp"),  # versions before families: mlp
         "tags": version.tags or {},
         "evaluations": evaluations_of(session, version),
     }

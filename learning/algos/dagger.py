@@ -28,7 +28,8 @@ from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
 from learning.envs.interactive import aggregate, check_counts, check_observations
 from learning.envs.registry import action_spec, check_env_id
-from learning.envs.rollout import collect
+from learning.envs.rollout import collect, episode_policy
+from learning.serving.actor import policy_actor
 from learning.serving.policy import Policy
 from learning.train.config import TrainConfig
 from learning.train.loop import EpochMetrics, TrainState
@@ -111,18 +112,23 @@ def train_dagger(
 
 
 class MixturePolicy:
-    """Batched per-step mixture: each row gets the expert's action with probability ``p_expert``."""
+    """Batched per-step mixture: each row gets the expert's action with probability ``p_expert``.
+
+    The learner acts through ``policy_actor``, so a chunked or history-conditioned family
+    executes its chunks and keeps its per-episode history as in an evaluation; it is asked
+    on every row (its episode state advances) and the expert's rows are then overwritten.
+    """
 
     def __init__(self, expert: Expert, learner: Policy, p_expert: float, rng: np.random.Generator) -> None:
         self.expert, self.learner, self.p_expert, self.rng = expert, learner, p_expert, rng
+        self._learner_act = episode_policy(policy_actor(learner, seed=0))
         self.steps = 0
         self.expert_steps = 0
 
-    def __call__(self, observations: np.ndarray) -> np.ndarray:
+    def act_episodes(self, observations: np.ndarray, episode_ids: np.ndarray) -> np.ndarray:
         use_expert = self.rng.random(len(observations)) < self.p_expert  # (B,) bool
-        actions = self.learner.predict(observations).actions  # (B,) or (B, act_dim)
+        actions = np.array(self._learner_act(observations, episode_ids))  # (B,) or (B, act_dim), a copy
         if use_expert.any():
-            actions = actions.copy()
             actions[use_expert] = self.expert.act(observations[use_expert])
         self.steps += len(observations)
         self.expert_steps += int(use_expert.sum())

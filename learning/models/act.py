@@ -3,7 +3,8 @@
 Tokens: the current observation and ``history`` past ones (each projected to ``d_model``,
 plus a learnt position embedding), an optional CVAE latent token, and ``chunk_size``
 learnt action queries; one transformer encoder runs over all of them and the query
-outputs are read out as the chunk (DETR-style, without a separate decoder stack).
+outputs are read out as the chunk (DETR-style, without a separate decoder stack, which
+keeps predict in a few milliseconds on a CPU).
 Loss: L1 on the standardised chunk, masked where the chunk runs past the episode's end.
 
 With ``cvae`` a small MLP encodes (observations, demonstrated chunk) into a Gaussian
@@ -14,138 +15,153 @@ time the latent is the prior's mean, 0.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 from torch import Tensor, nn
 
-from learning.models.normalization import Standardized, observation_window
-from learning.train.config import _check_bool, _check_int, _check_real, _fail
+from learning.checks import check_bool, check_int, check_real, fail
+from learning.models.base import Batch, FamilyConfig, PolicyModel
+from learning.models.normalizer import Normalizer
+from learning.models.windows import window_inputs
+
+if TYPE_CHECKING:
+    from learning.serving.policy import PolicySpec
+    from learning.train.config import TrainConfig
 
 MAX_CHUNK = 100
 MAX_HISTORY = 32
 
 
 @dataclass(frozen=True)
-class ACTConfig:
-    """Options of the ``act`` family; sizes default to the ``standard`` preset's."""
+class ACTConfig(FamilyConfig):
+    """Options of ``act``; the sizes default to the ``standard`` preset's."""
+
+    PRESETS: ClassVar[dict[str, dict]] = {
+        "conservative": {"d_model": 32, "feedforward_dim": 64, "num_layers": 1},
+        "standard": {"d_model": 32, "feedforward_dim": 128, "num_layers": 2},
+        "aggressive": {"d_model": 64, "feedforward_dim": 256, "num_layers": 3},
+    }
 
     chunk_size: int = 10
     """Future actions predicted per observation."""
     history: int = 0
     """Past observations the transformer sees next to the current one."""
-    d_model: int = 64
+    d_model: int = 32
     """Token width."""
     num_layers: int = 2
     """Transformer encoder layers."""
     num_heads: int = 4
     """Attention heads (must divide d_model)."""
-    feedforward_dim: int = 256
+    feedforward_dim: int = 128
     """Hidden width of each layer's feed-forward block."""
     cvae: bool = False
-    """Condition on a CVAE latent (ACT's style variable); 0 at predict time."""
+    """Condition on a CVAE latent (ACT's style variable, 0 at predict time)."""
     latent_dim: int = 16
     """Size of the CVAE latent."""
     kl_weight: float = 10.0
     """Weight of the KL term with cvae."""
     execute_steps: int = 1
-    """Default receding horizon of evaluations (actions per chunk before re-planning)."""
+    """Default receding horizon of evaluations: actions of a chunk executed before re-planning."""
     temporal_ensemble: float | None = 0.01
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps."""
 
     def __post_init__(self) -> None:
-        _check_int("chunk_size", self.chunk_size, 1, MAX_CHUNK)
-        _check_int("history", self.history, 0, MAX_HISTORY)
-        _check_int("d_model", self.d_model, 8, 1024)
-        _check_int("num_layers", self.num_layers, 1, 12)
-        _check_int("num_heads", self.num_heads, 1, 64)
+        check_int("chunk_size", self.chunk_size, 1, MAX_CHUNK)
+        check_int("history", self.history, 0, MAX_HISTORY)
+        check_int("d_model", self.d_model, 8, 1024)
+        check_int("num_layers", self.num_layers, 1, 12)
+        check_int("num_heads", self.num_heads, 1, 64)
         if self.d_model % self.num_heads:
-            _fail("num_heads", f"a divisor of d_model {self.d_model}", self.num_heads)
-        _check_int("feedforward_dim", self.feedforward_dim, 8, 8192)
-        _check_bool("cvae", self.cvae)
-        _check_int("latent_dim", self.latent_dim, 1, 256)
-        _check_real("kl_weight", self.kl_weight, 0.0)
-        _check_int("execute_steps", self.execute_steps, 1, self.chunk_size)
+            fail("num_heads", f"a divisor of d_model {self.d_model}", self.num_heads)
+        check_int("feedforward_dim", self.feedforward_dim, 8, 8192)
+        check_bool("cvae", self.cvae)
+        check_int("latent_dim", self.latent_dim, 1, 256)
+        check_real("kl_weight", self.kl_weight, 0.0)
+        check_int("execute_steps", self.execute_steps, 1, self.chunk_size)
         if self.temporal_ensemble is not None:
-            _check_real("temporal_ensemble", self.temporal_ensemble, 0.0, 10.0, high_open=False)
+            check_real("temporal_ensemble", self.temporal_ensemble, 0.0, 10.0, high_open=False)
 
 
-class ACTPolicy(Standardized):
+class ACTModel(PolicyModel):
     """(current + ``history`` observations) -> (``chunk_size``, act_dim) actions."""
 
+    exports_onnx = True
+
     def __init__(
-        self,
-        *,
-        observation_dim: int,
-        action_dim: int,
-        chunk_size: int = 10,
-        history: int = 0,
-        d_model: int = 64,
-        num_layers: int = 2,
-        num_heads: int = 4,
-        feedforward_dim: int = 256,
-        dropout: float = 0.0,
-        cvae: bool = False,
-        latent_dim: int = 16,
-        kl_weight: float = 10.0,
-        generator: torch.Generator | None = None,
+        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
     ) -> None:
-        super().__init__(observation_dim, action_dim)
-        self.chunk_size, self.history, self.cvae = chunk_size, history, cvae
-        self.latent_dim, self.kl_weight = latent_dim, kl_weight
-        with torch.random.fork_rng(enabled=generator is not None):
-            if generator is not None:  # nn init draws from the global RNG
+        super().__init__(spec, train=train, generator=generator)
+        o = ACTConfig.from_dict(spec.options)
+        self.chunk_size, self.history, self.cvae = o.chunk_size, o.history, o.cvae
+        self.latent_dim, self.kl_weight = o.latent_dim, o.kl_weight
+        self.normalizer = Normalizer(
+            observation_dim=spec.observation_dim,
+            action=spec.action,
+            goal_dims=spec.goal_dims,
+            observation_mask=spec.observation_mask,
+        )
+        width, act_dim = self.normalizer.input_dim, self.normalizer.action_dim
+        dropout = train.dropout if train is not None else 0.0
+        with torch.random.fork_rng():
+            if generator is not None:  # nn's initialisers draw from the global RNG
                 torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
-            self.observation_in = nn.Linear(observation_dim, d_model)
-            self.positions = nn.Parameter(0.02 * torch.randn(history + 1 + int(cvae), d_model))
-            self.queries = nn.Parameter(0.02 * torch.randn(chunk_size, d_model))
+            self.observation_in = nn.Linear(width, o.d_model)
+            self.positions = nn.Parameter(0.02 * torch.randn(o.history + 1 + int(o.cvae), o.d_model))
+            self.queries = nn.Parameter(0.02 * torch.randn(o.chunk_size, o.d_model))
             layer = nn.TransformerEncoderLayer(
-                d_model, num_heads, feedforward_dim, dropout, batch_first=True, norm_first=True
+                o.d_model, o.num_heads, o.feedforward_dim, dropout, batch_first=True, norm_first=True
             )
-            self.encoder = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
-            self.norm = nn.LayerNorm(d_model)
-            self.action_out = nn.Linear(d_model, action_dim)
-            if cvae:
-                self.latent_in = nn.Linear(latent_dim, d_model)
-                width = (history + 1) * observation_dim + chunk_size * action_dim
+            self.encoder = nn.TransformerEncoder(layer, o.num_layers, enable_nested_tensor=False)
+            self.norm = nn.LayerNorm(o.d_model)
+            self.action_out = nn.Linear(o.d_model, act_dim)
+            if o.cvae:
+                self.latent_in = nn.Linear(o.latent_dim, o.d_model)
                 self.posterior = nn.Sequential(
-                    nn.Linear(width, 256),
+                    nn.Linear((o.history + 1) * width + o.chunk_size * act_dim, 256),
                     nn.ReLU(),
-                    nn.Linear(256, 256),
-                    nn.ReLU(),
-                    nn.Linear(256, 2 * latent_dim),
+                    nn.Linear(256, 2 * o.latent_dim),
                 )
 
     def decode(self, window: Tensor, latent: Tensor | None) -> Tensor:
-        """Standardised (B, H+1, obs_dim) window [+ (B, latent_dim)] -> (B, C, A) standardised chunk."""
+        """(B, H+1, in) normalised window [+ (B, latent_dim)] -> (B, C, A) standardised chunk."""
         tokens = self.observation_in(window)  # (B, H+1, d)
-        if self.cvae:
-            assert latent is not None
+        if latent is not None:
             tokens = torch.cat([self.latent_in(latent)[:, None, :], tokens], dim=1)  # (B, 1+H+1, d)
         tokens = tokens + self.positions
         queries = self.queries.expand(window.shape[0], -1, -1)  # (B, C, d)
         out = self.encoder(torch.cat([tokens, queries], dim=1))  # (B, T + C, d)
         return self.action_out(self.norm(out[:, -self.chunk_size :]))  # (B, C, A)
 
-    def loss(self, window: Tensor, actions: Tensor, mask: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """Standardised window (B, H+1, obs_dim), chunk (B, C, A), validity mask (B, C) -> loss."""
-        latent, kl = None, None
+    def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        """L1 on the standardised chunk, masked past the episode's end [+ kl_weight * KL]."""
+        window, actions = batch.observations[0], batch.actions[0]  # (B, H+1, in), (B, C, A)
+        assert batch.mask is not None
+        weights = batch.mask[0][..., None].to(actions.dtype)  # (B, C, 1)
+        latent = kl = None
         if self.cvae:
-            stats = self.posterior(torch.cat([window.flatten(1), (actions * mask[..., None]).flatten(1)], 1))
+            stats = self.posterior(torch.cat([window.flatten(1), (actions * weights).flatten(1)], dim=1))
             mu, log_var = stats.chunk(2, dim=-1)  # (B, latent_dim) each
-            latent = mu + torch.exp(0.5 * log_var) * torch.randn_like(mu)
+            noise = torch.randn(mu.shape, generator=batch.generator) if batch.training else 0.0
+            latent = mu + torch.exp(0.5 * log_var) * noise
             kl = (-0.5 * (1 + log_var - mu.square() - log_var.exp()).sum(dim=-1)).mean()
         chunk = self.decode(window, latent)
-        weights = mask[..., None].to(chunk.dtype)  # (B, C, 1)
-        l1 = ((chunk - actions).abs() * weights).sum() / (weights.sum() * self.action_dim).clamp_min(1.0)
-        metrics = {"l1": l1.detach()}
+        l1 = ((chunk - actions).abs() * weights).sum() / (weights.sum() * actions.shape[-1]).clamp_min(1.0)
         if kl is None:
-            return l1, metrics
-        metrics["kl"] = kl.detach()
-        return l1 + self.kl_weight * kl, metrics
+            return l1, {"loss": l1.detach()}
+        return l1 + self.kl_weight * kl, {"loss": l1.detach(), "kl": kl.detach()}
 
-    def predict(self, observations: Tensor, history: Tensor | None = None) -> dict[str, Tensor]:
-        """Raw (B, obs_dim) [+ (B, H, obs_dim)] -> ``action_chunks`` (B, C, A), ``actions`` (B, A)."""
-        window = self.normalize_observations(observation_window(observations, history, self.history))
+    def serve(
+        self,
+        observations: Tensor,
+        goals: Tensor | None = None,
+        history: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        """Raw (B, obs_dim) [+ goals, (B, H, obs_dim) history] -> ``action_chunks`` (B, C, A),
+        ``actions`` (B, A), the chunk's first, and ``std`` (B, A): zeros, one deterministic
+        member (as for a single ``mlp``)."""
+        window = window_inputs(self.normalizer, observations, goals, history, self.history)
         latent = torch.zeros(window.shape[0], self.latent_dim) if self.cvae else None
-        chunk = self.unstandardize_actions(self.decode(window, latent))  # (B, C, A)
-        return {"actions": chunk[:, 0], "action_chunks": chunk}
+        chunk = self.normalizer.to_env(self.decode(window, latent))  # (B, C, A)
+        return {"actions": chunk[:, 0], "action_chunks": chunk, "std": torch.zeros_like(chunk[:, 0])}

@@ -112,6 +112,10 @@ class Prediction:
     """Discrete: (B,) float32 entropy (nats) of the averaged probabilities."""
     agreement: np.ndarray | None = None
     """Discrete: (B,) float32 fraction of members whose argmax is the ensemble's action."""
+    action_chunks: np.ndarray | None = None
+    """Chunked families: (B, chunk, act_dim) float32; ``actions`` is each chunk's first step."""
+    mode_weights: np.ndarray | None = None
+    """``gmm``: (B, E*K) float32 weights of the (ensemble-pooled) mixture components."""
 
 
 class PolicyModel(nn.Module):
@@ -124,6 +128,8 @@ class PolicyModel(nn.Module):
     """Actions predicted per step (1: one action)."""
     exports_onnx: ClassVar[bool] = False
     """Whether ``serve`` can be traced to ONNX."""
+    stochastic: ClassVar[bool] = False
+    """Whether ``serve`` samples even without a generator (rollouts then seed one)."""
 
     def __init__(
         self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
@@ -158,7 +164,7 @@ class PolicyModel(nn.Module):
         """``serve`` without autograd, as numpy arrays."""
         with torch.inference_mode():
             out = self.serve(observations, goals, history, generator)
-        return Prediction(**{k: v.numpy() for k, v in out.items()})
+        return Prediction(**{k: v.contiguous().numpy() for k, v in out.items()})
 
     def load_v1_state(self, tensors: dict[str, Tensor]) -> dict[str, Tensor]:
         """Tensor names of a format-version-1 artifact -> this model's; only ``mlp`` has any."""

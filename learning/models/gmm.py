@@ -4,70 +4,85 @@ The head outputs, per member, K mixture logits, K means and K log-stds over the
 standardised action. Training minimises the negative log-likelihood of the demonstrated
 action, so two ways of acting in one state stay two modes instead of being averaged.
 
-Predict: an ensemble is one pooled mixture of E*K components (weight pi/E each).
-The action is the most likely component's mean (deterministic), or, given a generator,
-a sample of the pooled mixture. Uncertainty: the pooled mixture's std per action
-dimension and the component weights.
+Serving pools an ensemble into one mixture of E*K components (weight pi/E each). The
+action is the most likely component's mean, or, given a generator (a request's ``seed``),
+a sample of the pooled mixture. Uncertainty: the pooled mixture's std per action dimension
+(``std``) and the component weights (``mode_weights``).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
+from learning.checks import check_int
+from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.mlp import EnsembleMLP
-from learning.models.normalization import Standardized
-from learning.train.config import _check_int
+from learning.models.normalizer import Normalizer
 
+if TYPE_CHECKING:
+    from learning.serving.policy import PolicySpec
+    from learning.train.config import TrainConfig
+
+MAX_MODES = 32
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 """Component log-stds (standardised units) are squashed into this range."""
-MAX_MODES = 32
 
 
 @dataclass(frozen=True)
-class GMMConfig:
-    """Options of the ``gmm`` family (the MLP trunk uses the common hidden_dims/activation)."""
+class GMMConfig(FamilyConfig):
+    """Options of ``gmm``; the trunk takes the common hidden_dims, activation, dropout, ensemble_size."""
 
     num_modes: int = 5
     """Mixture components K per ensemble member."""
 
     def __post_init__(self) -> None:
-        _check_int("num_modes", self.num_modes, 1, MAX_MODES)
+        check_int("num_modes", self.num_modes, 1, MAX_MODES)
 
 
-class GMMPolicy(Standardized):
-    """Observation -> mixture of ``num_modes`` diagonal Gaussians over the action, per member."""
+class GMMModel(PolicyModel):
+    """Observation [+ goal] -> mixture of ``num_modes`` diagonal Gaussians over the action, per member."""
+
+    exports_onnx = True
 
     def __init__(
-        self,
-        *,
-        observation_dim: int,
-        action_dim: int,
-        num_modes: int = 5,
-        hidden_dims: Sequence[int] = (256, 256),
-        activation: str = "relu",
-        ensemble_size: int = 1,
-        generator: torch.Generator | None = None,
+        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
     ) -> None:
-        super().__init__(observation_dim, action_dim)
-        self.num_modes, self.ensemble_size = num_modes, ensemble_size
+        super().__init__(spec, train=train, generator=generator)
+        options = GMMConfig.from_dict(spec.options)
+        self.num_modes = options.num_modes
+        self.normalizer = Normalizer(
+            observation_dim=spec.observation_dim,
+            action=spec.action,
+            goal_dims=spec.goal_dims,
+            observation_mask=spec.observation_mask,
+        )
+        self.action_dim = self.normalizer.action_dim
+        self.dropout = train.dropout if train is not None else 0.0
         self.mlp = EnsembleMLP(
-            ensemble_size=ensemble_size,
-            input_dim=observation_dim,
-            output_dim=num_modes * (1 + 2 * action_dim),
-            hidden_dims=hidden_dims,
-            activation=activation,
+            ensemble_size=spec.ensemble_size,
+            input_dim=self.normalizer.input_dim,
+            output_dim=self.num_modes * (1 + 2 * self.action_dim),
+            hidden_dims=spec.hidden_dims,
+            activation=spec.activation,
             generator=generator,
         )
 
-    def mixture(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(E, B, obs_dim) or (B, obs_dim) standardised -> log-weights (E, B, K), means and
-        log-stds (E, B, K, A), in standardised action units."""
-        out = self.mlp(x)  # (E, B, K * (1 + 2A))
+    def mixture(self, x: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """(E, B, in) or (B, in) inputs -> log-weights (E, B, K), means and log-stds (E, B, K, A),
+        in standardised action units. ``generator`` draws dropout masks (training only)."""
+        masks = None
+        if self.dropout and generator is not None:
+            e, b, p = self.mlp.ensemble_size, x.shape[-2], self.dropout
+            masks = [
+                torch.empty(e, b, h).bernoulli_(1 - p, generator=generator).div_(1 - p)
+                for h in self.spec.hidden_dims
+            ]
+        out = self.mlp(x, dropout_masks=masks)  # (E, B, K * (1 + 2A))
         e, b = out.shape[:2]
         k, a = self.num_modes, self.action_dim
         logits = out[..., :k]  # (E, B, K)
@@ -76,35 +91,42 @@ class GMMPolicy(Standardized):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
         return torch.log_softmax(logits, dim=-1), means, log_std
 
-    def loss(self, observations: Tensor, actions: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """Mean NLL of standardised actions (E, B, A) given standardised observations (E, B, obs_dim),
-        summed over members (each member's own batch, e.g. a bootstrap draw)."""
-        log_w, means, log_std = self.mixture(observations)
-        z = (actions[:, :, None, :] - means) * torch.exp(-log_std)  # (E, B, K, A)
+    def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        """NLL of standardised actions (E, B, A) given inputs (E, B, in), summed over members."""
+        generator = batch.generator if batch.training else None
+        log_w, means, log_std = self.mixture(batch.observations, generator)
+        z = (batch.actions[:, :, None, :] - means) * torch.exp(-log_std)  # (E, B, K, A)
         log_normal = -0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)
         log_p = torch.logsumexp(log_w + log_normal.sum(dim=-1), dim=-1)  # (E, B)
         nll = -log_p.mean(dim=1)  # (E,)
-        return nll.sum(), {"nll": nll.detach().mean()}
+        return nll.sum(), {"loss": nll.detach().mean()}
 
-    def predict(self, observations: Tensor, generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """Raw (B, obs_dim) -> ``actions`` (B, A), ``std`` (B, A), ``mode_weights`` (B, E*K).
-
-        Without ``generator`` the action is the mean of the most likely component; with one,
-        a sample of the pooled mixture drawn from it.
-        """
-        log_w, means, log_std = self.mixture(self.normalize_observations(observations))
+    def serve(
+        self,
+        observations: Tensor,
+        goals: Tensor | None = None,
+        history: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        """Raw (B, obs_dim) [+ (B, goal_dim)] -> ``actions`` (B, A), ``std`` (B, A),
+        ``mode_weights`` (B, E*K). No generator: the most likely component's mean; else a sample."""
+        log_w, means, log_std = self.mixture(self.normalizer.inputs(observations, goals))
         e, b, k, a = means.shape
         weights = (log_w.exp() / e).permute(1, 0, 2).reshape(b, e * k)  # (B, E*K) pooled
         means = means.permute(1, 0, 2, 3).reshape(b, e * k, a)  # (B, E*K, A)
         stds = log_std.exp().permute(1, 0, 2, 3).reshape(b, e * k, a)
         if generator is None:
-            pick = weights.argmax(dim=-1)  # (B,)
-            chosen = means[torch.arange(b), pick]  # (B, A)
+            chosen = _component(means, weights.argmax(dim=-1))  # (B, A)
         else:
             pick = torch.multinomial(weights, 1, generator=generator)[:, 0]  # (B,)
             noise = torch.randn(b, a, generator=generator)
-            chosen = means[torch.arange(b), pick] + stds[torch.arange(b), pick] * noise
+            chosen = _component(means, pick) + _component(stds, pick) * noise
         mean = (weights[..., None] * means).sum(dim=1)  # (B, A) mixture mean
         second = (weights[..., None] * (stds.square() + means.square())).sum(dim=1)
-        spread = (second - mean.square()).clamp_min(0).sqrt() * self.action_std  # (B, A)
-        return {"actions": self.unstandardize_actions(chosen), "std": spread, "mode_weights": weights}
+        spread = (second - mean.square()).clamp_min(0).sqrt() * self.normalizer.action_std  # (B, A)
+        return {"actions": self.normalizer.to_env(chosen), "std": spread, "mode_weights": weights}
+
+
+def _component(values: Tensor, index: Tensor) -> Tensor:
+    """(B, N, A) per-component values, (B,) component ids -> (B, A) (gather: ONNX-traceable)."""
+    return values.gather(1, index[:, None, None].expand(-1, 1, values.shape[-1]))[:, 0]

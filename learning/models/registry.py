@@ -9,7 +9,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from learning.models.act import ACTConfig, ACTModel
 from learning.models.base import FamilyConfig, PolicyModel
+from learning.models.diffusion import DiffusionConfig, DiffusionModel
+from learning.models.gmm import GMMConfig, GMMModel
 from learning.models.mlp import MLPConfig, MLPPolicy
 
 
@@ -19,10 +22,38 @@ class Family:
     """Validated options of the family (defaults: ``config()``)."""
     model: type[PolicyModel]
     """Built as ``model(spec, train=..., generator=...)``."""
+    discrete: bool = False
+    """Whether it learns discrete actions too (else continuous only)."""
+    ensembles: bool = False
+    """Whether ``ensemble_size`` > 1 is supported."""
+    mlp_head: bool = False
+    """Whether the MLP head's options apply: ``bound_actions`` (tanh into the box) and
+    ``action_reg_coef``."""
+
+    def check_common(
+        self, name: str, *, ensemble_size: int, bound_actions: bool, action_reg_coef: float
+    ) -> None:
+        """ValueError naming the first common option this family does not support."""
+        if ensemble_size != 1 and not self.ensembles:
+            raise ValueError(f"ensemble_size: policy_type {name} trains one member (ensembles: mlp, gmm)")
+        if bound_actions and not self.mlp_head:
+            raise ValueError(
+                f"bound_actions: applies to policy_type mlp only ({name} actions are clipped to the box)"
+            )
+        if action_reg_coef and not self.mlp_head:
+            raise ValueError(f"action_reg_coef: applies to policy_type mlp only, not {name}")
+
+    def check_actions(self, name: str, action_type: str) -> None:
+        """ValueError when the demonstrations' action type is one this family cannot learn."""
+        if action_type == "discrete" and not self.discrete:
+            raise ValueError(f"policy_type: {name} learns continuous actions; the dataset's are discrete")
 
 
 FAMILIES: dict[str, Family] = {
-    "mlp": Family(MLPConfig, MLPPolicy),
+    "mlp": Family(MLPConfig, MLPPolicy, discrete=True, ensembles=True, mlp_head=True),
+    "gmm": Family(GMMConfig, GMMModel, ensembles=True),
+    "act": Family(ACTConfig, ACTModel),
+    "diffusion": Family(DiffusionConfig, DiffusionModel),
 }
 POLICY_TYPES: tuple[str, ...] = tuple(FAMILIES)
 DEFAULT_POLICY_TYPE = "mlp"

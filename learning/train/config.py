@@ -138,6 +138,12 @@ class TrainConfig:
                     self.early_stopping_patience,
                 )
         _check_int("seed", self.seed, 0, 2**63 - 1)
+        get_family(self.policy_type).check_common(
+            self.policy_type,
+            ensemble_size=self.ensemble_size,
+            bound_actions=self.bound_actions,
+            action_reg_coef=self.action_reg_coef,
+        )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None = None, preset: str | None = None) -> TrainConfig:

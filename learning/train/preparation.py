@@ -18,6 +18,7 @@ from torch import Tensor
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.models.base import PolicyModel
+from learning.models.registry import get_family
 from learning.serving.policy import PolicySpec
 from learning.train.config import TrainConfig
 
@@ -81,6 +82,7 @@ def check_inputs(config: TrainConfig, demos: Demonstrations, goal_dims: Sequence
         )
     if len(config.observation_mask) == obs_dim:
         raise ValueError("observation_mask: masks every observation feature")
+    get_family(config.policy_type).check_actions(config.policy_type, spec.type)
     return tuple(int(i) for i in dims)
 
 

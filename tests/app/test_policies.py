@@ -331,3 +331,87 @@ class TestPredictMetrics:
         assert 0 < m[("bcserve_predict_duration_seconds_sum", (("policy", "p"),))] < 10
         assert not any(dict(k[1]).get("policy") == "ghost" for k in m)
         assert m[("bcserve_policy_cache_policies", ())] == 2
+
+
+class TestFamilies:
+    """gmm, act and diffusion over HTTP: chunks, history, seed, uncertainty, artifacts."""
+
+    @pytest.fixture
+    def add_family(self, client):
+        def add(name: str, policy_type: str, **options) -> LoadedPolicy:
+            store = client.app.state.store
+            config = TrainConfig.from_dict(
+                {"policy_type": policy_type, "hidden_dims": [16], "max_steps": 3, **options}
+            )
+            policy = train_bc(config, demos("continuous")).policy
+            weights, config_json = policy.to_files()
+            with client.app.state.sessionmaker.begin() as session:
+                add_policy_version(
+                    session,
+                    policy_name=name,
+                    algorithm="bc",
+                    config=config.to_dict(),
+                    observation_dim=4,
+                    action=policy.spec.action.to_dict(),
+                    goal_dims=[],
+                    ensemble_size=1,
+                    metrics={},
+                    weights_sha256=store.put_bytes(weights),
+                    config_sha256=store.put_bytes(config_json.encode()),
+                )
+            return policy
+
+        return add
+
+    def test_act_answers_chunks_and_takes_a_history(self, client, add_family):
+        policy = add_family("a", "act", chunk_size=3, history=2, d_model=16)
+        assert client.get("/v1/policies/a/versions/1").json()["policy_type"] == "act"
+        past = [[0.1, 0.2, 0.3, 0.4], [0.0, 0.1, 0.2, 0.3]]
+        r = client.post("/v1/predict", json={"policy": "a", "observation": OBS, "history": past})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        want = policy.predict(np.array([OBS], np.float32), history=np.array([past], np.float32))
+        np.testing.assert_allclose(body["action_chunks"], want.action_chunks, rtol=1e-5)
+        np.testing.assert_allclose(body["action"], want.actions[0], rtol=1e-5)
+        assert np.asarray(body["action_chunks"]).shape == (1, 3, 2)
+        batch = client.post(
+            "/v1/predict", json={"policy": "a", "observations": [OBS] * 2, "history": [past] * 2}
+        )
+        assert np.asarray(batch.json()["action_chunks"]).shape == (2, 3, 2)
+        assert_problem(
+            client.post("/v1/predict", json={"policy": "a", "observation": OBS, "history": past[:1]}),
+            422,
+            "history",
+            "(1, 2, 4)",
+        )
+
+    def test_diffusion_is_seeded_and_spreads_its_samples(self, client, add_family):
+        add_family("d", "diffusion", horizon=4, history=0, sampling_steps=3)
+        ask = {"policy": "d", "observations": [OBS, OBS], "seed": 5}
+        first, again = (client.post("/v1/predict", json=ask).json() for _ in range(2))
+        assert first["action_chunks"] == again["action_chunks"]
+        assert np.all(np.asarray(first["uncertainty"]["std"]) > 0)
+        other = client.post("/v1/predict", json={**ask, "seed": 6}).json()
+        assert other["action_chunks"] != first["action_chunks"]
+        assert_problem(client.get("/v1/policies/d/versions/1/artifact?format=onnx"), 422, "safetensors only")
+
+    def test_gmm_reports_mode_weights_and_samples_with_a_seed(self, client, add_family):
+        add_family("g", "gmm", num_modes=3)
+        body = client.post("/v1/predict", json={"policy": "g", "observation": OBS}).json()
+        assert len(body["uncertainty"]["mode_weights"]) == 3 and len(body["uncertainty"]["std"]) == 2
+        assert "action_chunks" not in body
+        sampled = [
+            client.post("/v1/predict", json={"policy": "g", "observation": OBS, "seed": s}).json()
+            for s in (1, 1, 2)
+        ]
+        assert sampled[0]["action"] == sampled[1]["action"] != sampled[2]["action"]
+        onnx = client.get("/v1/policies/g/versions/1/artifact?format=onnx")
+        assert onnx.status_code == 200
+        sess = ort.InferenceSession(onnx.content, providers=["CPUExecutionProvider"])
+        (actions, *_rest) = sess.run(None, {"observations": np.array([OBS], np.float32)})
+        np.testing.assert_allclose(actions[0], body["action"], rtol=1e-5)
+
+    def test_history_for_a_policy_without_one_is_refused(self, client, add_family):
+        add_family("g", "gmm")
+        r = client.post("/v1/predict", json={"policy": "g", "observation": OBS, "history": [OBS]})
+        assert_problem(r, 422, "history")

@@ -149,7 +149,7 @@ class TestRejected:
     )
     def test_bad_config(self, client, cartpole, config, fragments):
         body = assert_problem(post(client, cartpole["id"], config=config), 422, *fragments)
-        assert body["errors"][0]["loc"] == ["body", "config"]
+        assert body["errors"][0]["loc"] == ["body", "config", fragments[0].split(".")[0]]
         assert job_count(client) == 0
 
     @pytest.mark.parametrize(
@@ -367,3 +367,43 @@ class TestJobs:
         image.load()
         width, height = image.size
         assert height == 400 and width == (1000 if discrete else 600)
+
+
+class TestPolicyFamilies:
+    @pytest.fixture
+    def reacher(self, client) -> dict:
+        return make_dataset(client, "reacher", env_id="Reacher-v5", kind="continuous", obs_dim=10, act_dim=2)
+
+    @pytest.mark.parametrize("policy_type", ["gmm", "act", "diffusion"])
+    def test_family_options_next_to_the_common_ones(self, client, reacher, policy_type):
+        r = post(client, reacher["id"], config={"policy_type": policy_type, "max_steps": 5})
+        assert r.status_code == 202, r.text
+        config = r.json()["params"]["config"]
+        assert config["policy_type"] == policy_type and config["max_steps"] == 5
+        option = {"gmm": "num_modes", "act": "chunk_size", "diffusion": "sampling_steps"}[policy_type]
+        assert config[option] >= 1
+
+    @pytest.mark.parametrize(
+        ("config", "field"),
+        [
+            ({"policy_type": "transformer"}, "policy_type"),
+            ({"chunk_size": 10}, "chunk_size"),  # an act option for the default mlp
+            ({"policy_type": "gmm", "chunk_size": 10}, "chunk_size"),
+            ({"policy_type": "act", "num_modes": 3}, "num_modes"),
+            ({"policy_type": "act", "chunk_size": 4, "execute_steps": 5}, "execute_steps"),
+            ({"policy_type": "act", "ensemble_size": 3}, "ensemble_size"),
+            ({"policy_type": "diffusion", "bound_actions": True}, "bound_actions"),
+            ({"policy_type": "diffusion", "sampling_steps": 500}, "sampling_steps"),
+        ],
+    )
+    def test_options_that_do_not_fit_the_family_are_refused_at_post(self, client, reacher, config, field):
+        body = assert_problem(post(client, reacher["id"], config=config), 422, field)
+        assert body["errors"][0]["loc"] == ["body", "config", field]
+        assert job_count(client) == 0
+
+    def test_continuous_families_refuse_discrete_datasets(self, client, cartpole):
+        body = assert_problem(
+            post(client, cartpole["id"], config={"policy_type": "diffusion"}), 422, "discrete"
+        )
+        assert body["errors"][0]["loc"] == ["body", "config", "policy_type"]
+        assert job_count(client) == 0

@@ -139,10 +139,11 @@ class TestPieces:
         obs = collect(get_expert(CARTPOLE), CARTPOLE, episodes=2, seed=7).observations  # (1000, 4)
         always = MixturePolicy(expert, learner, 1.0, np.random.default_rng(0))
         never = MixturePolicy(expert, learner, 0.0, np.random.default_rng(0))
-        np.testing.assert_array_equal(always(obs), expert.act(obs))
-        np.testing.assert_array_equal(never(obs), learner.predict(obs).actions)
+        ids = np.arange(len(obs))  # one step of as many episodes
+        np.testing.assert_array_equal(always.act_episodes(obs, ids), expert.act(obs))
+        np.testing.assert_array_equal(never.act_episodes(obs, ids), learner.predict(obs).actions)
         half = MixturePolicy(expert, learner, 0.5, np.random.default_rng(0))
-        half(obs)
+        half.act_episodes(obs, ids)
         assert always.expert_fraction == 1.0 and never.expert_fraction == 0.0
         assert 0.45 < half.expert_fraction < 0.55
 

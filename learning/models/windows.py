@@ -1,0 +1,41 @@
+"""Observation windows of the families that condition on history (``act``, ``diffusion``).
+
+A request (or a rollout) passes the current observations (B, obs_dim) and, separately,
+the ``history`` (B, H, obs_dim) before them, oldest first; training windows are built the
+same way by data preparation, the first observation repeated before an episode's start.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from learning.models.normalizer import Normalizer
+
+
+def observation_window(observations: Tensor, history: Tensor | None, length: int) -> Tensor:
+    """(B, obs_dim) current and (B, length, obs_dim) past observations -> (B, length + 1, obs_dim).
+
+    Oldest first, the current observation last. Without ``history`` (a first step, or a
+    caller that keeps none) the current observation is repeated, as training pads the
+    steps before an episode's start.
+    """
+    current = observations[:, None, :]  # (B, 1, obs_dim)
+    if length == 0 or history is None:
+        return current.expand(-1, length + 1, -1)
+    if history.dim() != 3 or history.shape[1] != length or history.shape[0] != observations.shape[0]:
+        raise ValueError(
+            f"history: expected shape ({observations.shape[0]}, {length}, {observations.shape[1]}), "
+            f"got {tuple(history.shape)}"
+        )
+    return torch.cat([history, current], dim=1)
+
+
+def window_inputs(
+    normalizer: Normalizer, observations: Tensor, goals: Tensor | None, history: Tensor | None, length: int
+) -> Tensor:
+    """Raw observations [+ goals, history] -> (B, length + 1, in) normalised inputs (goal on every step)."""
+    window = observation_window(observations, history, length)  # (B, length + 1, obs_dim)
+    if goals is not None:
+        goals = goals[:, None, :].expand(-1, length + 1, -1)  # (B, length + 1, goal_dim)
+    return normalizer.inputs(window, goals)

@@ -1,0 +1,62 @@
+"""A trained policy as a rollout actor: what evaluations, DAgger and benchmarks step envs with.
+
+A single-step policy without history (``mlp``, ``gmm``) is a plain batched act function.
+A chunked or history-conditioned one (``act``, ``diffusion``) runs through a
+``ChunkExecutor``: receding horizon or temporal ensembling (the evaluation's choice, else
+the policy's default stored in its spec), with the observation history kept per episode.
+Stochastic sampling draws from one generator seeded with ``seed``, so an evaluation with
+the same seed repeats exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from learning.envs.chunk_execution import ChunkExecutor, Execution
+
+
+def default_execution(options: dict[str, Any]) -> Execution:
+    """The policy's stored default: its ``execute_steps`` and ``temporal_ensemble`` options."""
+    return Execution(
+        execute_steps=int(options.get("execute_steps", 1)),
+        temporal_ensemble=options.get("temporal_ensemble"),
+    )
+
+
+def policy_actor(policy: Any, *, execution: Execution | None = None, seed: int | None = None) -> Any:
+    """``policy`` (a ``learning.serving.policy.Policy``) as a batched act function, or an
+    episodic ``ChunkExecutor`` where it predicts chunks or takes a history.
+
+    ``execution`` overrides the policy's default for chunked policies (ValueError naming
+    the field if it does not fit the chunk size). ``seed`` seeds the sampling of stochastic
+    families (``diffusion``); the others act deterministically (``gmm``: its most likely mode).
+    Observations come from the env, so they are not re-validated as a request's are.
+    """
+    model = policy.model
+    goal_dims = torch.tensor(list(policy.spec.goal_dims), dtype=torch.int64)
+    generator = torch.Generator().manual_seed(seed or 0) if model.stochastic else None
+
+    def predict(observations: np.ndarray, history: np.ndarray | None = None) -> Any:
+        obs = torch.from_numpy(np.ascontiguousarray(observations, dtype=np.float32))
+        goals = obs.index_select(1, goal_dims) if len(goal_dims) else None
+        past = None if history is None else torch.from_numpy(np.ascontiguousarray(history, dtype=np.float32))
+        return model.predict(obs, goals, past, generator)
+
+    if model.chunk_size == 1 and model.history == 0:
+        if execution is not None:
+            execution.check(1)
+        return lambda observations: predict(observations).actions
+
+    def chunks(observations: np.ndarray, history: np.ndarray | None) -> np.ndarray:
+        out = predict(observations, history)
+        return out.action_chunks if out.action_chunks is not None else out.actions[:, None]
+
+    return ChunkExecutor(
+        chunks,
+        chunk_size=model.chunk_size,
+        history=model.history,
+        execution=execution or default_execution(policy.spec.options),
+    )
