@@ -13,8 +13,8 @@ Demonstration sets, made by the project's own experts (``learning.envs.demonstra
   (today's learning-quality tasks with continuous actions).
 
 Each family trains through ``learning.algos.bc.train_bc`` (the one training loop) with
-its default options and ``max_steps`` gradient steps (``mlp``: the standard preset's 100
-epochs, as plain BC); every policy is evaluated on EVAL_EPISODES episodes on reset seeds
+its default options and a budget of gradient steps (``FAMILIES``; ``mlp``: the standard
+preset's 100 epochs, as plain BC); every policy is evaluated on EVAL_EPISODES episodes on reset seeds
 disjoint from the demos', chunked families executing chunks by their stored default
 (``act``: temporal ensembling, ``diffusion``: receding horizon). Printed per row: mean +-
 std return, success rate (Reacher: final fingertip distance < 2 cm), normalised score
@@ -45,14 +45,13 @@ from learning.train.config import TrainConfig
 DEMO_SEED = 0
 EVAL_SEED = 1000
 EVAL_EPISODES = 20
-FAMILY_STEPS = 2000
-"""Gradient steps of the gmm, act and diffusion rows."""
 FAMILIES: dict[str, dict[str, Any]] = {
     "mlp": {},
-    "gmm": {"policy_type": "gmm", "max_steps": FAMILY_STEPS},
-    "act": {"policy_type": "act", "max_steps": FAMILY_STEPS},
-    "diffusion": {"policy_type": "diffusion", "max_steps": FAMILY_STEPS},
+    "gmm": {"policy_type": "gmm", "max_steps": 2000},
+    "act": {"policy_type": "act", "max_steps": 1500},
+    "diffusion": {"policy_type": "diffusion", "max_steps": 5000},
 }
+"""Config overrides per family: default options, a budget of gradient steps."""
 
 
 @dataclass(frozen=True)
@@ -146,8 +145,9 @@ def main() -> None:
         f"torch threads {torch.get_num_threads()}"
     )
     print(
-        f"mlp = plain BC (standard preset, 100 epochs); gmm/act/diffusion: default options, "
-        f"{FAMILY_STEPS} steps; norm = (policy - random) / (demonstrator - random)"
+        "mlp = plain BC (standard preset, 100 epochs); gmm/act/diffusion: default options, max_steps "
+        + ", ".join(f"{k} {v['max_steps']}" for k, v in FAMILIES.items() if "max_steps" in v)
+        + "; norm = (policy - random) / (demonstrator - random)"
     )
     print()
     print(_fmt_table(rows))

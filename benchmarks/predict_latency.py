@@ -1,7 +1,8 @@
 """Predict latency and throughput of a running bcserve API on loopback.
 
-Starts an API process on a temporary SQLite database, registers two policies trained
-in-process (a single network and a 5-member ensemble, obs 17 -> 6 actions, [256, 256]),
+Starts an API process on a temporary SQLite database, registers policies trained
+in-process (a single network and a 5-member ensemble, obs 17 -> 6 actions, [256, 256],
+and the ``act`` and ``diffusion`` families at their default options),
 then prints, in one run: p50/p99 latency of single-observation predict for both,
 requests/s with 32 concurrent clients, observations/s for batches of 1024, and the
 in-process forward time of the same networks, so the service's overhead is a ratio.
@@ -40,14 +41,20 @@ from learning.train.config import TrainConfig  # noqa: E402
 OBS_DIM, ACT_DIM = 17, 6
 
 
-def trained_policy(ensemble_size: int):
+def trained_policy(ensemble_size: int = 1, **family: object):
+    """A policy trained one epoch on synthetic data; ``family`` = policy_type and its options."""
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(2000, OBS_DIM)).astype(np.float32)
     actions = np.tanh(obs[:, :ACT_DIM]).astype(np.float32)
     demos = Demonstrations(obs, actions, np.repeat(np.arange(20), 100),
                            action_spec=ActionSpec("continuous", ACT_DIM, None, [-1] * ACT_DIM, [1] * ACT_DIM))
-    config = TrainConfig(hidden_dims=(256, 256), epochs=1, ensemble_size=ensemble_size)
+    config = TrainConfig.from_dict({"hidden_dims": [256, 256], "epochs": 1, "ensemble_size": ensemble_size,
+                                    **family})
     return train_bc(config, demos).policy
+
+
+FAMILIES = {"act": {"policy_type": "act"}, "diffusion": {"policy_type": "diffusion"}}
+"""Chunked families at their default options (predict p50 targets: act < 5 ms, diffusion < 20 ms)."""
 
 
 def register(database_url: str, store: LocalArtifactStore, name: str, policy) -> None:
@@ -150,12 +157,19 @@ async def batch_throughput(port: int, body: bytes, batch: int, n: int) -> float:
         return n * batch / (time.perf_counter() - start)
 
 
+def history_of(policy, batch: np.ndarray) -> np.ndarray | None:
+    """The (B, H, obs_dim) history a policy that takes one needs (the observation repeated)."""
+    steps = policy.model.history
+    return np.repeat(batch[:, None], steps, axis=1) if steps else None
+
+
 def in_process_seconds(policy, batch: np.ndarray, repeats: int) -> float:
+    history = history_of(policy, batch)
     for _ in range(20):
-        policy.predict(batch)
+        policy.predict(batch, history=history)
     start = time.perf_counter()
     for _ in range(repeats):
-        policy.predict(batch)
+        policy.predict(batch, history=history)
     return (time.perf_counter() - start) / repeats
 
 
@@ -167,6 +181,7 @@ def main() -> None:
     configure_torch(args.threads)
     print(f"predict latency: obs {OBS_DIM} -> {ACT_DIM} actions, [256, 256], torch threads {args.threads}")
     policies = {"single": trained_policy(1), "ensemble5": trained_policy(5)}
+    policies |= {name: trained_policy(**family) for name, family in FAMILIES.items()}
     with tempfile.TemporaryDirectory() as tmp:
         directory = Path(tmp)
         database_url = f"sqlite:///{directory / 'bench.db'}"
@@ -188,7 +203,10 @@ def run(port: int, policies: dict, requests: int) -> None:
     batch = rng.normal(size=(1024, OBS_DIM)).astype(np.float32)
     p50 = {}
     for name, policy in policies.items():
-        body = json.dumps({"policy": name, "observation": one[0].tolist()}).encode()
+        request = {"policy": name, "observation": one[0].tolist()}
+        if policy.model.history:
+            request["history"] = history_of(policy, one)[0].tolist()
+        body = json.dumps(request).encode()
         lat = asyncio.run(latencies(port, body, requests))
         forward = in_process_seconds(policy, one, 2000)
         p50[name] = np.percentile(lat, 50)
@@ -196,6 +214,12 @@ def run(port: int, policies: dict, requests: int) -> None:
               f"{np.percentile(lat, 99) * 1e3:6.3f} ms   in-process forward "
               f"{forward * 1e3:6.3f} ms   service/in-process {p50[name] / forward:5.1f}x")
     print(f"  ensemble5 p50 / single p50: {p50['ensemble5'] / p50['single']:.2f}x")
+    for name in FAMILIES:
+        model, options = policies[name].model, policies[name].spec.options
+        sizes = f"chunk {model.chunk_size}, history {model.history}"
+        if name == "diffusion":
+            sizes += f", {options['sampling_steps']} DDIM steps x {options['num_samples']} samples"
+        print(f"  {name} ({sizes}) p50 / single mlp p50: {p50[name] / p50['single']:.2f}x")
     body = json.dumps({"policy": "single", "observation": one[0].tolist()}).encode()
     rps = asyncio.run(concurrent_rps(port, body, 32, 5.0))
     print(f"  32 concurrent clients, single policy: {rps:,.0f} requests/s")

@@ -15,7 +15,7 @@ time the latent is the prior's mean, 0.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from learning.checks import check_bool, check_int, check_real, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
-from learning.models.windows import window_inputs
+from learning.models.windows import window_batch, window_inputs
 
 if TYPE_CHECKING:
     from learning.serving.policy import PolicySpec
@@ -35,13 +35,8 @@ MAX_HISTORY = 32
 
 @dataclass(frozen=True)
 class ACTConfig(FamilyConfig):
-    """Options of ``act``; the sizes default to the ``standard`` preset's."""
-
-    PRESETS: ClassVar[dict[str, dict]] = {
-        "conservative": {"d_model": 32, "feedforward_dim": 64, "num_layers": 1},
-        "standard": {"d_model": 32, "feedforward_dim": 128, "num_layers": 2},
-        "aggressive": {"d_model": 64, "feedforward_dim": 256, "num_layers": 3},
-    }
+    """Options of ``act``. The default sizes train in a couple of minutes on 2 CPU cores and
+    predict in a few milliseconds; presets change the common options only (lr, batch)."""
 
     chunk_size: int = 10
     """Future actions predicted per observation."""
@@ -49,11 +44,11 @@ class ACTConfig(FamilyConfig):
     """Past observations the transformer sees next to the current one."""
     d_model: int = 32
     """Token width."""
-    num_layers: int = 2
+    num_layers: int = 1
     """Transformer encoder layers."""
-    num_heads: int = 4
+    num_heads: int = 2
     """Attention heads (must divide d_model)."""
-    feedforward_dim: int = 128
+    feedforward_dim: int = 64
     """Hidden width of each layer's feed-forward block."""
     cvae: bool = False
     """Condition on a CVAE latent (ACT's style variable, 0 at predict time)."""
@@ -135,9 +130,8 @@ class ACTModel(PolicyModel):
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """L1 on the standardised chunk, masked past the episode's end [+ kl_weight * KL]."""
-        window, actions = batch.observations[0], batch.actions[0]  # (B, H+1, in), (B, C, A)
-        assert batch.mask is not None
-        weights = batch.mask[0][..., None].to(actions.dtype)  # (B, C, 1)
+        window, actions, mask = window_batch(batch)  # (B, H+1, in), (B, C, A), (B, C)
+        weights = mask[..., None].to(actions.dtype)  # (B, C, 1)
         latent = kl = None
         if self.cvae:
             stats = self.posterior(torch.cat([window.flatten(1), (actions * weights).flatten(1)], dim=1))

@@ -21,7 +21,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from learning.checks import check_int, check_real, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
-from learning.models.windows import window_inputs
+from learning.models.windows import window_batch, window_inputs
 
 if TYPE_CHECKING:
     from learning.serving.policy import PolicySpec
@@ -46,8 +46,6 @@ CLIP = 5.0
 @dataclass(frozen=True)
 class DiffusionConfig(FamilyConfig):
     """Options of ``diffusion``; the denoiser MLP takes the common hidden_dims."""
-
-    PRESETS: ClassVar[dict[str, dict]] = {}
 
     horizon: int = 8
     """Actions per denoised chunk."""
@@ -136,7 +134,7 @@ class DiffusionModel(PolicyModel):
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """DDPM denoising MSE on the padded standardised chunk (1, B, C, A) given (1, B, H+1, in)."""
-        window, actions = batch.observations[0], batch.actions[0]
+        window, actions, _ = window_batch(batch)  # padded chunks: every step is learnt
         b, g = actions.shape[0], batch.generator
         t = torch.randint(self.diffusion_steps, (b,), generator=g)  # (B,)
         noise = torch.randn(actions.shape, generator=g)  # (B, C, A)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from learning.models.base import Batch
 from learning.models.normalizer import Normalizer
 
 
@@ -39,3 +40,18 @@ def window_inputs(
     if goals is not None:
         goals = goals[:, None, :].expand(-1, length + 1, -1)  # (B, length + 1, goal_dim)
     return normalizer.inputs(window, goals)
+
+
+def window_batch(batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
+    """A one-member training batch as (B, H + 1, in) windows, (B, C, A) chunks and (B, C) mask.
+
+    The loop hands a model with no history rows (E, B, in), and one with a chunk of 1
+    (E, B, A) actions and no mask; this puts the window and chunk axes back.
+    """
+    window, actions = batch.observations[0], batch.actions[0]
+    if window.dim() == 2:
+        window = window[:, None]  # (B, 1, in)
+    if actions.dim() == 2:
+        actions = actions[:, None]  # (B, 1, A)
+    mask = batch.mask[0] if batch.mask is not None else torch.ones(actions.shape[:2], dtype=torch.bool)
+    return window, actions, mask

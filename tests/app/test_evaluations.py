@@ -94,8 +94,16 @@ class TestEvaluations:
             "episodes": 5,
             "seed": 3,
             "max_steps": 100,
+            "execute_steps": None,
+            "temporal_ensemble": None,
         }
         assert client.get(f"/v1/jobs/{job['id']}").json()["kind"] == "evaluate"
+
+    def test_chunk_execution_must_fit_the_policy(self, client, add_version):
+        add_version()  # an mlp: one action per step
+        r = client.post("/v1/evaluations", json={"policy": "p", "env_id": "CartPole-v1", "execute_steps": 2})
+        body = assert_problem(r, 422, "execute_steps", "one action per step")
+        assert body["errors"][0]["loc"] == ["body", "execute_steps"]
 
     def test_defaults_and_version_by_number_and_alias(self, client, add_version):
         add_version()
