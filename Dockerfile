@@ -8,6 +8,7 @@ RUN apt-get update \
 
 WORKDIR /srv/bcserve
 COPY pyproject.toml README.md Makefile ./
+COPY client client
 COPY app app
 COPY worker worker
 COPY learning learning

@@ -8,11 +8,13 @@ EXTRAS ?=
 
 .PHONY: run test lint bench services browser install install-dev clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 	# torch first, pinned to the CPU build, so pip never pulls a multi-GB CUDA build.
 	$(PIP) install --quiet torch==2.13.0
+	# the Python client first: the server depends on it and it lives in this repository.
+	$(PIP) install --quiet -e ./client
 	$(PIP) install --quiet -e .$(if $(EXTRAS),[$(EXTRAS)])
 	touch $@
 
@@ -42,7 +44,7 @@ test: install-dev services browser
 	$(PY) -m pytest
 
 lint: install-dev
-	$(VENV)/bin/ruff check learning app worker tests benchmarks
+	$(VENV)/bin/ruff check learning app worker tests benchmarks client
 	$(VENV)/bin/mypy
 
 bench: install

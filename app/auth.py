@@ -15,7 +15,6 @@ from sqlalchemy.orm import Session
 from app.db.models import ApiKeyRow
 from app.errors import Forbidden, Unauthorized
 
-READ_ONLY_WRITES = {("POST", "/v1/predict")}
 BEARER = HTTPBearer(
     auto_error=False,
     scheme_name="bearer",
@@ -24,6 +23,12 @@ BEARER = HTTPBearer(
 )
 """Declares the bearer scheme in OpenAPI on every route that needs a key (the docs' Authorize)."""
 BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]
+
+
+def _is_inference(method: str, path: str) -> bool:
+    """Predict calls, which read keys may make: /v1/predict and the OIP's .../infer."""
+    oip_infer = path.startswith("/v2/") and path.endswith("/infer")
+    return method == "POST" and (path == "/v1/predict" or oip_infer)
 
 
 def hash_key(key: str) -> str:
@@ -59,7 +64,7 @@ def auth_enabled(request: Request) -> bool:
 
 
 def require_key(request: Request, _declared: BearerDep = None) -> None:
-    """Router dependency for /v1: no-op without keys configured."""
+    """Router dependency for /v1 and /v2: no-op without keys configured."""
     if not auth_enabled(request):
         return
     header = request.headers.get("authorization", "")
@@ -72,7 +77,7 @@ def require_key(request: Request, _declared: BearerDep = None) -> None:
     role, request.state.key_name = identity
     request.state.role = role
     is_read = request.method in ("GET", "HEAD", "OPTIONS")
-    if role != "admin" and not is_read and (request.method, request.url.path) not in READ_ONLY_WRITES:
+    if role != "admin" and not is_read and not _is_inference(request.method, request.url.path):
         raise Forbidden("this API key is read-only; this route needs an admin key")
 
 

@@ -81,6 +81,16 @@ def problem(
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
 
 
+def is_oip(request: Request) -> bool:
+    """Open Inference Protocol routes answer ``{"error": ...}``, and 400 for any bad input."""
+    path = request.url.path
+    return path == "/v2" or path.startswith("/v2/")
+
+
+def oip_error(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": detail}, status_code=400 if status == 422 else status, headers=headers)
+
+
 def _json_safe(errors: list[dict]) -> list[dict]:
     return [
         {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type", "")}
@@ -90,20 +100,26 @@ def _json_safe(errors: list[dict]) -> list[dict]:
 
 def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
-    async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
+    async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        if is_oip(request):
+            return oip_error(exc.status, exc.detail, headers)
         return problem(exc.status, exc.title, exc.detail, errors=exc.errors, headers=headers)
 
     @app.exception_handler(RequestValidationError)
-    async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = _json_safe(list(exc.errors()))
         where = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors[:5])
+        if is_oip(request):
+            return oip_error(400, where or "the request is invalid")
         return problem(422, "Invalid request", where or "the request is invalid", errors=errors)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         title = HTTPStatus(exc.status_code).phrase
         detail = exc.detail if isinstance(exc.detail, str) else title
+        if is_oip(request):
+            return oip_error(exc.status_code, detail, getattr(exc, "headers", None))
         return problem(exc.status_code, title, detail, headers=getattr(exc, "headers", None))
 
     @app.exception_handler(db.OperationalError)
@@ -127,4 +143,6 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
+        if is_oip(request):
+            return oip_error(500, "an unexpected error occurred")
         return problem(500, "Internal server error", "an unexpected error occurred")

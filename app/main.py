@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, Depends, FastAPI
 
-from app.api import datasets, evaluations, health, jobs, keys, policies, predict, training
+from app.api import datasets, evaluations, health, jobs, keys, oip, policies, predict, training
 from app.auth import require_key
 from app.config import Settings, get_settings
 from app.dashboard.routes import install_dashboard
@@ -87,4 +87,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(v1)
     install_dashboard(app)
     install_problem_schema(app)
+    app.include_router(oip.health_router)  # probes, like /healthz and /readyz
+    app.include_router(oip.router, dependencies=[Depends(require_key)])
     return app

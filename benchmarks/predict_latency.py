@@ -3,9 +3,11 @@
 Starts an API process on a temporary SQLite database, registers policies trained
 in-process (a single network and a 5-member ensemble, obs 17 -> 6 actions, [256, 256],
 and the ``act`` and ``diffusion`` families at their default options),
-then prints, in one run: p50/p99 latency of single-observation predict for both,
-requests/s with 32 concurrent clients, observations/s for batches of 1024, and the
-in-process forward time of the same networks, so the service's overhead is a ratio.
+then prints, in one run: p50/p99 latency of single-observation predict for each (with a
+minimal keep-alive socket client; the single one with ``bcserve_client`` too), requests/s
+with 32 concurrent clients, observations/s for batches of 1024 through ``/v1/predict``
+(JSON) and the Open Inference Protocol (``/v2``, JSON and binary tensors), and the
+in-process forward of the same networks, so the service's overhead is a ratio.
 
     python benchmarks/predict_latency.py [--requests 2000] [--threads 1]
 """
@@ -26,19 +28,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
 from app.db.migrate import upgrade  # noqa: E402
 from app.db.registry import add_policy_version  # noqa: E402
 from app.db.session import make_engine, make_sessionmaker  # noqa: E402
 from app.storage import LocalArtifactStore  # noqa: E402
+from bcserve_client import Client  # noqa: E402
 from learning.algos.bc import train_bc  # noqa: E402
 from learning.data.demonstrations import ActionSpec, Demonstrations  # noqa: E402
 from learning.runtime import configure_torch  # noqa: E402
 from learning.train.config import TrainConfig  # noqa: E402
 
 OBS_DIM, ACT_DIM = 17, 6
+JSON = "Content-Type: application/json\r\n"
 
 
 def trained_policy(ensemble_size: int = 1, **family: object):
@@ -83,12 +86,11 @@ def start_api(directory: Path, database_url: str, threads: int) -> tuple[subproc
            "BCSERVE_TORCH_THREADS": str(threads), "OMP_NUM_THREADS": str(threads)}
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "api", "--port", str(port)],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(300):
-        try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+    with Client(f"http://127.0.0.1:{port}", timeout=1, retries=0) as probe:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if probe.ready():
                 return proc, port
-        except httpx.HTTPError:
             time.sleep(0.1)
     proc.kill()
     raise RuntimeError("the API did not start")
@@ -107,15 +109,15 @@ class RawClient:
     async def __aexit__(self, *exc: object) -> None:
         self.writer.close()
 
-    async def post(self, path: str, body: bytes) -> bytes:
+    async def post(self, path: str, body: bytes, headers: str = JSON) -> bytes:
         self.writer.write(
-            f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{headers}"
             f"Content-Length: {len(body)}\r\n\r\n".encode() + body
         )
         head = await self.reader.readuntil(b"\r\n\r\n")
         if not head.startswith(b"HTTP/1.1 200"):
             raise RuntimeError(head.decode(errors="replace"))
-        length = int(head.lower().split(b"content-length:")[1].split(b"\r\n")[0])
+        length = int(head.lower().split(b"\r\ncontent-length:")[1].split(b"\r\n")[0])
         return await self.reader.readexactly(length)
 
 
@@ -147,13 +149,13 @@ async def concurrent_rps(port: int, body: bytes, clients: int, seconds: float) -
     return done / (time.perf_counter() - start)
 
 
-async def batch_throughput(port: int, body: bytes, batch: int, n: int) -> float:
+async def batch_throughput(port: int, path: str, body: bytes, batch: int, n: int, headers: str = "") -> float:
     async with RawClient(port) as client:
         for _ in range(5):
-            await client.post("/v1/predict", body)
+            await client.post(path, body, *([headers] if headers else []))
         start = time.perf_counter()
         for _ in range(n):
-            await client.post("/v1/predict", body)
+            await client.post(path, body, *([headers] if headers else []))
         return n * batch / (time.perf_counter() - start)
 
 
@@ -161,6 +163,33 @@ def history_of(policy, batch: np.ndarray) -> np.ndarray | None:
     """The (B, H, obs_dim) history a policy that takes one needs (the observation repeated)."""
     steps = policy.model.history
     return np.repeat(batch[:, None], steps, axis=1) if steps else None
+
+
+def client_latencies(port: int, observation: np.ndarray, n: int) -> np.ndarray:
+    """Single-observation predict through ``bcserve_client`` (httpx, one keep-alive connection)."""
+    out = np.empty(n)
+    with Client(f"http://127.0.0.1:{port}") as client:
+        for _ in range(100):
+            client.policies.predict("single", observation)
+        for i in range(n):
+            start = time.perf_counter()
+            client.policies.predict("single", observation)
+            out[i] = time.perf_counter() - start
+    return out
+
+
+def oip_bodies(batch: np.ndarray) -> tuple[bytes, bytes, str]:
+    """An OIP infer request for ``batch`` as JSON tensors, and as binary tensors (+ its headers)."""
+    shape, want = list(batch.shape), [{"name": "actions"}, {"name": "std"}]
+    as_json = json.dumps({"inputs": [{"name": "observations", "shape": shape, "datatype": "FP32",
+                                      "data": batch.ravel().tolist()}], "outputs": want}).encode()
+    head = json.dumps({
+        "inputs": [{"name": "observations", "shape": shape, "datatype": "FP32",
+                    "parameters": {"binary_data_size": batch.nbytes}}],
+        "outputs": [{**o, "parameters": {"binary_data": True}} for o in want],
+    }).encode()
+    headers = f"Content-Type: application/octet-stream\r\nInference-Header-Content-Length: {len(head)}\r\n"
+    return as_json, head + batch.tobytes(), headers
 
 
 def in_process_seconds(policy, batch: np.ndarray, repeats: int) -> float:
@@ -220,14 +249,24 @@ def run(port: int, policies: dict, requests: int) -> None:
         if name == "diffusion":
             sizes += f", {options['sampling_steps']} DDIM steps x {options['num_samples']} samples"
         print(f"  {name} ({sizes}) p50 / single mlp p50: {p50[name] / p50['single']:.2f}x")
+    lat = client_latencies(port, one[0], requests)
+    print(f"  single    via bcserve_client (httpx keep-alive): p50 {np.percentile(lat, 50) * 1e3:6.3f} ms  "
+          f"p99 {np.percentile(lat, 99) * 1e3:6.3f} ms")
     body = json.dumps({"policy": "single", "observation": one[0].tolist()}).encode()
     rps = asyncio.run(concurrent_rps(port, body, 32, 5.0))
     print(f"  32 concurrent clients, single policy: {rps:,.0f} requests/s")
-    body = json.dumps({"policy": "single", "observations": batch.tolist()}).encode()
-    served = asyncio.run(batch_throughput(port, body, len(batch), 50))
     forward = len(batch) / in_process_seconds(policies["single"], batch, 200)
-    print(f"  batches of 1024: service {served:,.0f} obs/s   in-process forward "
-          f"{forward:,.0f} obs/s   in-process/service {forward / served:.2f}x")
+    print(f"  batches of 1024, in-process forward: {forward:,.0f} obs/s")
+    body = json.dumps({"policy": "single", "observations": batch.tolist(),
+                       "return_uncertainty": True}).encode()
+    as_json, as_binary, binary_headers = oip_bodies(batch)
+    for name, path, payload, headers in [
+        ("/v1/predict JSON", "/v1/predict", body, ""),
+        ("/v2 OIP JSON", "/v2/models/single/infer", as_json, ""),
+        ("/v2 OIP binary", "/v2/models/single/infer", as_binary, binary_headers),
+    ]:
+        served = asyncio.run(batch_throughput(port, path, payload, len(batch), 50, headers))
+        print(f"    {name:<17} {served:10,.0f} obs/s   service/in-process {served / forward:.2f}x")
 
 
 if __name__ == "__main__":

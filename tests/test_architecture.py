@@ -1,4 +1,5 @@
-"""The one-way doors: learning imports neither app nor worker; app never imports worker."""
+"""The one-way doors: learning imports neither app nor worker; app never imports worker;
+the client imports nothing of the server."""
 
 import ast
 import re
@@ -10,6 +11,9 @@ ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = {
     "learning": {"app", "worker", "fastapi", "sqlalchemy", "celery", "starlette"},
     "app": {"worker"},
+    # the client installs without the server: httpx and numpy only
+    "client": {"app", "worker", "learning", "torch", "fastapi", "sqlalchemy", "celery", "starlette",
+               "gymnasium", "tqdm", "typer"},
 }
 
 

@@ -15,12 +15,11 @@ from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from app.db.models import PolicyVersion
 from app.docs import body_schema
 from app.errors import InvalidInput
 from app.openapi import problems
 from app.schemas.policies import PREDICT_EXAMPLES, PredictRequest, PredictResponse
-from app.services.policies import resolve_version
+from app.services.serving import check_batch, run_predict, served_policy
 from learning.models.base import Prediction
 
 router = APIRouter(tags=["predict"])
@@ -76,30 +75,15 @@ def _parse(raw: bytes) -> PredictRequest:
         raise InvalidInput(where, errors=errors) from None
 
 
-def _row(state, version_id: int) -> PolicyVersion:  # type: ignore[no-untyped-def]
-    with state.read_sessionmaker() as session:
-        return session.get_one(PolicyVersion, version_id)
-
-
 def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
     state = request.app.state
     observations, single = _as_batch(body.observation, body.observations, "observation")
     if observations is None:
         raise InvalidInput("send 'observation' (one) or 'observations' (a batch)")
-    limit = state.settings.max_predict_batch
-    if len(observations) > limit:
-        raise InvalidInput(
-            f"{len(observations)} observations exceed the batch limit of {limit} "
-            "(BCSERVE_MAX_PREDICT_BATCH)"
-        )
+    check_batch(state, len(observations))
     goals, _ = _as_batch(body.goal, body.goals, "goal")
-    with state.connect() as conn:
-        version_id, number = resolve_version(conn, body.policy, body.version)
-    policy = state.policy_cache.get_by_id(version_id, lambda: _row(state, version_id))
-    try:
-        prediction = policy.predict(observations, goals, history=_history(body, single), seed=body.seed)
-    except ValueError as exc:
-        raise InvalidInput(str(exc)) from None
+    number, policy = served_policy(state, body.policy, body.version)
+    prediction = run_predict(policy, observations, goals, history=_history(body, single), seed=body.seed)
     out: dict = {"policy": body.policy, "version": number}
     out["action" if single else "actions"] = prediction.actions[0] if single else prediction.actions
     if prediction.action_chunks is not None:

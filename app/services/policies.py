@@ -5,8 +5,9 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
+from typing import Any
 
-from sqlalchemy import Connection, bindparam, func, select
+from sqlalchemy import Connection, Select, bindparam, func, select
 from sqlalchemy.orm import Session
 
 from app.db.models import AliasChange, Evaluation, Policy, PolicyAlias, PolicyVersion, utcnow
@@ -143,8 +144,28 @@ _BY_DEFAULT = select(PolicyVersion.id, PolicyVersion.version).where(
 )
 
 
+_DRIVER_SQL: dict[tuple[str, str], tuple[str, tuple[str, ...] | None]] = {}
+
+
+def _first_row(conn: Connection, key: str, query: Select, values: dict[str, Any]) -> Any:
+    """The first row of ``query`` run on the DBAPI cursor itself: SQLAlchemy's execution
+    machinery costs several times the (indexed, single-row) query on the predict path."""
+    compiled = _DRIVER_SQL.get((conn.dialect.name, key))
+    if compiled is None:
+        sql = query.compile(dialect=conn.dialect)
+        order = tuple(sql.positiontup or ()) if sql.positional else None
+        compiled = _DRIVER_SQL[(conn.dialect.name, key)] = (sql.string, order)
+    text, order = compiled
+    cursor = conn.connection.cursor()
+    try:
+        cursor.execute(text, values if order is None else tuple(values[k] for k in order))
+        return cursor.fetchone()
+    finally:
+        cursor.close()
+
+
 def resolve_version(conn: Connection, name: str, version: int | str | None) -> tuple[int, int]:
-    """(row id, number) of the version predict should use, in one Core query (the hot path).
+    """(row id, number) of the version predict should use, in one query (the hot path).
 
     Read on every call, so a moved alias is seen by the very next request in every process.
     """
@@ -152,11 +173,11 @@ def resolve_version(conn: Connection, name: str, version: int | str | None) -> t
         version = int(version)
     row = None
     if version is None:
-        row = conn.execute(_BY_DEFAULT, {"name": name, "alias": DEFAULT_ALIAS}).first()
+        row = _first_row(conn, "default", _BY_DEFAULT, {"name": name, "alias": DEFAULT_ALIAS})
     elif isinstance(version, str):
-        row = conn.execute(_BY_ALIAS, {"name": name, "alias": version}).first()
+        row = _first_row(conn, "alias", _BY_ALIAS, {"name": name, "alias": version})
     elif 0 < version <= MAX_VERSION:
-        row = conn.execute(_BY_NUMBER, {"name": name, "number": version}).first()
+        row = _first_row(conn, "number", _BY_NUMBER, {"name": name, "number": version})
     if row is None:
         with Session(bind=conn) as session:
             get_version(session, name, version)  # raises the precise 404

@@ -15,6 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from bcserve_client import Client, Job
 from tests.conftest import REDIS_URL, make_database
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,7 +37,11 @@ class Service:
     api: subprocess.Popen
     workers: list[subprocess.Popen] = field(default_factory=list)
 
-    def client(self) -> httpx.Client:
+    def client(self) -> Client:
+        return Client(self.url, timeout=60)
+
+    def http(self) -> httpx.Client:
+        """Plain HTTP, for what the client has no verb for (``/metrics``)."""
         return httpx.Client(base_url=self.url, timeout=60)
 
     def start_worker(self, *args: str, **env: str) -> subprocess.Popen:
@@ -71,15 +76,15 @@ class Service:
             for p in sorted(self.directory.glob("*.log"))
         )
 
-    def wait_job(self, job_id: str, timeout: float = 240, statuses: list | None = None) -> dict:
+    def wait_job(self, job_id: str, timeout: float = 240, statuses: list | None = None) -> Job:
         """Poll a job until it ends; ``statuses`` collects each distinct status seen."""
         deadline = time.monotonic() + timeout
         with self.client() as client:
             while time.monotonic() < deadline:
-                job = client.get(f"/v1/jobs/{job_id}").json()
-                if statuses is not None and (not statuses or statuses[-1] != job["status"]):
-                    statuses.append(job["status"])
-                if job["status"] in ("succeeded", "failed", "cancelled"):
+                job = client.jobs.get(job_id)
+                if statuses is not None and (not statuses or statuses[-1] != job.status):
+                    statuses.append(job.status)
+                if job.done:
                     return job
                 time.sleep(0.2)
         raise AssertionError(f"job {job_id} did not finish in {timeout}s: {job}\n{self.logs()}")
@@ -114,15 +119,13 @@ def start_service(
     for _ in range(workers):
         service.start_worker()
     deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{service.url}/readyz", timeout=2).status_code == 200:
+    with Client(service.url, timeout=2, retries=0) as probe:
+        while time.monotonic() < deadline:
+            if probe.ready():
                 return service
-        except httpx.HTTPError:
-            pass
-        if api.poll() is not None:
-            break
-        time.sleep(0.3)
+            if api.poll() is not None:
+                break
+            time.sleep(0.3)
     stop_service(service)
     raise RuntimeError(f"the API did not become ready:\n{service.logs()}")
 

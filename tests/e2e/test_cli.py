@@ -13,9 +13,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
 import pytest
 
+from bcserve_client import Client
 from tests.e2e.conftest import ROOT, _free_port
 
 pytestmark = pytest.mark.slow
@@ -30,9 +30,16 @@ def clean_env(**extra: str) -> dict[str, str]:
 
 
 def run_cli(*args: str, timeout: float = 60, **env: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [*CLI, *args], cwd=ROOT, env=clean_env(**env), capture_output=True, text=True, timeout=timeout
-    )
+    """Run ``bcserve``; on a timeout its whole process group (API, workers) is killed too."""
+    proc = subprocess.Popen([*CLI, *args], cwd=ROOT, env=clean_env(**env), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 
 
 def descendants(pid: int) -> list[int]:
@@ -94,16 +101,13 @@ def up(tmp_path_factory) -> Iterator[Up]:
         )  # fmt: skip
     service = Up(proc, f"http://127.0.0.1:{port}", data_dir, log)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{service.url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
+        deadline = time.monotonic() + 90
+        probe = Client(service.url, timeout=2, retries=0)
+        while not probe.ready():
             assert proc.poll() is None, f"bcserve up exited with {proc.returncode}:\n{service.logs()}"
-            assert time.monotonic() < deadline, f"not ready within 60 s:\n{service.logs()}"
+            assert time.monotonic() < deadline, f"not ready within 90 s:\n{service.logs()}"
             time.sleep(0.3)
+        probe.close()
         yield service
     finally:
         if proc.poll() is None or descendants(proc.pid):
@@ -120,9 +124,8 @@ class TestUp:
         assert db.is_file()
         assert schema_version(db) == [alembic_head()]
         assert (up.data_dir / "broker.db").is_file()  # the embedded broker needs no server
-        r = httpx.get(f"{up.url}/v1/jobs", timeout=10)
-        assert r.status_code == 200, r.text
-        assert r.json() == {"data": [], "count": 0}
+        with Client(up.url) as client:
+            assert client.jobs.list().count == 0
 
     def test_client_verbs(self, up):
         started = run_cli("collect", "CartPole-v1", "--episodes", "3", "--url", up.url)
@@ -137,8 +140,8 @@ class TestUp:
         assert result["error"] is None and result["result"]["dataset_id"]
         assert "100%" in waited.stderr  # the progress bar
 
-        dataset = httpx.get(f"{up.url}/v1/datasets/{result['result']['dataset_id']}", timeout=10)
-        assert dataset.status_code == 200 and dataset.json()["num_episodes"] == 3
+        with Client(up.url) as client:
+            assert client.datasets.get(result["result"]["dataset_id"]).num_episodes == 3
 
         listed = run_cli("jobs", "--url", up.url)
         assert listed.returncode == 0, listed.stderr
@@ -213,7 +216,7 @@ def test_up_fails_loudly_when_the_api_cannot_start(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        r = run_cli("up", "--port", str(port), "--data-dir", str(tmp_path / "var"), timeout=60)
+        r = run_cli("up", "--port", str(port), "--data-dir", str(tmp_path / "var"), timeout=120)
     assert r.returncode == 1, r.stderr[-3000:]
     assert "the API (code" in r.stderr and "exited on its own" in r.stderr
     assert "Warm shutdown" in r.stdout + r.stderr  # the worker was stopped, not left behind

@@ -16,8 +16,8 @@ pytestmark = pytest.mark.slow
 
 
 def scrape(service) -> dict[tuple[str, tuple], float]:
-    with service.client() as client:
-        text = client.get("/metrics").text
+    with service.http() as http:
+        text = http.get("/metrics").text
     return {
         (s.name, tuple(sorted(s.labels.items()))): s.value
         for family in text_string_to_metric_families(text)
@@ -35,18 +35,18 @@ def test_scrape_after_real_jobs(request, backend):
     before = scrape(service)
     started = time.time()
     dataset = collect(service, "CartPole-v1", episodes=3, seed=5)
-    job = train(service, dataset["id"], f"metered-{backend}", epochs=3, hidden_dims=[32, 32])
-    assert job["status"] == "succeeded", job
-    policy = job["result"]["policy"]
+    job = train(service, dataset.id, f"metered-{backend}", epochs=3, hidden_dims=[32, 32])
+    assert job.status == "succeeded", job
+    policy = job.result["policy"]
     with service.client() as client:
-        assert client.put(f"/v1/policies/{policy}/aliases/production", json={"version": 1}).status_code == 200
+        client.policies.set_alias(policy, "production", 1)
         for _ in range(3):
-            assert client.post("/v1/predict", json={"policy": policy, "observation": [0, 0, 0, 0]}).is_success
-        history = client.get(f"/v1/policies/{policy}/aliases/history").json()
+            client.policies.predict(policy, [0, 0, 0, 0])
+        history = client.policies.alias_history(policy)
     evaluate(service, policy, episodes=2)
     after = scrape(service)
 
-    assert [(h["alias"], h["version"], h["previous_version"]) for h in history] == [("production", 1, None)]
+    assert [(h.alias, h.version, h.previous_version) for h in history] == [("production", 1, None)]
     for kind in ("collect", "train", "evaluate"):
         assert value(after, "bcserve_jobs_submitted_total", kind=kind) - value(
             before, "bcserve_jobs_submitted_total", kind=kind) == 1

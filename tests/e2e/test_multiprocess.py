@@ -16,6 +16,7 @@ from app.db.migrate import upgrade
 from app.db.registry import add_policy_version
 from app.db.session import make_engine, make_sessionmaker
 from app.storage import open_store
+from bcserve_client import Client
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.train.config import TrainConfig
@@ -58,11 +59,10 @@ def start_api(tmp_path, processes: int = 2) -> tuple[str, subprocess.Popen]:
                             "--processes", str(processes)], cwd=ROOT, env=env, start_new_session=True,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    for _ in range(300):
-        try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
+    with Client(url, timeout=1, retries=0) as probe:
+        deadline = time.monotonic() + 90
+        while not probe.ready():
+            assert time.monotonic() < deadline and api.poll() is None, "the API did not start"
             time.sleep(0.1)
     return url, api
 
@@ -72,22 +72,26 @@ def stop_api(api: subprocess.Popen) -> None:
     api.wait(20)
 
 
-ASK = {"policy": "multi", "observation": [0.1, 0.2, 0.3]}
 FRESH = {"Connection": "close"}
 """A new connection each time: any process may answer."""
+
+
+def ask(url: str) -> int:
+    """The version that answers a predict call on a new connection (a new client)."""
+    with Client(url) as client:
+        return client.policies.predict("multi", [0.1, 0.2, 0.3]).version
 
 
 def test_alias_moves_are_seen_by_every_process(tmp_path):
     url, api = start_api(tmp_path)
     try:
         def versions_seen(n: int) -> set[int]:
-            return {httpx.post(f"{url}/v1/predict", json=ASK, headers=FRESH).json()["version"]
-                    for _ in range(n)}
+            return {ask(url) for _ in range(n)}
 
         assert versions_seen(20) == {2}  # latest, every process has it cached now
         for target in (1, 2, 1):
-            r = httpx.put(f"{url}/v1/policies/multi/aliases/production", json={"version": target})
-            assert r.status_code == 200
+            with Client(url) as client:
+                client.policies.set_alias("multi", "production", target)
             assert versions_seen(20) == {target}
     finally:
         stop_api(api)
@@ -99,7 +103,7 @@ def test_metrics_of_any_process_count_every_process(tmp_path):
     url, api = start_api(tmp_path)
     try:
         for _ in range(30):
-            assert httpx.post(f"{url}/v1/predict", json=ASK, headers=FRESH).status_code == 200
+            assert ask(url) == 2
         for _ in range(8):
             text = httpx.get(f"{url}/metrics", headers=FRESH).text
             samples = {(s.name, tuple(sorted(s.labels.items()))): s.value

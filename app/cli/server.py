@@ -1,8 +1,7 @@
-"""The ``bcserve`` command: run the service, and talk to a running one."""
+"""Server commands: ``migrate``, ``api``, ``worker``, ``up`` and ``keys``."""
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -10,18 +9,11 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
-cli = typer.Typer(
-    help="bcserve: Behavioral Cloning training and inference service.",
-    no_args_is_help=True,
-    add_completion=False,
-)
-
-UrlOpt = Annotated[str, typer.Option("--url", envvar="BCSERVE_URL", help="Server URL.")]
-DEFAULT_URL = "http://127.0.0.1:8000"
+keys_cli = typer.Typer(help="API keys kept (hashed) in the database.", no_args_is_help=True)
 
 
 def _env(data_dir: Path | None, host: str | None = None, port: int | None = None) -> dict:
@@ -80,7 +72,6 @@ def worker_command(concurrency: int, queues: str = "") -> list[str]:
     ]
 
 
-@cli.command()
 def migrate(data_dir: Annotated[Path | None, typer.Option()] = None) -> None:
     """Apply pending database migrations."""
     settings = _settings(_env(data_dir))
@@ -98,7 +89,6 @@ def _metrics_dir(directory: Path) -> None:
     os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(directory)  # read by the spawned processes
 
 
-@cli.command()
 def api(
     host: Annotated[str, typer.Option()] = "127.0.0.1",
     port: Annotated[int, typer.Option()] = 8000,
@@ -132,7 +122,6 @@ def api(
     )
 
 
-@cli.command()
 def worker(
     concurrency: Annotated[int, typer.Option(help="jobs run at once")] = 1,
     data_dir: Annotated[Path | None, typer.Option()] = None,
@@ -167,7 +156,6 @@ def worker(
     os.execvpe(sys.executable, command, _env(data_dir))
 
 
-@cli.command()
 def up(
     host: Annotated[str, typer.Option()] = "127.0.0.1",
     port: Annotated[int, typer.Option()] = 8000,
@@ -225,10 +213,6 @@ def up(
     raise typer.Exit(1)
 
 
-keys_cli = typer.Typer(help="API keys kept (hashed) in the database.", no_args_is_help=True)
-cli.add_typer(keys_cli, name="keys")
-
-
 @keys_cli.command("add")
 def keys_add(
     name: Annotated[str, typer.Argument(help="who or what the key is for")],
@@ -248,194 +232,3 @@ def keys_add(
         _, key = create_key(session, name=name, role=role)
     engine.dispose()
     typer.echo(key)
-
-
-# --- client verbs ---------------------------------------------------------------------
-
-
-def _client(url: str):  # type: ignore[no-untyped-def]
-    import httpx
-
-    headers = {}
-    if key := os.environ.get("BCSERVE_API_KEY"):
-        headers["Authorization"] = f"Bearer {key}"
-    return httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=60)
-
-
-def _call(url: str, method: str, path: str, **kwargs: Any) -> Any:
-    import httpx
-
-    try:
-        with _client(url) as client:
-            response = client.request(method, path, **kwargs)
-    except httpx.HTTPError as exc:
-        typer.echo(f"bcserve: cannot reach {url}: {exc}", err=True)
-        raise typer.Exit(1) from None
-    if response.status_code >= 400:
-        try:
-            body = response.json()
-            typer.echo(f"bcserve: {body.get('title')}: {body.get('detail')}", err=True)
-        except ValueError:
-            typer.echo(f"bcserve: HTTP {response.status_code}: {response.text}", err=True)
-        raise typer.Exit(1)
-    return response.json()
-
-
-def _print(obj: Any) -> None:
-    typer.echo(json.dumps(obj, indent=2))
-
-
-@cli.command()
-def upload(
-    file: Path,
-    name: Annotated[str, typer.Option()],
-    env_id: Annotated[str | None, typer.Option()] = None,
-    goal_dims: Annotated[str | None, typer.Option()] = None,
-    url: UrlOpt = DEFAULT_URL,
-) -> None:
-    """Upload a demonstrations file (.npz, Minari/robomimic HDF5, JSON Lines)."""
-    data = {
-        "name": name,
-        **({"env_id": env_id} if env_id else {}),
-        **({"goal_dims": goal_dims} if goal_dims else {}),
-    }
-    from tqdm import tqdm
-
-    if not file.is_file():
-        typer.echo(f"bcserve: {file} is not a file", err=True)
-        raise typer.Exit(2)
-    with file.open("rb") as f, tqdm(total=file.stat().st_size, unit="B", unit_scale=True,
-                                     desc=f"upload {file.name}", disable=None) as bar:
-        reader = _ProgressReader(f, bar)
-        _print(_call(url, "POST", "/v1/datasets", data=data, files={"file": (file.name, reader)}))
-
-
-class _ProgressReader:
-    """A file object that advances a progress bar as httpx streams it."""
-
-    def __init__(self, f, bar) -> None:  # type: ignore[no-untyped-def]
-        self.f, self.bar = f, bar
-
-    def read(self, size: int = -1) -> bytes:
-        chunk = self.f.read(size)
-        self.bar.update(len(chunk))
-        return chunk
-
-    def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
-        return getattr(self.f, name)
-
-
-@cli.command()
-def train(
-    dataset_id: str,
-    policy: Annotated[str, typer.Option()],
-    algorithm: Annotated[str, typer.Option()] = "bc",
-    preset: Annotated[str | None, typer.Option()] = None,
-    env_id: Annotated[str | None, typer.Option()] = None,
-    config: Annotated[str, typer.Option(help="JSON object of config overrides")] = "{}",
-    url: UrlOpt = DEFAULT_URL,
-) -> None:
-    """Start a training job."""
-    body = {
-        "dataset_id": dataset_id,
-        "policy_name": policy,
-        "algorithm": algorithm,
-        "config": json.loads(config),
-    }
-    if preset:
-        body["preset"] = preset
-    if env_id:
-        body["env_id"] = env_id
-    _print(_call(url, "POST", "/v1/training-jobs", json=body))
-
-
-@cli.command()
-def jobs(
-    status: Annotated[str | None, typer.Option()] = None,
-    kind: Annotated[str | None, typer.Option()] = None,
-    url: UrlOpt = DEFAULT_URL,
-) -> None:
-    """List jobs."""
-    params = {k: v for k, v in {"status": status, "kind": kind}.items() if v}
-    for job in _call(url, "GET", "/v1/jobs", params=params)["data"]:
-        typer.echo(f"{job['id']}  {job['kind']:<9} {job['status']:<10} {job['progress']:.0%}")
-
-
-@cli.command()
-def wait(job_id: str, url: UrlOpt = DEFAULT_URL) -> None:
-    """Follow a job with a progress bar until it ends."""
-    from tqdm import tqdm
-
-    with tqdm(total=100, unit="%", desc=job_id[:8]) as bar:
-        while True:
-            job = _call(url, "GET", f"/v1/jobs/{job_id}")
-            bar.n = round(job["progress"] * 100)
-            losses = job["metrics"].get("val_loss") or []
-            bar.set_postfix(status=job["status"], **({"val_loss": f"{losses[-1]:.4g}"} if losses else {}))
-            bar.refresh()
-            if job["status"] in ("succeeded", "failed", "cancelled"):
-                break
-            time.sleep(1)
-    _print({k: job[k] for k in ("id", "status", "error", "result")})
-    raise typer.Exit(0 if job["status"] == "succeeded" else 1)
-
-
-@cli.command()
-def predict(
-    policy: str,
-    obs: Annotated[str, typer.Option(help="JSON list: one observation or a list of them")],
-    version: Annotated[str | None, typer.Option()] = None,
-    goal: Annotated[str | None, typer.Option(help="JSON list")] = None,
-    url: UrlOpt = DEFAULT_URL,
-) -> None:
-    """Ask a served policy for actions."""
-    observation = json.loads(obs)
-    batched = bool(observation) and isinstance(observation[0], list)
-    body: dict[str, Any] = {
-        "policy": policy,
-        ("observations" if batched else "observation"): observation,
-    }
-    if version is not None:
-        body["version"] = int(version) if version.isdigit() else version
-    if goal is not None:
-        body["goals" if batched else "goal"] = json.loads(goal)
-    _print(_call(url, "POST", "/v1/predict", json=body))
-
-
-@cli.command()
-def evaluate(
-    policy: Annotated[str, typer.Argument(help="NAME or NAME@VERSION")],
-    env: Annotated[str | None, typer.Option("--env")] = None,
-    episodes: Annotated[int, typer.Option()] = 20,
-    seed: Annotated[int, typer.Option()] = 0,
-    url: UrlOpt = DEFAULT_URL,
-) -> None:
-    """Start an evaluation job for a policy version."""
-    name, _, version = policy.partition("@")
-    body: dict[str, Any] = {"policy": name, "episodes": episodes, "seed": seed}
-    if version:
-        body["version"] = int(version) if version.isdigit() else version
-    if env:
-        body["env_id"] = env
-    _print(_call(url, "POST", "/v1/evaluations", json=body))
-
-
-@cli.command()
-def collect(
-    env: str,
-    episodes: Annotated[int, typer.Option()] = 20,
-    name: Annotated[str | None, typer.Option()] = None,
-    seed: Annotated[int, typer.Option()] = 0,
-    url: UrlOpt = DEFAULT_URL,
-) -> None:
-    """Start a job that records built-in expert demonstrations as a new dataset."""
-    body = {"name": name or f"{env}-expert", "env_id": env, "episodes": episodes, "seed": seed}
-    _print(_call(url, "POST", "/v1/datasets/collect", json=body))
-
-
-def main() -> None:
-    cli()
-
-
-if __name__ == "__main__":
-    main()

@@ -1,0 +1,20 @@
+"""The ``bcserve`` command: server commands (``server``) and client verbs (``client``)."""
+
+from __future__ import annotations
+
+import typer
+
+from app.cli import client, server
+
+cli = typer.Typer(
+    help="bcserve: Behavioral Cloning training and inference service.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+for command in (server.migrate, server.api, server.worker, server.up, *client.VERBS):
+    cli.command()(command)  # type: ignore[type-var]
+cli.add_typer(server.keys_cli, name="keys")
+
+
+def main() -> None:
+    cli()

@@ -1,0 +1,300 @@
+"""The resource namespaces of ``Client``: datasets, jobs, policies, evaluations, envs."""
+
+from __future__ import annotations
+
+import builtins
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+from urllib.parse import quote
+
+import numpy as np
+
+from bcserve_client.errors import BcserveError
+from bcserve_client.progress import ProgressBar
+from bcserve_client.types import (
+    Alias,
+    AliasChange,
+    Dataset,
+    Env,
+    Job,
+    Page,
+    Policy,
+    PolicyVersion,
+    Prediction,
+    build,
+)
+
+if TYPE_CHECKING:
+    from bcserve_client.client import Client
+
+Version = int | str | None
+"""A version number, an alias, or None (alias ``production`` if set, else the latest)."""
+
+
+class JobTimeout(BcserveError):
+    """``wait`` gave up before the job ended; ``job`` is its last state."""
+
+    def __init__(self, job: Job, timeout: float) -> None:
+        super().__init__(f"job {job.id} is still {job.status} after {timeout:g} s")
+        self.job = job
+
+
+def _seg(value: object) -> str:
+    return quote(str(value), safe="")
+
+
+def _drop_none(**values: Any) -> dict[str, Any]:
+    return {k: v for k, v in values.items() if v is not None}
+
+
+class _Resource:
+    def __init__(self, client: Client) -> None:
+        self.client = client
+        self.http = client.transport
+
+    def _pages(self, path: str, cls: type, limit: int, params: dict[str, Any]) -> Iterator[Any]:
+        offset = 0
+        while True:
+            page = self._page(path, cls, limit, offset, params)
+            yield from page.data
+            offset += len(page.data)
+            if not page.data or offset >= page.count:
+                return
+
+    def _page(self, path: str, cls: type, limit: int, offset: int, params: dict[str, Any]) -> Page:
+        body = self.http.json("GET", path, params={**params, "limit": limit, "offset": offset})
+        items = [self._build(cls, item) for item in body["data"]]
+        return Page(data=items, count=body["count"], limit=limit, offset=offset)
+
+    def _build(self, cls: type, item: dict[str, Any]) -> Any:
+        return build(cls, item, client=self.client) if cls is Job else build(cls, item)
+
+
+class _Reader:
+    """A file object that advances a progress bar as httpx streams it."""
+
+    def __init__(self, f: IO[bytes], bar: ProgressBar) -> None:
+        self.f, self.bar = f, bar
+
+    def read(self, size: int = -1) -> bytes:
+        chunk = self.f.read(size)
+        self.bar.update(len(chunk))
+        return chunk
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.f, name)
+
+
+class Datasets(_Resource):
+    def upload(
+        self,
+        file: str | os.PathLike | bytes,
+        name: str,
+        *,
+        env_id: str | None = None,
+        goal_dims: list[int] | str | None = None,
+        filename: str | None = None,
+        progress: bool = False,
+    ) -> Dataset:
+        """Upload a demonstrations file (.npz, Minari/robomimic HDF5, JSON Lines) or its bytes."""
+        if isinstance(goal_dims, list):
+            goal_dims = ",".join(map(str, goal_dims))
+        data = _drop_none(name=name, env_id=env_id, goal_dims=goal_dims)
+        if isinstance(file, bytes):
+            return self._post_file(data, filename or "upload", file)
+        path = Path(file)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} is not a file")
+        with path.open("rb") as f:
+            if not progress:
+                return self._post_file(data, filename or path.name, f)
+            with ProgressBar(path.stat().st_size, desc=f"upload {path.name}", unit="B") as bar:
+                return self._post_file(data, filename or path.name, _Reader(f, bar))
+
+    def _post_file(self, data: dict[str, Any], filename: str, body: Any) -> Dataset:
+        files = {"file": (filename, body)}
+        return build(Dataset, self.http.json("POST", "/v1/datasets", data=data, files=files))
+
+    def create(self, name: str, episodes: list[dict[str, Any]], *, env_id: str | None = None) -> Dataset:
+        """A dataset from episodes given as JSON (``observations``, ``actions``?, ``rewards``?)."""
+        body = _drop_none(name=name, env_id=env_id, episodes=_jsonable(episodes))
+        return build(Dataset, self.http.json("POST", "/v1/datasets", json=body))
+
+    def collect(self, env_id: str, episodes: int = 20, *, name: str | None = None, seed: int = 0,
+                max_steps: int | None = None) -> Job:
+        """A job recording built-in expert demonstrations; its ``result['dataset_id']`` is the dataset."""
+        body = _drop_none(name=name or f"{env_id}-expert", env_id=env_id, episodes=episodes, seed=seed,
+                          max_steps=max_steps)
+        return build(Job, self.http.json("POST", "/v1/datasets/collect", json=body), client=self.client)
+
+    def get(self, dataset_id: str) -> Dataset:
+        return build(Dataset, self.http.json("GET", f"/v1/datasets/{_seg(dataset_id)}"))
+
+    def list(self, *, limit: int = 50, offset: int = 0) -> Page[Dataset]:
+        return self._page("/v1/datasets", Dataset, limit, offset, {})
+
+    def iter(self, *, page_size: int = 100) -> Iterator[Dataset]:
+        """Every dataset, newest first, fetched a page at a time."""
+        return self._pages("/v1/datasets", Dataset, page_size, {})
+
+    def download(self, dataset_id: str) -> bytes:
+        """The file exactly as uploaded (JSON bodies come back as JSON Lines)."""
+        return self.http.request("GET", f"/v1/datasets/{_seg(dataset_id)}/download").content
+
+    def delete(self, dataset_id: str) -> dict[str, Any]:
+        return self.http.json("DELETE", f"/v1/datasets/{_seg(dataset_id)}")
+
+
+class Jobs(_Resource):
+    def get(self, job_id: str) -> Job:
+        return build(Job, self.http.json("GET", f"/v1/jobs/{_seg(job_id)}"), client=self.client)
+
+    def list(self, *, status: str | None = None, kind: str | None = None, limit: int = 50,
+             offset: int = 0) -> Page[Job]:
+        return self._page("/v1/jobs", Job, limit, offset, _drop_none(status=status, kind=kind))
+
+    def iter(self, *, status: str | None = None, kind: str | None = None,
+             page_size: int = 100) -> Iterator[Job]:
+        """Every matching job, newest first, fetched a page at a time."""
+        return self._pages("/v1/jobs", Job, page_size, _drop_none(status=status, kind=kind))
+
+    def train(
+        self,
+        dataset_id: str,
+        policy: str,
+        *,
+        algorithm: str = "bc",
+        preset: str | None = None,
+        env_id: str | None = None,
+        config: dict[str, Any] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> Job:
+        """Queue a training job (``POST /v1/training-jobs``); its result names the new version."""
+        body = _drop_none(dataset_id=dataset_id, policy_name=policy, algorithm=algorithm, preset=preset,
+                          env_id=env_id, config=config or {}, options=options)
+        return build(Job, self.http.json("POST", "/v1/training-jobs", json=body), client=self.client)
+
+    def cancel(self, job_id: str) -> Job:
+        return build(Job, self.http.json("POST", f"/v1/jobs/{_seg(job_id)}/cancel"), client=self.client)
+
+    def curves(self, job_id: str) -> bytes:
+        """The learning curves as PNG bytes."""
+        return self.http.request("GET", f"/v1/jobs/{_seg(job_id)}/curves.png").content
+
+    def wait(self, job_id: str, *, timeout: float | None = None, poll: float = 1.0,
+             progress: bool = False) -> Job:
+        """Poll until the job ends; ``JobTimeout`` after ``timeout`` seconds (None: no limit)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        bar = ProgressBar(100, desc=job_id[:8]) if progress else None
+        try:
+            while True:
+                job = self.get(job_id)
+                if bar is not None:
+                    losses = job.metrics.get("val_loss") or []
+                    extra = {"val_loss": f"{losses[-1]:.4g}"} if losses else {}
+                    bar.set(round(job.progress * 100), status=job.status, **extra)
+                if job.done:
+                    return job
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise JobTimeout(job, timeout or 0)
+                time.sleep(poll if deadline is None else max(0.0, min(poll, deadline - time.monotonic())))
+        finally:
+            if bar is not None:
+                bar.close()
+
+
+class Policies(_Resource):
+    def list(self) -> list[Policy]:
+        return [build(Policy, p) for p in self.http.json("GET", "/v1/policies")]
+
+    def get(self, name: str) -> Policy:
+        return build(Policy, self.http.json("GET", f"/v1/policies/{_seg(name)}"))
+
+    def versions(self, name: str) -> builtins.list[PolicyVersion]:
+        return [build(PolicyVersion, v) for v in self.http.json("GET", f"/v1/policies/{_seg(name)}/versions")]
+
+    def version(self, name: str, version: int | str) -> PolicyVersion:
+        """One version by number or alias."""
+        path = f"/v1/policies/{_seg(name)}/versions/{_seg(version)}"
+        return build(PolicyVersion, self.http.json("GET", path))
+
+    def set_alias(self, name: str, alias: str, version: int) -> Alias:
+        """Point ``alias`` at ``version`` (promotion, rollback); the next predict sees it."""
+        path = f"/v1/policies/{_seg(name)}/aliases/{_seg(alias)}"
+        return build(Alias, self.http.json("PUT", path, json={"version": version}))
+
+    def delete_alias(self, name: str, alias: str) -> None:
+        self.http.request("DELETE", f"/v1/policies/{_seg(name)}/aliases/{_seg(alias)}")
+
+    def alias_history(self, name: str) -> builtins.list[AliasChange]:
+        """Every alias move, oldest first, with the name of the key that made it."""
+        changes = self.http.json("GET", f"/v1/policies/{_seg(name)}/aliases/history")
+        return [build(AliasChange, c) for c in changes]
+
+    def update_version(self, name: str, version: int | str, *, description: Any = ...,
+                       tags: Any = ...) -> PolicyVersion:
+        """Replace a version's ``description`` and/or ``tags`` ({key: value}); None clears one."""
+        body = {k: v for k, v in {"description": description, "tags": tags}.items() if v is not ...}
+        path = f"/v1/policies/{_seg(name)}/versions/{_seg(version)}"
+        return build(PolicyVersion, self.http.json("PATCH", path, json=body))
+
+    def artifact(self, name: str, version: int | str, format: str = "safetensors") -> bytes:
+        """The weights (``safetensors``), their JSON ``config``, or an ``onnx`` export."""
+        path = f"/v1/policies/{_seg(name)}/versions/{_seg(version)}/artifact"
+        return self.http.request("GET", path, params={"format": format}).content
+
+    def predict(
+        self,
+        name: str,
+        observations: Any,
+        *,
+        version: Version = None,
+        goals: Any = None,
+        history: Any = None,
+        seed: int | None = None,
+        return_uncertainty: bool | None = None,
+    ) -> Prediction:
+        """Actions for a batch (B, obs_dim) of observations, or one (obs_dim,) observation.
+
+        ``history`` (B, H, obs_dim) and ``seed`` go to the families that use them. Retried like a
+        read: a prediction has no side effect.
+        """
+        obs = np.asarray(observations, dtype=np.float32)
+        single = obs.ndim == 1
+        body: dict[str, Any] = {"policy": name, ("observation" if single else "observations"): obs.tolist()}
+        if goals is not None:
+            body["goal" if single else "goals"] = np.asarray(goals, dtype=np.float32).tolist()
+        extra = _drop_none(version=version, seed=seed, return_uncertainty=return_uncertainty)
+        if history is not None:
+            extra["history"] = np.asarray(history, dtype=np.float32).tolist()
+        answer = self.http.json("POST", "/v1/predict", json={**body, **extra}, idempotent=True)
+        return Prediction.from_json(answer)
+
+
+class Evaluations(_Resource):
+    def create(self, policy: str, *, version: Version = None, env_id: str | None = None,
+               episodes: int = 20, seed: int = 0, max_steps: int | None = None) -> Job:
+        """A job rolling the version out; its ``result`` has returns, success rate, normalised score."""
+        body = _drop_none(policy=policy, version=version, env_id=env_id, episodes=episodes, seed=seed,
+                          max_steps=max_steps)
+        return build(Job, self.http.json("POST", "/v1/evaluations", json=body), client=self.client)
+
+
+class Envs(_Resource):
+    def list(self) -> list[Env]:
+        return [build(Env, e) for e in self.http.json("GET", "/v1/envs")]
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

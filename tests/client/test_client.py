@@ -1,0 +1,188 @@
+"""bcserve_client against a real API process: typed answers, errors by status, retries, RemotePolicy."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import gymnasium as gym
+import httpx
+import numpy as np
+import pytest
+
+from bcserve_client import (
+    ApiError,
+    BcserveError,
+    Client,
+    ClientError,
+    ConnectionFailed,
+    Forbidden,
+    InvalidInput,
+    NotFound,
+    Policy,
+    PolicyVersion,
+    Prediction,
+    RemotePolicy,
+    ServerError,
+    ServiceUnavailable,
+    Unauthorized,
+)
+from tests.client.conftest import READ, make_server, seen
+from tests.e2e.conftest import _free_port
+
+
+def counting(client: Client) -> list[str]:
+    """Every request the client puts on the wire, as 'METHOD path'."""
+    sent: list[str] = []
+    client.transport.http.event_hooks["request"].append(lambda r: sent.append(f"{r.method} {r.url.path}"))
+    return sent
+
+
+class TestTypedAnswers:
+    def test_policies_and_versions(self, server):
+        with server.client() as client:
+            listed = {p.name: p for p in client.policies.list()}
+            assert isinstance(listed["cartpole"], Policy) and listed["cartpole"].latest_version == 2
+            versions = client.policies.versions("cartpole")
+            assert [v.version for v in versions] == [1, 2]
+            assert all(isinstance(v, PolicyVersion) for v in versions)
+            assert versions[0].ensemble_size == 3 and versions[0].created_at.year >= 2024
+            alias = client.policies.set_alias("cartpole", "staging", 1)
+            assert (alias.alias, alias.version) == ("staging", 1)
+            seen(lambda: "staging" in client.policies.get("cartpole").aliases)
+            assert client.policies.version("cartpole", "staging").version == 1
+            client.policies.delete_alias("cartpole", "staging")
+            seen(lambda: "staging" not in client.policies.get("cartpole").aliases)
+            history = client.policies.alias_history("cartpole")
+            moves = [(c.alias, c.version, c.previous_version) for c in history]
+            assert moves[-2:] == [("staging", 1, None), ("staging", None, 1)]
+            updated = client.policies.update_version("cartpole", 2, description="one member", tags={"k": "v"})
+            assert (updated.description, updated.tags) == ("one member", {"k": "v"})
+            seen(lambda: client.policies.version("cartpole", 2).tags == {"k": "v"})
+            cleared = client.policies.update_version("cartpole", 2, description=None)
+            assert (cleared.description, cleared.tags) == (None, {"k": "v"})
+
+    def test_predict_matches_the_in_process_policy(self, server, policies):
+        obs = np.random.default_rng(3).normal(size=(6, 5)).astype(np.float32)
+        with server.client(READ) as client:  # read keys may predict
+            answer = client.policies.predict("arm", obs)
+            one = client.policies.predict("arm", obs[0], version=1)
+        expected = policies["arm"].predict(obs)
+        assert isinstance(answer, Prediction) and answer.version == 1
+        np.testing.assert_allclose(answer.actions, expected.actions, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(answer.std, expected.std, rtol=1e-5, atol=1e-6)
+        assert one.actions.shape == (2,)
+        np.testing.assert_allclose(one.actions, expected.actions[0], rtol=1e-5, atol=1e-6)
+
+    def test_discrete_uncertainty(self, server):
+        with server.client() as client:
+            answer = client.policies.predict("cartpole", np.zeros((3, 4)), version=1)
+        assert answer.actions.dtype == np.int64 and answer.actions.shape == (3,)
+        assert answer.probabilities.shape == (3, 2) and answer.agreement.shape == (3,)
+
+    def test_env_list(self, server):
+        with server.client(READ) as client:
+            envs = {e.id: e for e in client.envs.list()}
+        assert envs["CartPole-v1"].has_expert and envs["CartPole-v1"].observation["dim"] == 4
+
+    def test_pages(self, server):
+        with server.client() as client:
+            page = client.jobs.list(limit=5)
+            assert page.count == len(page) == 0 and list(page) == []
+            assert list(client.datasets.iter(page_size=2)) == []
+
+
+class TestErrors:
+    def test_not_found_carries_the_problem(self, server):
+        with server.client() as client, pytest.raises(NotFound) as caught:
+            client.policies.version("cartpole", 99)
+        error = caught.value
+        assert isinstance(error, ClientError) and issubclass(ClientError, ApiError)
+        assert issubclass(ApiError, BcserveError)
+        assert error.status == 404 and error.problem["status"] == 404 and "99" in error.detail
+
+    def test_invalid_input_names_the_field(self, server):
+        with server.client() as client, pytest.raises(InvalidInput) as caught:
+            client.policies.predict("arm", np.zeros((2, 3)))
+        assert caught.value.status == 422 and "observations" in caught.value.detail
+
+    def test_auth(self, server):
+        with server.client(key=None) as anonymous, pytest.raises(Unauthorized):
+            anonymous.policies.list()
+        with server.client(READ) as reader, pytest.raises(Forbidden) as caught:
+            reader.policies.set_alias("cartpole", "production", 1)
+        assert caught.value.status == 403 and "admin" in caught.value.detail
+
+    def test_503_is_retried_for_reads(self, server):
+        with server.client(retries=2, backoff=0.01) as client:
+            sent = counting(client)
+            with pytest.raises(ServiceUnavailable) as caught:
+                client.policies.predict("lost", np.zeros((1, 5)))  # its weights are gone: 503
+        assert isinstance(caught.value, ServerError) and "missing" in caught.value.detail
+        assert sent == ["POST /v1/predict"] * 3  # predict has no side effect: tried 1 + 2 times
+
+    def test_503_is_not_retried_for_writes(self, server):
+        with server.client(retries=3, backoff=0.01) as client:
+            sent = counting(client)
+            with pytest.raises(ServiceUnavailable) as caught:  # the broker is unreachable
+                client.datasets.collect("CartPole-v1", episodes=1)
+        assert "broker" in caught.value.detail
+        assert sent == ["POST /v1/datasets/collect"]  # a job row was written: never sent twice
+
+    def test_unreachable_server(self):
+        client = Client(f"http://127.0.0.1:{_free_port()}", retries=2, backoff=0.01)
+        started = time.monotonic()
+        with client, pytest.raises(ConnectionFailed) as caught:
+            client.policies.list()
+        assert "cannot reach" in str(caught.value) and time.monotonic() - started < 10
+
+    def test_timeout_is_explicit(self, server):
+        with server.client(timeout=httpx.Timeout(1e-6), retries=0) as client, pytest.raises(ConnectionFailed):
+            client.policies.predict("arm", np.zeros((4000, 5)))
+
+
+def test_retries_until_a_briefly_down_server_is_back(tmp_path, policies):
+    """The API is not up yet when the call starts; the client backs off and gets its answer."""
+    server = make_server(tmp_path, policies)
+    client = Client(server.url, "admin-test-key", retries=12, backoff=0.5)
+    results: list = []
+    call = threading.Thread(target=lambda: results.append(client.policies.predict("single", np.zeros(4))))
+    try:
+        sent = counting(client)
+        call.start()
+        time.sleep(1.0)
+        assert call.is_alive() and len(sent) >= 2  # refused, retried, still waiting
+        server.start()
+        call.join(90)
+        assert not call.is_alive() and results, "the call did not succeed once the API was up"
+        assert results[0].version == 1
+    finally:
+        server.stop()
+        client.close()
+
+
+class TestRemotePolicy:
+    def test_balances_cartpole_in_a_gymnasium_loop(self, server):
+        with server.client(READ) as client:
+            policy = RemotePolicy(client, "cartpole", version=1)
+            env = gym.make("CartPole-v1")
+            obs, _ = env.reset(seed=0)
+            total, steps, done = 0.0, 0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(int(policy(obs)))
+                total, steps, done = total + reward, steps + 1, terminated or truncated
+            env.close()
+        assert total >= 150, total
+        assert policy.requests == steps and policy.last.version == 1
+
+    def test_one_request_per_step_for_a_vector_env(self, server):
+        envs = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1") for _ in range(4)])
+        with server.client(READ) as client:
+            policy = RemotePolicy(client, "cartpole")
+            obs, _ = envs.reset(seed=1)
+            for _ in range(20):
+                actions = policy(obs)
+                assert actions.shape == (4,) and actions.dtype == np.int64
+                obs, *_ = envs.step(actions)
+        envs.close()
+        assert policy.requests == 20 and policy.last.version == 2  # no alias: the latest
