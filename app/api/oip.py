@@ -19,6 +19,7 @@ from sqlalchemy import select, text
 from starlette.concurrency import run_in_threadpool
 
 from app.db.models import PolicyVersion
+from app.docs import body_schema
 from app.oip import HEADER, BadTensor, Decoded, decode, encode
 from app.schemas.oip import (
     InferenceRequest,
@@ -45,7 +46,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"model": OipError, "description": "Unknown model or version"},
 }
 INFER_DOC = {"requestBody": {"required": True, "content": {
-    "application/json": {"schema": InferenceRequest.model_json_schema()},
+    "application/json": {"schema": body_schema(InferenceRequest)},
     "application/octet-stream": {"schema": {
         "type": "string", "format": "binary",
         "description": "JSON header of Inference-Header-Content-Length bytes, then the binary tensors",

@@ -55,6 +55,18 @@ class TestHealthAndMetadata:
         assert caught.value.status() == "404" and "nosuch" in caught.value.message()
 
 
+def test_openapi_documents_every_v2_route(server):
+    paths = httpx.get(f"{server.url}/openapi.json").json()["paths"]
+    v2 = {path: ops for path, ops in paths.items() if path.startswith("/v2")}
+    assert len(v2) == 9, sorted(v2)
+    for path, ops in v2.items():
+        for op in ops.values():
+            assert "$ref" in str(op["responses"]["200"]["content"]["application/json"]["schema"]), path
+    infer = paths["/v2/models/{name}/infer"]["post"]
+    assert set(infer["requestBody"]["content"]) == {"application/json", "application/octet-stream"}
+    assert "400" in infer["responses"] and "404" in infer["responses"]
+
+
 class TestInfer:
     @pytest.mark.parametrize("binary", [False, True], ids=["json", "binary"])
     def test_same_numbers_as_v1_predict(self, server, triton_client, binary):
