@@ -42,10 +42,7 @@ DEFAULTS = {
 
 def submit_training(service: Service, dataset_id: str, policy: str, config: dict) -> str:
     with service.client() as client:
-        r = client.post("/v1/training-jobs",
-                        json={"dataset_id": dataset_id, "policy_name": policy, "config": config})
-        assert r.status_code == 202, r.text
-        return r.json()["id"]
+        return client.jobs.train(dataset_id, policy, config=config).id
 
 
 def job_rows(service: Service) -> dict[str, Job]:
@@ -69,7 +66,7 @@ def worker_of(job: Job) -> int:
 
 def versions_of(service: Service, policy: str) -> list[str]:
     with service.client() as client:
-        return [v["job_id"] for v in client.get(f"/v1/policies/{policy}/versions").json()]
+        return [v.job_id for v in client.policies.versions(policy)]
 
 
 def readiness(service: Service) -> tuple[int, str]:
@@ -147,22 +144,18 @@ class TestTwoWorkers:
     def test_four_concurrent_jobs_on_two_machines(self, cluster):
         episodes = random_episodes(8, length=50, obs_dim=4, num_actions=2, seed=1)
         with cluster.client() as client:
-            dataset = client.post("/v1/datasets", json={"name": "shared", "episodes": episodes}).json()
-            trains = [submit_training(cluster, dataset["id"], f"multi-{i}",
+            dataset = client.datasets.create("shared", episodes)
+            trains = [submit_training(cluster, dataset.id, f"multi-{i}",
                                       {"epochs": 200, "hidden_dims": [64, 64]}) for i in range(2)]
-            collects = [client.post("/v1/datasets/collect", json={
-                "name": f"c{i}", "env_id": "CartPole-v1", "episodes": 3, "seed": i}).json()["id"]
-                for i in range(2)]
+            collects = [client.datasets.collect("CartPole-v1", 3, name=f"c{i}", seed=i).id for i in range(2)]
         jobs = {job_id: cluster.wait_job(job_id, timeout=180) for job_id in trains + collects}
-        assert all(job["status"] == "succeeded" for job in jobs.values()), jobs
+        assert all(job.status == "succeeded" for job in jobs.values()), jobs
         with cluster.client() as client:
             for i in range(2):  # weights written by either machine, served by the API from S3
-                r = client.get(f"/v1/policies/multi-{i}/versions/1/artifact")
-                assert r.status_code == 200 and len(r.content) > 1000, r.text
+                assert len(client.policies.artifact(f"multi-{i}", 1)) > 1000
             for job_id in collects:
-                r = client.get(f"/v1/datasets/{jobs[job_id]['result']['dataset_id']}/download")
-                assert r.status_code == 200
-                with np.load(io.BytesIO(r.content), allow_pickle=False) as arrays:
+                raw = client.datasets.download(jobs[job_id].result["dataset_id"])
+                with np.load(io.BytesIO(raw), allow_pickle=False) as arrays:
                     assert arrays["observations"].shape[1] == 4
         rows = job_rows(cluster)
         machine = {w.pid: i for i, w in enumerate(cluster.workers)}
@@ -172,7 +165,7 @@ class TestTwoWorkers:
 
     def test_sigkill_of_the_training_worker_the_other_finishes_within_60s(self, cluster):
         dataset = collect(cluster, "CartPole-v1", episodes=10, seed=20)
-        job_id = submit_training(cluster, dataset["id"], "handed-over", TRAINING)
+        job_id = submit_training(cluster, dataset.id, "handed-over", TRAINING)
         with cluster.client() as client:
             wait_for(lambda: running_at_epoch(client, job_id, 30), what="most of the epochs")
         victim = worker_of(job_rows(cluster)[job_id])
@@ -183,10 +176,10 @@ class TestTwoWorkers:
         took = time.monotonic() - killed
         print(f"\nworker SIGKILLed at epoch >= 30 of 40; the other finished the job {took:.0f}s later "
               f"(reaper defaults: {DEFAULTS})")
-        assert final["status"] == "succeeded", (final, cluster.logs())
+        assert final.status == "succeeded", (final, cluster.logs())
         assert took < 60
-        assert final["attempts"] == 2
-        assert 1 < final["metrics"]["resumed_at_epoch"][0] < 40
+        assert final.attempts == 2
+        assert 1 < final.metrics["resumed_at_epoch"][0] < 40
         assert worker_of(job_rows(cluster)[job_id]) != victim
         assert versions_of(cluster, "handed-over") == [job_id]
 
@@ -198,15 +191,15 @@ class TestEmbeddedBrokerFaults:
     def test_whole_worker_killed_and_restarted_at_once_finishes(self, embedded_service):
         service = embedded_service
         dataset = collect(service, "CartPole-v1", episodes=10, seed=41)
-        job_id = submit_training(service, dataset["id"], "embedded-phoenix", TRAINING)
+        job_id = submit_training(service, dataset.id, "embedded-phoenix", TRAINING)
         with service.client() as client:
             wait_for(lambda: running_at_epoch(client, job_id, 8), what="a few epochs")
         service.kill_worker(service.workers[-1])
         service.start_worker()  # kombu's SQLAlchemy transport never redelivers: the reaper does
         final = service.wait_job(job_id, timeout=180)
-        assert final["status"] == "succeeded", (final, service.logs())
-        assert final["attempts"] == 2
-        assert 1 < final["metrics"]["resumed_at_epoch"][0] < 40
+        assert final.status == "succeeded", (final, service.logs())
+        assert final.attempts == 2
+        assert 1 < final.metrics["resumed_at_epoch"][0] < 40
         assert versions_of(service, "embedded-phoenix") == [job_id]
 
 
@@ -222,17 +215,17 @@ def test_redis_restart_mid_training(tmp_path):
                                 BCSERVE_QUEUED_JOB_RESEND_AFTER_S="5")
         try:
             dataset = collect(service, "CartPole-v1", episodes=10, seed=30)
-            running = submit_training(service, dataset["id"], "through-redis", TRAINING)
+            running = submit_training(service, dataset.id, "through-redis", TRAINING)
             with service.client() as client:
                 wait_for(lambda: running_at_epoch(client, running, 8), what="a few epochs")
-            queued = submit_training(service, dataset["id"], "queued-behind", {"epochs": 3})
+            queued = submit_training(service, dataset.id, "queued-behind", {"epochs": 3})
             redis.stop()
             wait_ready(service, up=False, check="broker")
             redis.start()
             wait_ready(service, up=True, check="broker")
             for job_id in (running, queued):
                 final = service.wait_job(job_id, timeout=180)
-                assert final["status"] == "succeeded", (final, service.logs())
+                assert final.status == "succeeded", (final, service.logs())
             assert versions_of(service, "through-redis") == [running]
             assert versions_of(service, "queued-behind") == [queued]
             worker_log = (tmp_path / "worker-0.log").read_text(errors="replace")
@@ -250,7 +243,7 @@ def test_postgres_restart_mid_training(tmp_path):
         service = start_service(tmp_path, database_url, f"sqla+sqlite:///{tmp_path / 'broker.db'}")
         try:
             dataset = collect(service, "CartPole-v1", episodes=10, seed=31)
-            job_id = submit_training(service, dataset["id"], "through-postgres", TRAINING)
+            job_id = submit_training(service, dataset.id, "through-postgres", TRAINING)
             with service.client() as client:
                 wait_for(lambda: running_at_epoch(client, job_id, 8), what="a few epochs")
             postgres.stop()
@@ -259,8 +252,8 @@ def test_postgres_restart_mid_training(tmp_path):
             postgres.start()
             wait_ready(service, up=True, check="database")
             final = service.wait_job(job_id, timeout=180)
-            assert final["status"] == "succeeded", (final, service.logs())
-            assert final["attempts"] == 1  # retried writes, not a restarted job
+            assert final.status == "succeeded", (final, service.logs())
+            assert final.attempts == 1  # retried writes, not a restarted job
             assert versions_of(service, "through-postgres") == [job_id]
         finally:
             stop_service(service)
