@@ -144,18 +144,26 @@ class TestErrors:
 def test_retries_until_a_briefly_down_server_is_back(tmp_path, policies):
     """The API is not up yet when the call starts; the client backs off and gets its answer."""
     server = make_server(tmp_path, policies)
-    client = Client(server.url, "admin-test-key", retries=12, backoff=0.5)
+    # backoff capped at 8 s: 30 retries wait minutes, for an API that starts slowly on a busy machine
+    client = Client(server.url, "admin-test-key", retries=30, backoff=0.5)
     results: list = []
-    call = threading.Thread(target=lambda: results.append(client.policies.predict("single", np.zeros(4))))
+
+    def call_it() -> None:
+        try:
+            results.append(client.policies.predict("single", np.zeros(4)))
+        except BcserveError as exc:
+            results.append(exc)
+
+    call = threading.Thread(target=call_it)
     try:
         sent = counting(client)
         call.start()
         time.sleep(1.0)
         assert call.is_alive() and len(sent) >= 2  # refused, retried, still waiting
         server.start()
-        call.join(90)
-        assert not call.is_alive() and results, "the call did not succeed once the API was up"
-        assert results[0].version == 1
+        call.join(300)
+        assert not call.is_alive() and results, "the call did not return once the API was up"
+        assert isinstance(results[0], Prediction) and results[0].version == 1, results
     finally:
         server.stop()
         client.close()
