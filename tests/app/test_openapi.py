@@ -17,8 +17,16 @@ from app.auth import READ_ONLY_WRITES
 from tests.conftest import make_database
 from tests.live import committing_app, serve
 
-PUBLIC = {("GET", "/healthz"), ("GET", "/readyz")}
+PUBLIC = {("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/v2/health/live"), ("GET", "/v2/health/ready")}
 """Operations anyone may call (probes); every other documented operation needs a key."""
+
+
+def assert_error_body(path: str, response) -> None:  # type: ignore[no-untyped-def]
+    """problem+json on /v1; the Open Inference Protocol's ``{"error": ...}`` on /v2."""
+    if path.startswith("/v2"):
+        assert "error" in response.json(), (path, response.text)
+    else:
+        assert response.headers["content-type"].startswith("application/problem+json")
 ADMIN_ONLY_READS = {"/v1/keys"}
 ADMIN, READ = "adminkey", "readkey"
 
@@ -46,7 +54,7 @@ class TestAuthOnEveryRoute:
             for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": READ}):
                 r = keyed.request(method, concrete(path), headers=headers)
                 assert r.status_code == 401, (method, path, headers, r.status_code, r.text)
-                assert r.headers["content-type"].startswith("application/problem+json")
+                assert_error_body(path, r)
 
     def test_read_keys_read_and_admin_keys_write(self, keyed):
         for method, path in sorted(set(operations(keyed.app)) - PUBLIC):
@@ -58,7 +66,7 @@ class TestAuthOnEveryRoute:
                 assert read.status_code not in (401, 403), (method, path, read.text)
             else:
                 assert read.status_code == 403, (method, path, read.status_code, read.text)
-                assert read.headers["content-type"].startswith("application/problem+json")
+                assert_error_body(path, read)
             admin = keyed.request(method, url, headers={"Authorization": f"Bearer {ADMIN}"})
             assert admin.status_code not in (401, 403), (method, path, admin.text)
 
