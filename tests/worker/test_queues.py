@@ -3,23 +3,24 @@
 import pytest
 import redis
 
-from app.cli import worker_command
+from app.cli.server import worker_command
 from app.config import Settings
 from app.queue import QUEUE_OF_KIND, make_celery, parse_queues, send_job
-from tests.conftest import REDIS_URL
+from tests.e2e.servers import private_redis
 
 
 def test_each_kind_is_sent_to_its_queue_on_redis(tmp_path):
-    client = redis.Redis.from_url(REDIS_URL)
-    client.flushdb()
-    celery = make_celery(Settings(data_dir=tmp_path, broker_url=REDIS_URL))
-    try:
-        for kind in QUEUE_OF_KIND:
-            send_job(celery, kind, f"job-{kind}")
-        lengths = {queue: client.llen(queue) for queue in ("train", "evaluate", "collect")}
-    finally:
-        celery.close()
-        client.flushdb()
+    # A private server: the e2e services' workers consume the shared one during the session.
+    with private_redis(tmp_path) as server:
+        client = redis.Redis.from_url(server.url)
+        celery = make_celery(Settings(data_dir=tmp_path, broker_url=server.url))
+        try:
+            for kind in QUEUE_OF_KIND:
+                send_job(celery, kind, f"job-{kind}")
+            lengths = {queue: client.llen(queue) for queue in ("train", "evaluate", "collect")}
+        finally:
+            celery.close()
+            client.close()
     assert lengths == {"train": 2, "evaluate": 1, "collect": 1}  # train and dagger share "train"
 
 
