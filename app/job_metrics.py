@@ -18,13 +18,12 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Histo
 from prometheus_client.registry import Collector
 from sqlalchemy import ColumnElement, Connection, case, func, select
 
-from app.db.models import Job
+from app.db.models import FINISHED_STATUSES, Job
 
 log = logging.getLogger(__name__)
 
 DURATION_BUCKETS = (1, 5, 15, 30, 60, 120, 300, 600, 1800, 3600, 7200, 14400, 28800, 86400)
 """Seconds: from a one-second collection to a day-long training run."""
-TERMINAL = ("succeeded", "failed", "cancelled")
 
 
 def seconds_between(conn: Connection, start: Any, end: Any) -> ColumnElement[float]:
@@ -79,7 +78,7 @@ def job_families(conn: Connection) -> Iterator[Any]:
     queued = GaugeMetricFamily("bcserve_jobs_queued", "Jobs waiting for a worker", labels=["kind"])
     running = GaugeMetricFamily("bcserve_jobs_running", "Jobs being run by a worker", labels=["kind"])
     for (kind, status), n in sorted(counts.items()):
-        if status in TERMINAL:
+        if status in FINISHED_STATUSES:
             finished.add_metric([kind, status], n)
     for kind in sorted(per_kind):
         queued.add_metric([kind], counts.get((kind, "queued"), 0))
@@ -93,7 +92,7 @@ def job_families(conn: Connection) -> Iterator[Any]:
     yield _histogram(
         conn, "bcserve_job_run_duration_seconds", "Time from start to end of finished jobs",
         seconds_between(conn, Job.started_at, Job.finished_at),
-        Job.started_at.is_not(None) & Job.finished_at.is_not(None) & Job.status.in_(TERMINAL),
+        Job.started_at.is_not(None) & Job.finished_at.is_not(None) & Job.status.in_(FINISHED_STATUSES),
         [Job.kind, Job.status],
     )
 

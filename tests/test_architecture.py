@@ -14,7 +14,12 @@ FORBIDDEN = {
     # the client installs without the server: httpx and numpy only
     "client": {"app", "worker", "learning", "torch", "fastapi", "sqlalchemy", "celery", "starlette",
                "gymnasium", "tqdm", "typer"},
+    "worker": {"fastapi", "starlette"},
 }
+WORKER_MAY_IMPORT_FROM_APP = {
+    "app.config", "app.db", "app.services", "app.storage", "app.queue", "app.schemas",
+}  # fmt: skip
+"""The worker reaches the app only through its settings, tables, services and stores."""
 
 
 def imported_roots(path: Path) -> set[str]:
@@ -42,3 +47,24 @@ def test_no_pickle_loading_anywhere():
     for package in ("learning", "app", "worker"):
         for f in (ROOT / package).rglob("*.py"):
             assert not pickle_loaders.search(f.read_text()), f
+
+
+def imported_modules(path: Path) -> set[str]:
+    modules = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            modules |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            modules.add(node.module)
+    return modules
+
+
+def test_worker_reaches_the_app_only_through_its_allowed_modules():
+    offenders = {}
+    for f in sorted((ROOT / "worker").rglob("*.py")):
+        used = {m for m in imported_modules(f) if m == "app" or m.startswith("app.")}
+        allowed = WORKER_MAY_IMPORT_FROM_APP
+        bad = sorted(m for m in used if not any(m == a or m.startswith(a + ".") for a in allowed))
+        if bad:
+            offenders[str(f.relative_to(ROOT))] = bad
+    assert offenders == {}

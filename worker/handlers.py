@@ -125,12 +125,12 @@ def _fit(ctx: JobContext, config: TrainConfig, demos: Demonstrations, goal_dims:
     """Run the job's algorithm, resuming from the job's checkpoint if it has one (BC and BCO
     at the last checkpointed epoch, DAgger after its last finished iteration)."""
     params, options = ctx.params, ctx.params.get("options") or {}
-    algorithm, env_id = params["algorithm"], params.get("env_id")
+    algorithm = params["algorithm"]
     if algorithm == "bco":
         return train_bco(
             config,
             demos,
-            env_id,
+            params["env_id"],  # the route requires one for bco
             seed=config.seed,
             on_epoch=reporter,
             resume=ctx.load_checkpoint(),
@@ -178,7 +178,7 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
     dataset, demos = load_dataset(ctx, params["dataset_id"])
     config = TrainConfig.from_dict(params["config"])
     by_steps = config.max_steps is not None
-    reporter = EpochReporter(ctx, config.max_steps if by_steps else config.epochs, by_steps)
+    reporter = EpochReporter(ctx, config.max_steps or config.epochs, by_steps)
     reporter.metrics = dict(ctx.metrics)  # a redelivered job continues its metrics
     result = _fit(ctx, config, demos, tuple(dataset.goal_dims), reporter)
     metrics = {**reporter.metrics, "best_val_loss": result.best_val_loss, "notes": result.notes}

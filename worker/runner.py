@@ -30,12 +30,11 @@ from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db.models import Job, utcnow
+from app.db.models import FINISHED_STATUSES, Job, utcnow
 from app.storage import ArtifactStore
 from worker.retry import is_transient, with_retries
 
 log = logging.getLogger(__name__)
-TERMINAL = ("succeeded", "failed", "cancelled")
 T = TypeVar("T")
 
 
@@ -224,7 +223,7 @@ def _take(session: Session, job_id: str, settings: Settings) -> str | None:
     if job is None:
         log.warning("job %s does not exist; dropping the task", job_id)
         return None
-    if job.status in TERMINAL:
+    if job.status in FINISHED_STATUSES:
         log.info("job %s is already %s; nothing to do", job_id, job.status)
         return None
     if job.cancel_requested:

@@ -94,6 +94,12 @@ class Dataset(Base):
         )
 
 
+JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+"""Every status a job row can have; the last three are final."""
+FINISHED_STATUSES = ("succeeded", "failed", "cancelled")
+"""A job in one of these never changes again (the one list: API, metrics, worker)."""
+
+
 class Job(Base):
     """The source of truth for a job's status, progress, attempts and cancellation."""
 

@@ -7,9 +7,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict
 
+from app.db.models import FINISHED_STATUSES
+
 JobKind = Literal["train", "evaluate", "collect", "dagger"]
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-TERMINAL = ("succeeded", "failed", "cancelled")
+TERMINAL = FINISHED_STATUSES
 
 
 class JobPublic(BaseModel):

@@ -14,7 +14,7 @@ from app.storage import ArtifactStore
 from learning.data import loading, quality
 from learning.data.demonstrations import Demonstrations
 from learning.data.formats import DataError
-from learning.envs.compatibility import validate_against_env
+from learning.envs.compatibility import fit_demonstrations
 
 FORMAT_FILES = {
     "npz": ("application/octet-stream", "npz"),
@@ -63,7 +63,7 @@ def create_dataset(
     try:
         goal_dims = loading.validate_goal_dims(upload.goal_dims, demos.observation_dim)
         if upload.env_id:
-            env_spec = validate_against_env(demos, upload.env_id)
+            env_spec = fit_demonstrations(demos, upload.env_id)
             if demos.actions is not None:  # observation-only data stays action type "none"
                 demos = replace(demos, action_spec=env_spec)
     except DataError as exc:

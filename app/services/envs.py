@@ -5,6 +5,9 @@ from __future__ import annotations
 from typing import Any
 
 from app.errors import InvalidInput
+from learning.data.demonstrations import ActionSpec
+from learning.data.formats import DataError
+from learning.envs.compatibility import check_fit
 from learning.envs.experts import has_expert
 from learning.envs.registry import UnknownEnvError, describe_env
 
@@ -12,36 +15,19 @@ from learning.envs.registry import UnknownEnvError, describe_env
 def require_env(
     env_id: str, *, observation_dim: int | None = None, action: dict[str, Any] | None = None
 ) -> dict:
-    """The env's description; 422 when it is unknown or its spaces do not match."""
+    """The env's description; 422 when it is unknown or the data/policy does not fit it
+    (``learning.envs.compatibility.check_fit``, the one rule)."""
     try:
         env = describe_env(env_id)
-    except UnknownEnvError as exc:
-        raise InvalidInput(str(exc), errors=[{"loc": ["body", "env_id"], "msg": str(exc)}]) from None
-    if observation_dim is not None and env["observation"]["dim"] != observation_dim:
-        raise InvalidInput(
-            f"{env_id} observations have {env['observation']['dim']} dimensions, "
-            f"the data/policy has {observation_dim}",
-            errors=[{"loc": ["body", "env_id"], "msg": "observation dimension mismatch"}],
-        )
-    if action is not None:
-        want, have = env["action"], action
-        if (
-            want["type"] != have["type"]
-            or (want["type"] == "continuous" and want["dim"] != have["dim"])
-            or (want["type"] == "discrete" and (have.get("num_actions") or 0) > want["num_actions"])
-        ):
-            raise InvalidInput(
-                f"{env_id} takes {want['type']} actions ({_shape(want)}), "
-                f"the data/policy has {have['type']} actions ({_shape(have)})",
-                errors=[{"loc": ["body", "env_id"], "msg": "action space mismatch"}],
-            )
+        if observation_dim is not None:
+            fits = None if action is None else ActionSpec.from_dict(action)
+            check_fit(env_id, observation_dim=observation_dim, action=fits)
+    except (UnknownEnvError, DataError) as exc:
+        detail = str(exc)
+        if isinstance(exc, DataError):
+            detail = f"{env_id}: the data/policy does not fit it ({exc})"
+        raise InvalidInput(detail, errors=[{"loc": ["body", "env_id"], "msg": str(exc)}]) from None
     return env
-
-
-def _shape(action: dict[str, Any]) -> str:
-    if action["type"] == "discrete":
-        return f"{action.get('num_actions')} choices"
-    return f"dim {action.get('dim')}"
 
 
 def require_expert(env_id: str | None) -> None:

@@ -21,8 +21,8 @@ import numpy as np
 
 from learning.algos.bc import TrainResult, train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
-from learning.envs.interactive import aggregate, check_counts, check_observations
-from learning.envs.registry import action_spec, check_env_id
+from learning.envs.interactive import aggregate, check_counts, check_demonstrations
+from learning.envs.registry import check_env_id
 from learning.envs.rollout import collect
 from learning.serving.policy import Policy
 from learning.train.config import Augmentation, TrainConfig
@@ -221,10 +221,10 @@ def _check_inputs(
             f"actions: BCO takes observation-only demonstrations (action type 'none'), got "
             f"{demos.action_spec.type!r} actions; train those with bc or dagger"
         )
-    check_observations(demos, env_id)
+    spec = check_demonstrations(demos, env_id)
     if len(consecutive_pairs(demos)[0]) == 0:
         raise ValueError(_NO_PAIRS)
-    return action_spec(env_id)
+    return spec
 
 
 def _policy_act(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:

@@ -26,8 +26,8 @@ from learning.algos.bc import TrainResult, train_bc
 from learning.algos.dagger_state import DaggerState
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
-from learning.envs.interactive import aggregate, check_counts, check_observations
-from learning.envs.registry import action_spec, check_env_id
+from learning.envs.interactive import aggregate, check_counts, check_demonstrations
+from learning.envs.registry import check_env_id
 from learning.envs.rollout import collect, episode_policy
 from learning.serving.actor import policy_actor
 from learning.serving.policy import Policy
@@ -157,27 +157,7 @@ def _check_inputs(
         raise ValueError(f"beta: must be a number in [0, 1], got {beta!r}")
     if demos.actions is None or demos.action_spec.type == "none":
         raise ValueError("actions: DAgger starts from demonstrations with actions (use bco without)")
-    check_observations(demos, env_id)
-    spec = action_spec(env_id)
-    _check_actions(demos, spec, env_id)
-    return spec
-
-
-def _check_actions(demos: Demonstrations, spec: ActionSpec, env_id: str) -> None:
-    """The demos' actions are of the env's kind and size (discrete ids within its range)."""
-    got = demos.action_spec
-    assert demos.actions is not None
-    if got.type != spec.type:
-        raise ValueError(f"actions: the demonstrations' are {got.type}, {env_id}'s are {spec.type}")
-    if spec.type == "discrete":
-        assert spec.num_actions is not None
-        ids = demos.actions.reshape(-1)
-        if ids.min() < 0 or ids.max() >= spec.num_actions:
-            raise ValueError(f"actions: ids must be in [0, {spec.num_actions}) for {env_id}")
-        return
-    dim = demos.actions.reshape(len(demos.actions), -1).shape[1]
-    if dim != spec.dim:
-        raise ValueError(f"actions: the demonstrations' have {dim} dimensions, {env_id}'s have {spec.dim}")
+    return check_demonstrations(demos, env_id)
 
 
 def _figures(

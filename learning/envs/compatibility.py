@@ -1,89 +1,77 @@
-"""Whether demonstrations fit a Gymnasium environment (observation size, action kind and size)."""
+"""The one rule for whether data (or a policy) fits an environment.
+
+``check_fit`` is what every caller uses: dataset upload (``fit_demonstrations``), the
+training, evaluation and collection requests (``app.services.envs.require_env``), and
+BCO/DAgger before they act. Only the supported envs (``learning.envs.registry``) fit
+anything, so a dataset for an env bcserve cannot roll out is refused at upload instead
+of by every algorithm later. Every refusal is a ``DataError`` naming the field.
+"""
 
 from __future__ import annotations
 
-import re
-from typing import Any
-
-import numpy as np
+import math
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.data.formats import DataError
-
-_ENV_ID = re.compile(r"[A-Za-z0-9_./\-]+")  # no "module:Env" ids: they import modules
-
-
-def validate_against_env(demos: Demonstrations, env_id: str) -> ActionSpec:
-    """Check observation size and action kind/size against a Gymnasium env.
-
-    Returns the action spec with the env's bounds (continuous) or n (discrete).
-    """
-    observation_space, action_space = _env_spaces(env_id)
-    from gymnasium import spaces
-
-    try:
-        observation_dim = spaces.flatdim(observation_space)
-    except (ValueError, NotImplementedError) as err:
-        raise DataError("env_id", f"{env_id} has an unsupported observation space") from err
-    if demos.observation_dim != observation_dim:
-        raise DataError(
-            "observations",
-            f"have {demos.observation_dim} dims but {env_id} observations have {observation_dim}",
-        )
-    if isinstance(action_space, spaces.Discrete):
-        return _discrete_env_spec(demos, env_id, int(action_space.n))
-    if isinstance(action_space, spaces.Box):
-        return _box_env_spec(demos, env_id, action_space)
-    raise DataError("env_id", f"{env_id} has a {action_space} action space; Discrete or Box only")
+from learning.envs.registry import UnknownEnvError, describe_env
 
 
-def _env_spaces(env_id: str) -> tuple[Any, Any]:
-    if not isinstance(env_id, str) or not _ENV_ID.fullmatch(env_id):
+def check_fit(env_id: object, *, observation_dim: int, action: ActionSpec | None) -> ActionSpec:
+    """The env's action spec once ``observation_dim`` and ``action`` (None or type "none":
+    observation-only) fit ``env_id``. Continuous bounds: the env's, or the data's where the
+    env's box is unbounded. Discrete ``action.num_actions`` is the number of ids used."""
+    if not isinstance(env_id, str):
         raise DataError("env_id", f"{env_id!r} is not a Gymnasium environment id like CartPole-v1")
-    import gymnasium
-
     try:
-        env = gymnasium.make(env_id)
-    except Exception as err:  # any failure to build it means this id is unusable here
-        raise DataError("env_id", f"{env_id} cannot be created: {err}") from err
-    try:
-        return env.observation_space, env.action_space
-    finally:
-        env.close()
+        env = describe_env(env_id)
+    except UnknownEnvError as exc:
+        raise DataError("env_id", str(exc)) from None
+    want = ActionSpec.from_dict(env["action"])
+    env_dim = env["observation"]["dim"]
+    if observation_dim != env_dim:
+        detail = f"have {observation_dim} dims but {env_id} observations have {env_dim}"
+        raise DataError("observations", detail)
+    if action is None or action.type == "none":
+        return want
+    if want.type == "discrete":
+        n = int(want.num_actions or 0)
+        if action.type != "discrete":
+            detail = f"are {action.type} but {env_id} has {n} discrete actions; store integer action ids"
+            raise DataError("actions", detail)
+        used = int(action.num_actions or 0)
+        if used > n:
+            raise DataError("actions", f"hold action id {used - 1} but {env_id} has {n} (ids 0 to {n - 1})")
+        return want
+    if action.type != "continuous":
+        detail = f"are {action.type} ids but {env_id} has continuous {want.dim}-dim actions; store floats"
+        raise DataError("actions", detail)
+    if action.dim != want.dim:
+        raise DataError("actions", f"have {action.dim} dims but {env_id} actions have {want.dim}")
+    return ActionSpec(
+        "continuous", want.dim, None, _finite(want.low, action.low), _finite(want.high, action.high)
+    )
 
 
-def _discrete_env_spec(demos: Demonstrations, env_id: str, n: int) -> ActionSpec:
+def fit_demonstrations(demos: Demonstrations, env_id: object) -> ActionSpec:
+    """``check_fit`` for demonstrations, judged by the action ids and sizes they hold."""
     spec = demos.action_spec
-    if spec.type == "continuous":
-        raise DataError(
-            "actions",
-            f"are continuous but {env_id} has {n} discrete actions; store integer action ids",
-        )
-    highest = int(demos.actions.max()) if demos.actions is not None else -1
-    if spec.type == "discrete" and highest >= n:
-        raise DataError("actions", f"hold action id {highest} but {env_id} has {n} (ids 0 to {n - 1})")
-    return ActionSpec("discrete", 1, n)
-
-
-def _box_env_spec(demos: Demonstrations, env_id: str, space: Any) -> ActionSpec:
-    spec = demos.action_spec
-    dim = int(np.prod(space.shape))
+    if demos.actions is None or spec.type == "none":
+        return check_fit(env_id, observation_dim=demos.observation_dim, action=None)
     if spec.type == "discrete":
-        raise DataError(
-            "actions",
-            f"are discrete ids but {env_id} has continuous {dim}-dim actions; store floats",
-        )
-    if spec.type == "continuous" and spec.dim != dim:
-        raise DataError("actions", f"have {spec.dim} dims but {env_id} actions have {dim}")
-    low = _finite_bounds(np.asarray(space.low, np.float64).reshape(-1), spec.low)
-    high = _finite_bounds(np.asarray(space.high, np.float64).reshape(-1), spec.high)
-    return ActionSpec("continuous", dim, None, low, high)
+        used = int(demos.actions.max()) + 1 if len(demos.actions) else 0
+        held = ActionSpec("discrete", 1, used)
+    else:
+        dim = demos.actions.reshape(len(demos.actions), -1).shape[1]
+        held = ActionSpec("continuous", dim, None, spec.low, spec.high)
+    return check_fit(env_id, observation_dim=demos.observation_dim, action=held)
 
 
-def _finite_bounds(env: np.ndarray, data: list[float] | None) -> list[float] | None:
+def _finite(env: list[float] | None, data: list[float] | None) -> list[float] | None:
     """The env's bounds, falling back to the data's where the env's box is unbounded."""
-    if np.isfinite(env).all():
+    if env is None:
+        return data
+    if all(math.isfinite(v) for v in env):
         return [float(v) for v in env]
     if data is None:
         return None
-    return [float(e) if np.isfinite(e) else d for e, d in zip(env, data, strict=True)]
+    return [float(e) if math.isfinite(e) else d for e, d in zip(env, data, strict=True)]

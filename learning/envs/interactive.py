@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from learning.data.demonstrations import Demonstrations
-from learning.envs.registry import describe_env
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.envs.compatibility import fit_demonstrations
 
 
 def check_counts(**counts: int) -> None:
@@ -19,16 +19,12 @@ def check_counts(**counts: int) -> None:
             raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
 
 
-def check_observations(demos: Demonstrations, env_id: str) -> None:
-    """The demonstrations are not empty and their observations have the env's size."""
+def check_demonstrations(demos: Demonstrations, env_id: str) -> ActionSpec:
+    """The env's action spec, once the demonstrations are not empty and fit the env
+    (``learning.envs.compatibility``: the one rule)."""
     if demos.num_transitions == 0:
         raise ValueError("observations: the demonstrations are empty")
-    env_dim = describe_env(env_id)["observation"]["dim"]
-    if demos.observation_dim != env_dim:
-        raise ValueError(
-            f"observations: the demonstrations have {demos.observation_dim} features, "
-            f"{env_id} observations have {env_dim}"
-        )
+    return fit_demonstrations(demos, env_id)
 
 
 def aggregate(dataset: Demonstrations, new: Demonstrations) -> Demonstrations:

@@ -208,6 +208,12 @@ class TestRejections:
     def test_unknown_env(self, client):
         assert_problem(upload(client, npz_bytes(**discrete_arrays()), env_id="Nope-v9"), 422, "env_id")
 
+    def test_gymnasium_env_bcserve_does_not_support_is_refused_at_upload(self, client):
+        # FrozenLake-v1 is a real Gymnasium id, but no algorithm here could use the dataset
+        r = upload(client, npz_bytes(**discrete_arrays()), env_id="FrozenLake-v1")
+        assert_problem(r, 422, "unsupported environment 'FrozenLake-v1'")
+        assert_nothing_stored(client)
+
     @pytest.mark.parametrize("goal_dims", ["9", "1,1", "x", "0,1,2,3"])
     def test_bad_goal_dims(self, client, goal_dims):
         assert_problem(upload(client, npz_bytes(**discrete_arrays()), goal_dims=goal_dims), 422,

@@ -20,7 +20,7 @@ from learning.data.loading import (
     validate_goal_dims,
 )
 from learning.data.quality import describe, warnings
-from learning.envs.compatibility import validate_against_env
+from learning.envs.compatibility import fit_demonstrations
 
 RNG = np.random.default_rng(0)
 
@@ -603,22 +603,22 @@ def npz_demos(tmp_path, obs_dim, actions) -> Demonstrations:
 class TestValidateAgainstEnv:
     def test_cartpole(self, tmp_path):
         demos = npz_demos(tmp_path, 4, np.array([0, 0, 0]))
-        assert validate_against_env(demos, "CartPole-v1") == ActionSpec("discrete", 1, 2)
+        assert fit_demonstrations(demos, "CartPole-v1") == ActionSpec("discrete", 1, 2)
 
     def test_checks_the_data_not_a_wider_stored_spec(self):
         demos = Demonstrations(
             observations=np.zeros((2, 4), np.float32), actions=np.array([0, 1]),
             episode_ids=np.zeros(2, np.int64), action_spec=ActionSpec("discrete", 1, 6),
         )  # fmt: skip
-        assert validate_against_env(demos, "CartPole-v1").num_actions == 2
+        assert fit_demonstrations(demos, "CartPole-v1").num_actions == 2
 
     def test_pendulum_bounds(self, tmp_path):
         demos = npz_demos(tmp_path, 3, RNG.uniform(-1, 1, size=5))
-        assert validate_against_env(demos, "Pendulum-v1") == ActionSpec("continuous", 1, None, [-2.0], [2.0])
+        assert fit_demonstrations(demos, "Pendulum-v1") == ActionSpec("continuous", 1, None, [-2.0], [2.0])
 
     def test_observation_only_takes_the_env_spec(self, tmp_path):
         demos = load_demonstrations(write_npz(tmp_path / "d.npz", observations=np.ones((2, 3))))[0]
-        assert validate_against_env(demos, "Pendulum-v1").type == "continuous"
+        assert fit_demonstrations(demos, "Pendulum-v1").type == "continuous"
 
     @pytest.mark.parametrize(
         ("env_id", "obs_dim", "actions", "field", "word"),
@@ -627,13 +627,14 @@ class TestValidateAgainstEnv:
          ("CartPole-v1", 4, np.array([0.5, 1.0]), "actions", "continuous"),
          ("Pendulum-v1", 3, np.array([0, 1]), "actions", "discrete"),
          ("Pendulum-v1", 3, np.ones((2, 2)), "actions", "2 dims"),
-         ("NoSuchEnv-v0", 3, np.array([0]), "env_id", "cannot be created"),
-         ("os:Foo-v0", 3, np.array([0]), "env_id", "not a Gymnasium environment id")],
+         ("NoSuchEnv-v0", 3, np.array([0]), "env_id", "unsupported environment"),
+         ("os:Foo-v0", 3, np.array([0]), "env_id", "unsupported environment"),
+         ("FrozenLake-v1", 1, np.array([0]), "env_id", "supported: CartPole-v1")],
     )  # fmt: skip
     def test_mismatches(self, tmp_path, env_id, obs_dim, actions, field, word):
         demos = npz_demos(tmp_path, obs_dim, actions)
         with pytest.raises(DataError) as caught:
-            validate_against_env(demos, env_id)
+            fit_demonstrations(demos, env_id)
         assert caught.value.field == field and word in caught.value.detail, caught.value
 
 
