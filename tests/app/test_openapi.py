@@ -9,6 +9,7 @@ from collections.abc import Iterator
 import httpx
 import pytest
 import schemathesis
+import torch
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, Phase, given, settings
 from schemathesis import checks
@@ -100,7 +101,16 @@ EXAMPLES = 12
 """Generated requests per operation: bounded, and no shrinking, so the run stays short."""
 
 
-def test_fuzzed_requests_get_documented_answers(live_url):
+@pytest.fixture
+def subnormals_kept():
+    """Hypothesis refuses to generate floats in a thread that flushes subnormals to zero
+    (conftest flushes them, as every bcserve process does); the server's threads are not affected."""
+    torch.set_flush_denormal(False)
+    yield
+    torch.set_flush_denormal(True)
+
+
+def test_fuzzed_requests_get_documented_answers(live_url, subnormals_kept):
     """Every operation of the live /openapi.json, with generated requests, valid or not."""
     api = schemathesis.openapi.from_url(f"{live_url}/openapi.json")
     failures = []
