@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Path
 from fastapi.responses import Response
 from sqlalchemy import select
 
@@ -28,7 +30,7 @@ def list_keys(session: SessionDep) -> list[ApiKeyRow]:
 
 
 @router.delete("/{key_id}", status_code=204)
-def revoke_key(key_id: int, session: SessionDep) -> Response:
+def revoke_key(key_id: Annotated[int, Path(ge=1, le=2**63 - 1)], session: SessionDep) -> Response:
     row = session.get(ApiKeyRow, key_id)
     if row is None:
         raise NotFound(f"API key {key_id} does not exist")
