@@ -39,7 +39,7 @@ class StagedUpload:
 
 def check_declared_length(request: Request, limit: int) -> None:
     declared = request.headers.get("content-length")
-    if declared and declared.isdigit() and int(declared) > limit:
+    if declared and declared.isascii() and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(_too_large(limit))
 
 

@@ -34,7 +34,7 @@ def _print(obj: Any) -> None:
 
 
 def _version(text: str | None) -> int | str | None:
-    return int(text) if text is not None and text.isdigit() else text
+    return int(text) if text is not None and text.isascii() and text.isdigit() else text
 
 
 def upload(

@@ -31,11 +31,17 @@ def get_policy(session: Session, name: str) -> Policy:
     return policy
 
 
+def version_number(version: int | str | None) -> int | str | None:
+    """A version given as text: its number when the text is ASCII digits, else an alias name."""
+    if isinstance(version, str) and version.isascii() and version.isdigit():
+        return int(version)
+    return version
+
+
 def get_version(session: Session, name: str, version: int | str | None) -> PolicyVersion:
     """A version by number, by alias, or (None) the ``production`` alias else the latest."""
     get_policy(session, name)
-    if isinstance(version, str) and version.isdigit():
-        version = int(version)
+    version = version_number(version)
     if isinstance(version, int) and not 0 < version <= MAX_VERSION:
         raise NotFound(f"policy {name!r} has no version {version}")
     if isinstance(version, str) or version is None:
@@ -169,8 +175,7 @@ def resolve_version(conn: Connection, name: str, version: int | str | None) -> t
 
     Read on every call, so a moved alias is seen by the very next request in every process.
     """
-    if isinstance(version, str) and version.isdigit():
-        version = int(version)
+    version = version_number(version)
     row = None
     if version is None:
         row = _first_row(conn, "default", _BY_DEFAULT, {"name": name, "alias": DEFAULT_ALIAS})

@@ -83,6 +83,12 @@ class TestVersionsAndAliases:
         assert_problem(client.delete("/v1/policies/p/aliases/none"), 404, "alias")
         assert_problem(client.get("/v1/policies/nope/versions"), 404, "nope")
 
+    def test_non_ascii_digits_are_an_alias_name_not_a_number(self, client, add_version):
+        add_version("p")  # "³".isdigit() is true, int("³") fails: found by fuzzing
+        assert_problem(client.get("/v1/policies/p/versions/³"), 404, "³")
+        assert client.get("/v2/models/p/versions/³").status_code == 404
+        assert client.post("/v1/predict", json={"policy": "p", "version": "²", "observation": OBS}).status_code == 404
+
 
 class TestPredict:
     def test_single_and_batch_match_in_process(self, client, add_version):
