@@ -105,6 +105,9 @@ def app_factory(settings_factory):
     yield make
     for app, connection, outer in made:
         outer.rollback()
+        # The app's lifespan may have disposed of its pool already: a connection closed into a
+        # disposed pool stays open until garbage collection, so close the DBAPI connection now.
+        connection.invalidate()
         connection.close()
         app.state.engine.dispose()
 
