@@ -36,7 +36,7 @@ The one training loop (:mod:`learning.train.loop`) knows only ``loss`` and ``par
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 import torch
@@ -53,7 +53,8 @@ class FamilyConfig:
     """Base of the family configs: dict round trip with unknown keys refused."""
 
     @classmethod
-    def from_dict(cls, d: Any) -> FamilyConfig:
+    def from_dict(cls, d: Any) -> Self:
+        """This family's config from a dict (or another family's config), typed as the subclass."""
         if isinstance(d, cls):
             return d
         if isinstance(d, FamilyConfig):  # another family's options, e.g. after a policy_type change

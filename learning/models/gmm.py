@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from learning.checks import check_int
+from learning.checks import check_int, check_real
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.mlp import EnsembleMLP
 from learning.models.normalizer import Normalizer
@@ -29,8 +29,10 @@ if TYPE_CHECKING:
     from learning.train.config import TrainConfig
 
 MAX_MODES = 32
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-"""Component log-stds (standardised units) are squashed into this range."""
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 0.0
+"""Component log-stds (standardised units) are squashed into this range: no component is
+wider than the demonstrations' own action spread (a wider one would explain hard samples
+away, e.g. Pendulum's bang-bang swing-up, instead of fitting them)."""
 
 
 @dataclass(frozen=True)
@@ -39,9 +41,15 @@ class GMMConfig(FamilyConfig):
 
     num_modes: int = 5
     """Mixture components K per ensemble member."""
+    nll_beta: float = 1.0
+    """beta-NLL (Seitzer et al. 2022) per component: a component's log-likelihood term is
+    weighted by its (detached) variance ** beta, so narrow components (actions that barely
+    vary) do not drown the mean gradients of broad ones and hard samples are fitted rather
+    than explained away by a wide component; 0 is the plain NLL."""
 
     def __post_init__(self) -> None:
         check_int("num_modes", self.num_modes, 1, MAX_MODES)
+        check_real("nll_beta", self.nll_beta, 0.0, 1.0, high_open=False)
 
 
 class GMMModel(PolicyModel):
@@ -54,7 +62,7 @@ class GMMModel(PolicyModel):
     ) -> None:
         super().__init__(spec, train=train, generator=generator)
         options = GMMConfig.from_dict(spec.options)
-        self.num_modes = options.num_modes
+        self.num_modes, self.nll_beta = options.num_modes, options.nll_beta
         self.normalizer = Normalizer(
             observation_dim=spec.observation_dim,
             action=spec.action,
@@ -92,14 +100,25 @@ class GMMModel(PolicyModel):
         return torch.log_softmax(logits, dim=-1), means, log_std
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        """NLL of standardised actions (E, B, A) given inputs (E, B, in), summed over members."""
+        """(beta-weighted) NLL of standardised actions (E, B, A) given inputs (E, B, in),
+        summed over members; ``"loss"`` is the plain NLL."""
         generator = batch.generator if batch.training else None
         log_w, means, log_std = self.mixture(batch.observations, generator)
         z = (batch.actions[:, :, None, :] - means) * torch.exp(-log_std)  # (E, B, K, A)
         log_normal = -0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)
-        log_p = torch.logsumexp(log_w + log_normal.sum(dim=-1), dim=-1)  # (E, B)
+        log_joint = log_w + log_normal.sum(dim=-1)  # (E, B, K)
+        log_p = torch.logsumexp(log_joint, dim=-1)  # (E, B)
         nll = -log_p.mean(dim=1)  # (E,)
-        return nll.sum(), {"loss": nll.detach().mean()}
+        if not self.nll_beta or not batch.training:
+            return nll.sum(), {"loss": nll.detach().mean()}
+        # beta-NLL per component and dimension, in EM form: d(log p)/d(mean_k, log_std_k) is
+        # r_k * d(log N_k), so the means and stds learn from sum_k sg(r_k var_k^beta) log N_k,
+        # the mixture weights from the plain likelihood with the components held fixed.
+        responsibility = torch.softmax(log_joint, dim=-1).detach()  # (E, B, K)
+        scale = torch.exp(2 * self.nll_beta * log_std).detach()  # (E, B, K, A)
+        components = -(responsibility[..., None] * scale * log_normal).sum(dim=(-2, -1))  # (E, B)
+        weights = -torch.logsumexp(log_w + log_normal.sum(dim=-1).detach(), dim=-1)  # (E, B)
+        return (components + weights).mean(dim=1).sum(), {"loss": nll.detach().mean()}
 
     def serve(
         self,
