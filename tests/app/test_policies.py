@@ -87,7 +87,8 @@ class TestVersionsAndAliases:
         add_version("p")  # "³".isdigit() is true, int("³") fails: found by fuzzing
         assert_problem(client.get("/v1/policies/p/versions/³"), 404, "³")
         assert client.get("/v2/models/p/versions/³").status_code == 404
-        assert client.post("/v1/predict", json={"policy": "p", "version": "²", "observation": OBS}).status_code == 404
+        ask = {"policy": "p", "version": "²", "observation": OBS}
+        assert client.post("/v1/predict", json=ask).status_code == 404
 
 
 class TestPredict:
