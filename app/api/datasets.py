@@ -10,6 +10,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse
 from pydantic import ValidationError
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Dataset
@@ -19,8 +20,9 @@ from app.errors import InvalidInput, Unavailable, UnsupportedMediaType
 from app.openapi import binary, problems
 from app.schemas.datasets import DatasetCreate, DatasetDeleted, DatasetPublic, DatasetsPublic
 from app.services import datasets as service
-from app.storage import ArtifactNotFound, hash_file
+from app.storage import ArtifactNotFound, ArtifactStore, hash_file
 from app.uploads import read_limited_body, stage_multipart
+from learning.data.demonstrations import Demonstrations
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
 
@@ -83,6 +85,23 @@ async def _stage_form(request: Request, store, limit: int) -> service.Upload:  #
     )
 
 
+def _create(
+    request: Request,
+    session: Session,
+    store: ArtifactStore,
+    upload: service.Upload,
+    demos: Demonstrations,
+    fmt: str,
+) -> Dataset:
+    """The twin check reads on its own connection, so the write transaction (``session``)
+    starts only when the row is inserted, after the artifacts are stored."""
+    with request.app.state.read_sessionmaker() as reads:
+        twin = service.twin_of(reads, upload.sha256)
+    return service.create_dataset(
+        session=session, store=store, upload=upload, demos=demos, fmt=fmt, twin=twin
+    )
+
+
 @router.post(
     "", status_code=201, response_model=DatasetPublic, openapi_extra=UPLOAD_DOC, responses=problems(413, 415)
 )
@@ -103,9 +122,7 @@ async def upload_dataset(
         )
     try:
         demos, fmt = await run_in_threadpool(service.parse_upload, upload)
-        return await run_in_threadpool(
-            lambda: service.create_dataset(session=session, store=store, upload=upload, demos=demos, fmt=fmt)
-        )
+        return await run_in_threadpool(_create, request, session, store, upload, demos, fmt)
     finally:
         upload.path.unlink(missing_ok=True)  # moved into the store on success
 

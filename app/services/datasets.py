@@ -47,6 +47,11 @@ def parse_upload(upload: Upload) -> tuple[Demonstrations, str]:
         raise _invalid(exc) from None
 
 
+def twin_of(session: Session, sha256: str) -> str | None:
+    """The id of a dataset with the same content, if any (a read: no write lock)."""
+    return session.scalar(select(Dataset.id).where(Dataset.sha256 == sha256).limit(1))
+
+
 def create_dataset(
     *,
     session: Session,
@@ -54,11 +59,17 @@ def create_dataset(
     upload: Upload,
     demos: Demonstrations,
     fmt: str,
+    twin: str | None,
 ) -> Dataset:
     """Validate against env and goal dims, store upload + canonical arrays, add the row.
 
     Everything that can reject runs before anything is stored, so a rejected upload
-    leaves neither a row nor an artifact.
+    leaves neither a row nor an artifact. The artifacts are stored before ``session`` runs
+    its first statement: on SQLite a write transaction holds the one write lock from its
+    first statement to its commit, and storing takes far longer than inserting the row.
+    ``twin`` (``twin_of`` on a read session) names a dataset with the same content. A
+    process killed between storing and committing leaves artifacts no row names: the API
+    sweeps them at start (``app.services.artifacts``).
     """
     try:
         goal_dims = loading.validate_goal_dims(upload.goal_dims, demos.observation_dim)
@@ -70,7 +81,6 @@ def create_dataset(
         raise _invalid(exc) from None
     stats = quality.describe(demos)
     warnings = quality.warnings(demos, upload.env_id)
-    twin = session.scalar(select(Dataset.id).where(Dataset.sha256 == upload.sha256).limit(1))
     if twin:
         warnings.append(f"identical content to dataset {twin}: the stored file is shared")
 

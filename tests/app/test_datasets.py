@@ -308,3 +308,42 @@ def test_delete_keeps_files_a_queued_training_job_needs(client):
     body = client.delete(f"/v1/datasets/{created['id']}").json()
     assert body["artifact_kept"] and "1 training job" in body["detail"]
     assert client.app.state.store.exists(created["sha256"])
+
+
+def test_upload_stores_its_artifacts_without_waiting_for_the_sqlite_write_lock(tmp_path):
+    """SQLite has one write lock: an upload waits for it only to insert its row, never while
+    it stores its artifacts (32 clients uploading at once timed out on the lock when it did)."""
+    import threading
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from app.config import Settings
+    from app.db.session import make_engine
+    from app.main import create_app
+    from tests.conftest import make_database
+
+    url, _ = make_database("sqlite", tmp_path)
+    app = create_app(Settings(data_dir=tmp_path / "var", database_url=url,
+                              broker_url=f"sqla+sqlite:///{tmp_path / 'broker.db'}"))
+    locker = make_engine(url)
+    answers: list = []
+    with TestClient(app) as client, locker.connect() as conn:
+        conn.begin()  # BEGIN IMMEDIATE: another writer holds the lock
+        content = npz_bytes(**discrete_arrays())
+        sending = threading.Thread(target=lambda: answers.append(upload(client, content)))
+        sending.start()
+        try:
+            deadline = time.monotonic() + 20  # under the 30 s busy timeout
+            while app.state.store.total_bytes() == 0 or any(app.state.store.tmp_dir.iterdir()):
+                assert time.monotonic() < deadline, "the upload did not store its artifacts while locked out"
+                time.sleep(0.05)
+            time.sleep(0.2)
+            assert sending.is_alive() and not answers  # its row waits for the lock
+        finally:
+            conn.rollback()
+            sending.join(40)
+    locker.dispose()
+    assert answers[0].status_code == 201, answers[0].text
+    with app.state.read_sessionmaker() as session:
+        assert session.query(Dataset).count() == 1
