@@ -17,9 +17,12 @@ FORBIDDEN = {
     "worker": {"fastapi", "starlette"},
 }
 WORKER_MAY_IMPORT_FROM_APP = {
-    "app.config", "app.db", "app.services", "app.storage", "app.queue", "app.schemas",
+    "app.config", "app.db.models", "app.db.session", "app.services", "app.storage", "app.queue",
+    "app.schemas.job_params",
 }  # fmt: skip
-"""The worker reaches the app only through its settings, tables, services and stores."""
+"""The worker reaches the app only through its settings, tables, services, stores and the
+typed parameters of its jobs."""
+ROW_BUILDING_METHODS = {"add", "add_all", "merge"}
 
 
 def imported_roots(path: Path) -> set[str]:
@@ -68,3 +71,26 @@ def test_worker_reaches_the_app_only_through_its_allowed_modules():
         if bad:
             offenders[str(f.relative_to(ROOT))] = bad
     assert offenders == {}
+
+
+def test_worker_builds_rows_only_through_app_services():
+    """Rows (datasets, policy versions, evaluations) are added by ``app.services``, the code the
+    routes use; the worker only updates its jobs' rows."""
+    offenders = []
+    for f in sorted((ROOT / "worker").rglob("*.py")):
+        tree = ast.parse(f.read_text())
+        tables = {
+            alias.asname or alias.name
+            for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom) and node.module == "app.db.models"
+            for alias in node.names
+        } - {"utcnow"}
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            func = node.func
+            if (isinstance(func, ast.Name) and func.id in tables) or (
+                isinstance(func, ast.Attribute) and func.attr in ROW_BUILDING_METHODS
+            ):
+                offenders.append(f"{f.relative_to(ROOT)}:{node.lineno}: {ast.unparse(func)}(...)")
+    assert offenders == []

@@ -8,44 +8,27 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from app.db.models import Dataset, Evaluation, PolicyVersion
-from app.db.registry import add_policy_version
-from app.storage import ArtifactStore
+from app.db.models import Dataset, PolicyVersion
+from app.schemas.job_params import CollectJobParams, EvaluateJobParams, TrainJobParams
+from app.services.datasets import add_dataset, get_dataset, load_demonstrations, store_arrays, twin_of
+from app.services.policies import (
+    add_evaluation,
+    add_trained_version,
+    load_policy,
+    training_dataset,
+    version_by_id,
+)
 from learning.algos import dagger_state
-from learning.algos.bc import train_bc
+from learning.algos.bc import TrainResult, train_bc
 from learning.algos.bco import train_bco
 from learning.algos.dagger import train_dagger
-from learning.data import loading, quality
-from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.algos.options import BcoOptions, DaggerOptions
+from learning.data.demonstrations import Demonstrations
 from learning.envs import rollout
-from learning.envs.chunk_execution import Execution
 from learning.envs.experts import get_expert
 from learning.serving.actor import policy_actor
-from learning.serving.policy import Policy as LoadedPolicy
 from learning.train.config import TrainConfig
 from worker.runner import JobContext
-
-# --- loading ---------------------------------------------------------------------------
-
-
-def load_dataset(ctx: JobContext, dataset_id: str) -> tuple[Dataset, Demonstrations]:
-    dataset = ctx.transaction("load dataset", lambda session: session.get(Dataset, dataset_id))
-    if dataset is None:
-        raise LookupError(f"dataset {dataset_id} was deleted before the job ran")
-    return dataset, read_demos(ctx.store, dataset)
-
-
-def read_demos(store: ArtifactStore, dataset: Dataset) -> Demonstrations:
-    """The canonical arrays of a dataset, with the action spec stored at upload."""
-    demos, _ = loading.load_demonstrations(store.local_path(dataset.arrays_sha256))
-    return dataclasses.replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
-
-
-def load_policy(store: ArtifactStore, version: PolicyVersion) -> LoadedPolicy:
-    weights = store.read_bytes(version.weights_sha256)
-    config = store.read_bytes(version.config_sha256).decode()
-    return LoadedPolicy.from_files(weights, config)
-
 
 # --- training --------------------------------------------------------------------------
 
@@ -90,61 +73,28 @@ class EpochReporter:
             self.last_checkpoint = now
 
 
-def publish_version(
-    session: Session,
-    *,
-    ctx: JobContext,
-    dataset: Dataset,
-    policy: LoadedPolicy,
-    metrics: dict[str, Any],
-) -> dict[str, Any]:
-    """Store the weights and add the next version of the policy named in the job."""
-    params = ctx.params
-    weights, config_json = policy.to_files()
-    version = add_policy_version(
-        session,
-        policy_name=params["policy_name"],
-        job_id=ctx.job_id,
-        dataset_id=dataset.id,
-        dataset_arrays_sha256=dataset.arrays_sha256,
-        algorithm=params["algorithm"],
-        config={**params["config"], "preset": params.get("preset")},
-        observation_dim=dataset.observation_dim,
-        action=policy.spec.action.to_dict(),
-        goal_dims=list(dataset.goal_dims),
-        ensemble_size=policy.spec.ensemble_size,
-        env_id=params.get("env_id"),
-        metrics=metrics,
-        weights_sha256=ctx.store.put_bytes(weights),
-        config_sha256=ctx.store.put_bytes(config_json.encode()),
-    )
-    return {"policy": version.policy_name, "version": version.version}
-
-
-def _fit(ctx: JobContext, config: TrainConfig, demos: Demonstrations, goal_dims: tuple, reporter):  # type: ignore[no-untyped-def]
+def _fit(
+    ctx: JobContext, params: TrainJobParams, demos: Demonstrations, goal_dims: tuple[int, ...],
+    reporter: EpochReporter,
+) -> TrainResult:
     """Run the job's algorithm, resuming from the job's checkpoint if it has one (BC and BCO
     at the last checkpointed epoch, DAgger after its last finished iteration)."""
-    params, options = ctx.params, ctx.params.get("options") or {}
-    algorithm = params["algorithm"]
-    if algorithm == "bco":
+    config, options, env_id = params.config, params.options, params.env_id or ""
+    if isinstance(options, BcoOptions):  # the route requires an env_id for bco and dagger
         return train_bco(
-            config,
-            demos,
-            params["env_id"],  # the route requires one for bco
-            seed=config.seed,
-            on_epoch=reporter,
-            resume=ctx.load_checkpoint(),
-            **options,
+            config, demos, env_id, options, seed=config.seed, on_epoch=reporter, resume=ctx.load_checkpoint()
         )
-    if algorithm == "dagger":
-        return _dagger(ctx, config, demos, reporter)
+    if isinstance(options, DaggerOptions):
+        return _dagger(ctx, config, demos, env_id, options, reporter)
     return train_bc(config, demos, goal_dims=goal_dims, on_epoch=reporter, resume=ctx.load_checkpoint())
 
 
-def _dagger(ctx: JobContext, config: TrainConfig, demos: Demonstrations, reporter: EpochReporter):  # type: ignore[no-untyped-def]
+def _dagger(
+    ctx: JobContext, config: TrainConfig, demos: Demonstrations, env_id: str, options: DaggerOptions,
+    reporter: EpochReporter,
+) -> TrainResult:
     """DAgger, checkpointed after every iteration (not within one: each retrains from scratch)."""
-    params, options = ctx.params, ctx.params.get("options") or {}
-    reporter.rounds, reporter.checkpointing = options.get("iterations", 5), False
+    reporter.rounds, reporter.checkpointing = options.iterations, False
     resume = ctx.load_checkpoint()
     if resume is not None:
         reporter.round = dagger_state.resume_point(resume) + 1
@@ -163,31 +113,36 @@ def _dagger(ctx: JobContext, config: TrainConfig, demos: Demonstrations, reporte
     return train_dagger(
         config,
         demos,
-        params["env_id"],
+        env_id,
+        options,
         seed=config.seed,
         on_epoch=reporter,
         on_iteration=on_iteration,
         on_checkpoint=on_checkpoint,
         resume=resume,
-        **options,
     )
 
 
 def train_policy(ctx: JobContext) -> dict[str, Any]:
-    params = ctx.params
-    dataset, demos = load_dataset(ctx, params["dataset_id"])
-    config = TrainConfig.from_dict(params["config"])
+    params = TrainJobParams.model_validate(ctx.params)
+    dataset = ctx.transaction("load dataset", lambda session: get_dataset(session, params.dataset_id))
+    demos = load_demonstrations(ctx.store, dataset)
+    config = params.config
     by_steps = config.max_steps is not None
     reporter = EpochReporter(ctx, config.max_steps or config.epochs, by_steps)
     reporter.metrics = dict(ctx.metrics)  # a redelivered job continues its metrics
-    result = _fit(ctx, config, demos, tuple(dataset.goal_dims), reporter)
+    result = _fit(ctx, params, demos, tuple(dataset.goal_dims), reporter)
     metrics = {**reporter.metrics, "best_val_loss": result.best_val_loss, "notes": result.notes}
     ctx.report(0.99, metrics, force=True)
-    return ctx.finish(
-        lambda session: publish_version(
-            session, ctx=ctx, dataset=dataset, policy=result.policy, metrics=metrics
+
+    def publish(session: Session) -> dict[str, Any]:
+        version = add_trained_version(
+            session, store=ctx.store, params=params, job_id=ctx.job_id, dataset=dataset,
+            policy=result.policy, metrics=metrics,
         )
-    )
+        return {"policy": version.policy_name, "version": version.version}
+
+    return ctx.finish(publish)
 
 
 # --- evaluation and collection -------------------------------------------------------
@@ -198,24 +153,16 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
 
 
 def evaluate_policy(ctx: JobContext) -> dict[str, Any]:
-    params = ctx.params
+    params = EvaluateJobParams.model_validate(ctx.params)
 
-    def read(session: Session) -> tuple[PolicyVersion | None, Dataset | None]:
-        version = session.get(PolicyVersion, params["policy_version_id"])
-        dataset = session.get(Dataset, version.dataset_id) if version and version.dataset_id else None
-        return version, dataset
+    def read(session: Session) -> tuple[PolicyVersion, Dataset | None]:
+        version = version_by_id(session, params.policy_version_id)
+        return version, training_dataset(session, version)
 
     version, dataset = ctx.transaction("load policy", read)
-    if version is None:
-        raise LookupError(f"policy version {params['policy_version_id']} no longer exists")
     policy = load_policy(ctx.store, version)
-    env_id, episodes = params["env_id"], params["episodes"]
-    seed, max_steps = params["seed"], params.get("max_steps")
-
-    execution = None
-    if params.get("execute_steps") is not None or params.get("temporal_ensemble") is not None:
-        execution = Execution(params.get("execute_steps") or 1, params.get("temporal_ensemble"))
-    actor = policy_actor(policy, execution=execution, seed=seed)
+    env_id, episodes, seed, max_steps = params.env_id, params.episodes, params.seed, params.max_steps
+    actor = policy_actor(policy, execution=params.execution(), seed=seed)
     used = getattr(actor, "execution", None)  # chunked policies: how their chunks were executed
     result = rollout.evaluate(
         actor,
@@ -244,58 +191,37 @@ def evaluate_policy(ctx: JobContext) -> dict[str, Any]:
     }
 
     def store_evaluation(session: Session) -> dict[str, Any]:
-        session.add(
-            Evaluation(
-                policy_version_id=version.id,
-                job_id=ctx.job_id,
-                env_id=env_id,
-                episodes=episodes,
-                seed=seed,
-                result=summary,
-            )
-        )
+        add_evaluation(session, version=version, job_id=ctx.job_id, params=params, result=summary)
         return summary
 
     return ctx.finish(store_evaluation)
 
 
 def collect_demos(ctx: JobContext) -> dict[str, Any]:
-    params = ctx.params
-    env_id = params["env_id"]
+    params = CollectJobParams.model_validate(ctx.params)
     demos = rollout.collect(
-        get_expert(env_id),
-        env_id,
-        episodes=params["episodes"],
-        seed=params["seed"],
-        max_steps=params.get("max_steps"),
+        get_expert(params.env_id),
+        params.env_id,
+        episodes=params.episodes,
+        seed=params.seed,
+        max_steps=params.max_steps,
         on_progress=lambda f: ctx.report(0.9 * f),
     )
-    staged = ctx.store.temp_file()
-    try:
-        loading.save_canonical(demos, staged)
-        size = staged.stat().st_size
-        sha = ctx.store.put_file(staged)
-    finally:
-        staged.unlink(missing_ok=True)
-    stats = quality.describe(demos)
+    sha, size = store_arrays(ctx.store, demos)
 
-    def add_dataset(session: Session) -> dict[str, Any]:
-        dataset = Dataset.from_description(
-            stats,
-            name=params["name"],
-            env_id=env_id,
-            format="npz",
+    def add_collected(session: Session) -> dict[str, Any]:
+        dataset = add_dataset(
+            session=session,
+            demos=demos,
+            name=params.name,
+            env_id=params.env_id,
+            fmt="npz",
             goal_dims=[],
-            warnings=quality.warnings(demos, env_id),
             sha256=sha,
             size_bytes=size,
             arrays_sha256=sha,
+            twin=twin_of(session, sha),
         )
-        session.add(dataset)
-        session.flush()
-        return {
-            "dataset_id": dataset.id,
-            "mean_return": (stats["episode_return"] or {}).get("mean"),
-        }
+        return {"dataset_id": dataset.id, "mean_return": (dataset.episode_return or {}).get("mean")}
 
-    return ctx.finish(add_dataset)
+    return ctx.finish(add_collected)

@@ -5,15 +5,16 @@ from __future__ import annotations
 from fastapi import APIRouter
 from starlette.concurrency import run_in_threadpool
 
-from app.db.models import Dataset, Job
+from app.db.models import Job
 from app.deps import CeleryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.evaluations import CollectCreate, EvaluationCreate
+from app.schemas.job_params import CollectJobParams, EvaluateJobParams
 from app.schemas.jobs import JobPublic
 from app.schemas.operations import EnvPublic
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
-from app.services.policies import get_version
+from app.services.policies import get_version, training_dataset
 from learning.envs.registry import list_envs
 
 router = APIRouter(tags=["evaluation"])
@@ -40,7 +41,7 @@ def create_evaluation(
     """Roll a policy version out in its environment; the result lands in the job."""
     _check_episodes(body.episodes, settings.max_eval_episodes)
     version = get_version(session, body.policy, body.version)
-    dataset = session.get(Dataset, version.dataset_id) if version.dataset_id else None
+    dataset = training_dataset(session, version)
     env_id = body.env_id or version.env_id or (dataset.env_id if dataset else None)
     if not env_id:
         raise InvalidInput(
@@ -49,18 +50,18 @@ def create_evaluation(
         )
     require_env(env_id, observation_dim=version.observation_dim, action=version.action)
     _check_execution(body, version.config or {})
-    params = {
-        "policy": version.policy_name,
-        "version": version.version,
-        "policy_version_id": version.id,
-        "env_id": env_id,
-        "episodes": body.episodes,
-        "seed": body.seed,
-        "max_steps": body.max_steps,
-        "execute_steps": body.execute_steps,
-        "temporal_ensemble": body.temporal_ensemble,
-    }
-    return submit_job(session=session, celery=celery, kind="evaluate", params=params)
+    params = EvaluateJobParams(
+        policy=version.policy_name,
+        version=version.version,
+        policy_version_id=version.id,
+        env_id=env_id,
+        episodes=body.episodes,
+        seed=body.seed,
+        max_steps=body.max_steps,
+        execute_steps=body.execute_steps,
+        temporal_ensemble=body.temporal_ensemble,
+    )
+    return submit_job(session=session, celery=celery, params=params)
 
 
 def _check_execution(body: EvaluationCreate, config: dict) -> None:
@@ -86,4 +87,5 @@ def collect_dataset(
     _check_episodes(body.episodes, settings.max_eval_episodes)
     require_env(body.env_id)
     require_expert(body.env_id)
-    return submit_job(session=session, celery=celery, kind="collect", params=body.model_dump())
+    params = CollectJobParams.model_validate(body.model_dump())
+    return submit_job(session=session, celery=celery, params=params)

@@ -8,11 +8,13 @@ from pydantic import ValidationError
 from app.db.models import Dataset, Job
 from app.deps import CeleryDep, SessionDep
 from app.errors import InvalidInput
+from app.schemas.job_params import TrainJobParams
 from app.schemas.jobs import JobPublic
 from app.schemas.training import OPTIONS, TrainingJobCreate
 from app.services.datasets import get_dataset
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
+from learning.algos.options import options_for
 from learning.models.registry import get_family
 from learning.train.config import TrainConfig
 
@@ -89,14 +91,13 @@ def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: Ce
         errors = [{"loc": ["body", "options", *e["loc"]], "msg": e["msg"]} for e in exc.errors()]
         where = "; ".join(f"options.{'.'.join(map(str, e['loc'][2:]))}: {e['msg']}" for e in errors)
         raise InvalidInput(f"invalid {body.algorithm} options: {where}", errors=errors) from None
-    params = {
-        "dataset_id": dataset.id,
-        "policy_name": body.policy_name,
-        "algorithm": body.algorithm,
-        "preset": body.preset,
-        "env_id": env_id,
-        "config": config.to_dict(),
-        "options": options,
-    }
-    kind = "dagger" if body.algorithm == "dagger" else "train"
-    return submit_job(session=session, celery=celery, kind=kind, params=params)
+    params = TrainJobParams(
+        dataset_id=dataset.id,
+        policy_name=body.policy_name,
+        algorithm=body.algorithm,
+        preset=body.preset,
+        env_id=env_id,
+        config=config,
+        options=options_for(body.algorithm, options),
+    )
+    return submit_job(session=session, celery=celery, params=params)

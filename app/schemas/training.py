@@ -2,11 +2,35 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from dataclasses import fields
+from typing import Any, Literal, get_type_hints
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+from learning.algos.options import OPTIONS as ALGORITHM_OPTIONS
 
 POLICY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$"
+
+
+def options_model(options: type) -> type[BaseModel]:
+    """The pydantic model of a ``learning.algos.options`` class: its fields, defaults and
+    bounds, unknown keys refused."""
+    hints = get_type_hints(options)
+    return create_model(
+        options.__name__,
+        __config__=ConfigDict(extra="forbid"),
+        **{f.name: (hints[f.name], Field(f.default, ge=f.metadata["ge"], le=f.metadata["le"]))
+           for f in fields(options)},
+    )  # type: ignore[call-overload]
+
+
+def _described(algorithm: str, options: type) -> str:
+    described = [f"{f.name} ({f.default}, {f.metadata['ge']}..{f.metadata['le']})" for f in fields(options)]
+    return f"{algorithm}: {', '.join(described) or 'none'}"
+
+
+OPTIONS: dict[str, type[BaseModel]] = {name: options_model(cls) for name, cls in ALGORITHM_OPTIONS.items()}
+"""The request model of each algorithm's options."""
 
 
 class TrainingJobCreate(BaseModel):
@@ -18,29 +42,8 @@ class TrainingJobCreate(BaseModel):
     config: dict[str, Any] = Field(default_factory=dict)
     options: dict[str, Any] = Field(
         default_factory=dict,
-        description="Algorithm options. dagger: iterations (5), episodes_per_iteration (10), "
-        "beta (0.5, the expert's share decays as beta**i). bco: exploration_episodes (20), "
-        "iterations (1, BCO(alpha) rounds).",
+        description="Algorithm options (default, bounds). "
+        + "; ".join(_described(name, cls) for name, cls in ALGORITHM_OPTIONS.items())
+        + ". DAgger's expert acts with probability beta**i in iteration i (iteration 0 is plain BC); "
+        "BCO's iterations are BCO(alpha) rounds.",
     )
-
-
-class DaggerOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    iterations: int = Field(5, ge=1, le=50)
-    episodes_per_iteration: int = Field(10, ge=1, le=1000)
-    beta: float = Field(0.5, ge=0.0, le=1.0)
-
-
-class BcoOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    exploration_episodes: int = Field(20, ge=1, le=10000)
-    iterations: int = Field(1, ge=1, le=50)
-
-
-class BcOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-OPTIONS: dict[str, type[BaseModel]] = {"bc": BcOptions, "bco": BcoOptions, "dagger": DaggerOptions}

@@ -12,7 +12,7 @@ from app.db.models import Dataset, Job, PolicyVersion
 from app.errors import InvalidInput, NotFound
 from app.storage import ArtifactStore
 from learning.data import loading, quality
-from learning.data.demonstrations import Demonstrations
+from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.data.formats import DataError
 from learning.envs.compatibility import fit_demonstrations
 
@@ -79,32 +79,71 @@ def create_dataset(
                 demos = replace(demos, action_spec=env_spec)
     except DataError as exc:
         raise _invalid(exc) from None
-    stats = quality.describe(demos)
-    warnings = quality.warnings(demos, upload.env_id)
-    if twin:
-        warnings.append(f"identical content to dataset {twin}: the stored file is shared")
-
-    canonical = store.temp_file()
-    try:
-        loading.save_canonical(demos, canonical)
-        arrays_sha = store.put_file(canonical)
-    finally:
-        canonical.unlink(missing_ok=True)
+    arrays_sha, _ = store_arrays(store, demos)
     store.put_file(upload.path, upload.sha256)
-    dataset = Dataset.from_description(
-        stats,
+    return add_dataset(
+        session=session,
+        demos=demos,
         name=upload.name,
         env_id=upload.env_id,
-        format=fmt,
+        fmt=fmt,
         goal_dims=goal_dims,
-        warnings=warnings,
         sha256=upload.sha256,
         size_bytes=upload.size,
         arrays_sha256=arrays_sha,
+        twin=twin,
+    )
+
+
+def store_arrays(store: ArtifactStore, demos: Demonstrations) -> tuple[str, int]:
+    """Store the canonical arrays (npz) of ``demos``; returns their sha256 and size in bytes."""
+    staged = store.temp_file()
+    try:
+        loading.save_canonical(demos, staged)
+        size = staged.stat().st_size
+        return store.put_file(staged), size
+    finally:
+        staged.unlink(missing_ok=True)
+
+
+def add_dataset(
+    *,
+    session: Session,
+    demos: Demonstrations,
+    name: str,
+    env_id: str | None,
+    fmt: str,
+    goal_dims: list[int],
+    sha256: str,
+    size_bytes: int,
+    arrays_sha256: str,
+    twin: str | None,
+) -> Dataset:
+    """The row of stored demonstrations (an upload or a collection), with their statistics
+    and quality warnings; ``twin`` (``twin_of``) names a dataset with the same content."""
+    warnings = quality.warnings(demos, env_id)
+    if twin:
+        warnings.append(f"identical content to dataset {twin}: the stored file is shared")
+    dataset = Dataset.from_description(
+        quality.describe(demos),
+        name=name,
+        env_id=env_id,
+        format=fmt,
+        goal_dims=goal_dims,
+        warnings=warnings,
+        sha256=sha256,
+        size_bytes=size_bytes,
+        arrays_sha256=arrays_sha256,
     )
     session.add(dataset)
     session.flush()
     return dataset
+
+
+def load_demonstrations(store: ArtifactStore, dataset: Dataset) -> Demonstrations:
+    """The canonical arrays of a dataset, with the action spec stored at upload."""
+    demos, _ = loading.load_demonstrations(store.local_path(dataset.arrays_sha256))
+    return replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
 
 
 def get_dataset(session: Session, dataset_id: str) -> Dataset:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from typing import Any
 
 from celery import Celery
 from sqlalchemy.orm import Session
@@ -11,13 +10,16 @@ from sqlalchemy.orm import Session
 from app.db.models import Job, utcnow
 from app.errors import Unavailable
 from app.queue import send_job
+from app.schemas.job_params import JobParams
 
 log = logging.getLogger(__name__)
 
 
-def submit_job(*, session: Session, celery: Celery, kind: str, params: dict[str, Any]) -> Job:
-    """Commit a queued job, then send its task. If the broker refuses, the job fails visibly."""
-    job = Job(kind=kind, status="queued", params=params)
+def submit_job(*, session: Session, celery: Celery, params: JobParams) -> Job:
+    """Commit a queued job of ``params.kind``, then send its task. If the broker refuses, the
+    job fails visibly."""
+    kind = params.kind
+    job = Job(kind=kind, status="queued", params=params.to_json())
     session.add(job)
     session.commit()
     try:

@@ -10,8 +10,10 @@ from typing import Any
 from sqlalchemy import Connection, Select, bindparam, func, select
 from sqlalchemy.orm import Session
 
-from app.db.models import AliasChange, Evaluation, Policy, PolicyAlias, PolicyVersion, utcnow
+from app.db.models import AliasChange, Dataset, Evaluation, Policy, PolicyAlias, PolicyVersion, utcnow
+from app.db.registry import add_policy_version
 from app.errors import NotFound, ServiceError
+from app.schemas.job_params import EvaluateJobParams, TrainJobParams
 from app.storage import ArtifactNotFound, ArtifactStore
 from learning.serving.policy import Policy as LoadedPolicy
 
@@ -63,6 +65,72 @@ def get_version(session: Session, name: str, version: int | str | None) -> Polic
     if row is None:
         raise NotFound(f"policy {name!r} has no version {number}")
     return row
+
+
+def version_by_id(session: Session, version_id: int) -> PolicyVersion:
+    version = session.get(PolicyVersion, version_id)
+    if version is None:
+        raise NotFound(f"policy version {version_id} no longer exists")
+    return version
+
+
+def training_dataset(session: Session, version: PolicyVersion) -> Dataset | None:
+    """The dataset the version was trained on, if it still exists."""
+    return session.get(Dataset, version.dataset_id) if version.dataset_id else None
+
+
+def load_policy(store: ArtifactStore, version: PolicyVersion) -> LoadedPolicy:
+    """The version's policy, read from its safetensors weights and JSON config."""
+    weights = store.read_bytes(version.weights_sha256)
+    config = store.read_bytes(version.config_sha256).decode()
+    return LoadedPolicy.from_files(weights, config)
+
+
+def add_trained_version(
+    session: Session,
+    *,
+    store: ArtifactStore,
+    params: TrainJobParams,
+    job_id: str,
+    dataset: Dataset,
+    policy: LoadedPolicy,
+    metrics: dict[str, Any],
+) -> PolicyVersion:
+    """Store a trained policy's files and add it as the next version of ``params.policy_name``."""
+    weights, config_json = policy.to_files()
+    return add_policy_version(
+        session,
+        policy_name=params.policy_name,
+        job_id=job_id,
+        dataset_id=dataset.id,
+        dataset_arrays_sha256=dataset.arrays_sha256,
+        algorithm=params.algorithm,
+        config={**params.config.to_dict(), "preset": params.preset},
+        observation_dim=dataset.observation_dim,
+        action=policy.spec.action.to_dict(),
+        goal_dims=list(dataset.goal_dims),
+        ensemble_size=policy.spec.ensemble_size,
+        env_id=params.env_id,
+        metrics=metrics,
+        weights_sha256=store.put_bytes(weights),
+        config_sha256=store.put_bytes(config_json.encode()),
+    )
+
+
+def add_evaluation(
+    session: Session, *, version: PolicyVersion, job_id: str, params: EvaluateJobParams, result: dict
+) -> Evaluation:
+    """Record an evaluation job's result on the version it rolled out."""
+    evaluation = Evaluation(
+        policy_version_id=version.id,
+        job_id=job_id,
+        env_id=params.env_id,
+        episodes=params.episodes,
+        seed=params.seed,
+        result=result,
+    )
+    session.add(evaluation)
+    return evaluation
 
 
 def evaluations_of(session: Session, version: PolicyVersion) -> list[dict]:
@@ -218,9 +286,7 @@ class PolicyCache:
     def _load(self, version: PolicyVersion) -> LoadedPolicy:
         where = f"policy {version.policy_name!r} version {version.version}"
         try:
-            weights = self.store.read_bytes(version.weights_sha256)
-            config = self.store.read_bytes(version.config_sha256).decode()
-            return LoadedPolicy.from_files(weights, config)
+            return load_policy(self.store, version)
         except ArtifactNotFound:
             raise PolicyUnavailable(f"the artifact of {where} is missing from the store") from None
         except (ValueError, UnicodeDecodeError) as exc:

@@ -20,8 +20,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from learning.algos.bc import TrainResult, train_bc
+from learning.algos.options import BcoOptions
 from learning.data.demonstrations import ActionSpec, Demonstrations
-from learning.envs.interactive import aggregate, check_counts, check_demonstrations
+from learning.envs.interactive import aggregate, check_demonstrations
 from learning.envs.registry import check_env_id
 from learning.envs.rollout import collect
 from learning.serving.policy import Policy
@@ -172,9 +173,8 @@ def train_bco(
     config: TrainConfig,
     demos: Demonstrations,
     env_id: str,
+    options: BcoOptions = BcoOptions(),
     *,
-    exploration_episodes: int = 20,
-    iterations: int = 1,
     seed: int = 0,
     on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
     resume: bytes | None = None,
@@ -183,15 +183,16 @@ def train_bco(
     """BCO(alpha): a BC policy for ``env_id`` from observation-only ``demos``.
 
     Iteration 0 explores with a uniform random policy; iteration k ≥ 1 rolls out the
-    policy of iteration k - 1. Each explores ``exploration_episodes`` episodes (resets
+    policy of iteration k - 1. Each explores ``options.exploration_episodes`` episodes (resets
     ``seed + EXPLORATION_SEED_OFFSET + k·exploration_episodes + i``), adds them to the
     IDM's data, retrains the IDM from scratch (``idm_config``, default
     ``inverse_dynamics_config(config)``), relabels the demos and retrains the policy.
-    ``iterations`` = 1 is plain BCO(0). ``on_epoch`` and ``resume`` go to the final
+    ``options.iterations`` = 1 is plain BCO(0). ``on_epoch`` and ``resume`` go to the final
     policy training only (every step before it is deterministic in the seeds, so a resumed
     run relabels the same actions). The IDM's figures are appended to ``notes``.
     """
-    spec = _check_inputs(demos, env_id, exploration_episodes=exploration_episodes, iterations=iterations)
+    spec = _check_inputs(demos, env_id)
+    exploration_episodes, iterations = options.exploration_episodes, options.iterations
     idm_config = idm_config or inverse_dynamics_config(config)
     rng = np.random.default_rng([seed, 0])
     act: Callable[[np.ndarray], np.ndarray] = random_actions(spec, rng)
@@ -210,12 +211,9 @@ def train_bco(
     return replace(result, notes=(*result.notes, _idm_note(idm, iterations, exploration_episodes)))
 
 
-def _check_inputs(
-    demos: Demonstrations, env_id: str, *, exploration_episodes: int, iterations: int
-) -> ActionSpec:
+def _check_inputs(demos: Demonstrations, env_id: str) -> ActionSpec:
     """The env's action spec, after checking that the call makes sense."""
     check_env_id(env_id)
-    check_counts(exploration_episodes=exploration_episodes, iterations=iterations)
     if demos.actions is not None or demos.action_spec.type != "none":
         raise ValueError(
             f"actions: BCO takes observation-only demonstrations (action type 'none'), got "

@@ -16,7 +16,7 @@ datasets DAgger is used with, retraining costs little next to the rollouts it re
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import asdict, replace
 from typing import Any
 
 import numpy as np
@@ -24,9 +24,10 @@ import numpy as np
 from learning.algos import dagger_state
 from learning.algos.bc import TrainResult, train_bc
 from learning.algos.dagger_state import DaggerState
+from learning.algos.options import DaggerOptions
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
-from learning.envs.interactive import aggregate, check_counts, check_demonstrations
+from learning.envs.interactive import aggregate, check_demonstrations
 from learning.envs.registry import check_env_id
 from learning.envs.rollout import collect, episode_policy
 from learning.serving.actor import policy_actor
@@ -45,10 +46,8 @@ def train_dagger(
     config: TrainConfig,
     demos: Demonstrations,
     env_id: str,
+    options: DaggerOptions = DaggerOptions(),
     *,
-    iterations: int = 5,
-    episodes_per_iteration: int = 10,
-    beta: float = 0.5,
     seed: int = 0,
     on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
@@ -57,9 +56,9 @@ def train_dagger(
 ) -> TrainResult:
     """Train a policy for ``env_id`` by DAgger, starting from ``demos`` (which have actions).
 
-    ``iterations`` counts every training round, iteration 0 (plain BC on ``demos``)
-    included, so 1 is plain BC. Iteration i ≥ 1 runs ``episodes_per_iteration`` episodes,
-    resetting with seeds ``seed + ROLLOUT_SEED_OFFSET + (i - 1)·episodes_per_iteration + j``.
+    ``options.iterations`` counts every training round, iteration 0 (plain BC on ``demos``)
+    included, so 1 is plain BC. Iteration i ≥ 1 runs ``options.episodes_per_iteration``
+    episodes, resetting with seeds ``seed + ROLLOUT_SEED_OFFSET + (i - 1)·episodes_per_iteration + j``.
     ``on_epoch`` is forwarded to every iteration's ``train_bc`` (epochs restart at 1 each
     iteration). ``on_iteration`` gets, after each iteration's training, a dict with
     ``iteration``, ``beta`` (the expert's share, beta**i), ``transitions`` and ``episodes``
@@ -72,11 +71,12 @@ def train_dagger(
     the iteration's policy and the figures so far (``learning.algos.dagger_state``). A resumed
     run draws the same rollouts as an uninterrupted one: every iteration's seeds are fixed.
     """
-    spec = _check_inputs(demos, env_id, iterations, episodes_per_iteration, beta)
+    spec = _check_inputs(demos, env_id)
+    iterations, episodes_per_iteration, beta = (
+        options.iterations, options.episodes_per_iteration, options.beta
+    )
     expert = get_expert(env_id)
-    options = {"iterations": iterations, "episodes_per_iteration": episodes_per_iteration,
-               "beta": beta, "seed": seed}
-    fingerprint = dagger_state.fingerprint(config, demos, env_id, options)
+    fingerprint = dagger_state.fingerprint(config, demos, env_id, {**asdict(options), "seed": seed})
 
     def checkpoint(i: int) -> None:
         if on_checkpoint is not None:
@@ -145,16 +145,11 @@ def relabel(rollouts: Demonstrations, expert: Expert) -> Demonstrations:
     return replace(rollouts, actions=expert.act(rollouts.observations))
 
 
-def _check_inputs(
-    demos: Demonstrations, env_id: str, iterations: int, episodes_per_iteration: int, beta: float
-) -> ActionSpec:
+def _check_inputs(demos: Demonstrations, env_id: str) -> ActionSpec:
     """The env's action spec, after checking that the call makes sense."""
     check_env_id(env_id)
     if not has_expert(env_id):
         raise ValueError(f"env_id: {env_id!r} has no built-in expert, which DAgger needs")
-    check_counts(iterations=iterations, episodes_per_iteration=episodes_per_iteration)
-    if isinstance(beta, bool) or not isinstance(beta, int | float) or not 0.0 <= beta <= 1.0:
-        raise ValueError(f"beta: must be a number in [0, 1], got {beta!r}")
     if demos.actions is None or demos.action_spec.type == "none":
         raise ValueError("actions: DAgger starts from demonstrations with actions (use bco without)")
     return check_demonstrations(demos, env_id)

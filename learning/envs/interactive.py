@@ -1,7 +1,7 @@
 """What the algorithms that learn by acting in an env (``bco``, ``dagger``) share.
 
-Both start from demonstrations for a Gymnasium env id, check them and their episode counts
-against the env, and grow a dataset with the episodes they roll out.
+Both start from demonstrations for a Gymnasium env id, check them against the env, and
+grow a dataset with the episodes they roll out.
 """
 
 from __future__ import annotations
@@ -10,13 +10,6 @@ import numpy as np
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.compatibility import fit_demonstrations
-
-
-def check_counts(**counts: int) -> None:
-    """Every count is an integer >= 1 (not a bool); ValueError naming the first that is not."""
-    for name, value in counts.items():
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
 
 
 def check_demonstrations(demos: Demonstrations, env_id: str) -> ActionSpec:

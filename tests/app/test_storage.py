@@ -13,7 +13,7 @@ import uuid
 
 import pytest
 
-from app.services.datasets import get_dataset
+from app.services.datasets import get_dataset, load_demonstrations
 from app.storage import (
     ArtifactCorrupted,
     ArtifactNotFound,
@@ -22,7 +22,6 @@ from app.storage import (
 )
 from tests.app.test_datasets import discrete_arrays, npz_bytes, upload
 from tests.helpers import assert_problem
-from worker.handlers import read_demos
 
 DATA = b"demonstrations " * 1000
 
@@ -327,7 +326,7 @@ class TestApiOnS3:
             download = client.get(f"/v1/datasets/{created['id']}/download")
             assert download.status_code == 200 and download.content == content
             with client.app.state.sessionmaker() as session:  # what training jobs read
-                demos = read_demos(client.app.state.store, get_dataset(session, created["id"]))
+                demos = load_demonstrations(client.app.state.store, get_dataset(session, created["id"]))
             assert demos.num_transitions == created["num_transitions"]
             assert list(client.app.state.store.tmp_dir.iterdir()) == []
             assert not client.delete(f"/v1/datasets/{created['id']}").json()["artifact_kept"]

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import io
+from dataclasses import fields
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
 
 from app.db.models import Job
+from learning.algos.options import OPTIONS as ALGORITHM_OPTIONS
 from tests.helpers import assert_problem
 
 
@@ -180,6 +182,22 @@ class TestRejected:
             post(client, cartpole["id"], algorithm=algorithm, options=options), 422, fragment
         )
         assert body["errors"][0]["loc"][:2] == ["body", "options"]
+        assert job_count(client) == 0
+
+    @pytest.mark.parametrize(
+        ("algorithm", "field", "value"),
+        [(name, f.name, f.metadata[bound] + step)
+         for name, cls in ALGORITHM_OPTIONS.items() for f in fields(cls)
+         for bound, step in (("ge", -1), ("le", 1))],
+    )
+    def test_options_outside_the_learning_cores_bounds(self, client, cartpole, algorithm, field, value):
+        """The POST refuses exactly what ``learning.algos.options`` refuses, naming the field."""
+        with pytest.raises(ValueError, match=field):
+            ALGORITHM_OPTIONS[algorithm](**{field: value})
+        body = assert_problem(
+            post(client, cartpole["id"], algorithm=algorithm, options={field: value}), 422, f"options.{field}"
+        )
+        assert body["errors"][0]["loc"] == ["body", "options", field]
         assert job_count(client) == 0
 
     def test_missing_fields(self, client):

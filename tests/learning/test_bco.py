@@ -15,6 +15,7 @@ from learning.algos.bco import (
     train_bco,
     train_inverse_dynamics,
 )
+from learning.algos.options import BcoOptions
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import get_expert
 from learning.envs.registry import action_spec
@@ -134,8 +135,9 @@ class TestTrainBCO:
             if metrics.epoch == 2:
                 checkpoints.append(state.to_bytes())
 
-        whole = train_bco(config, demos, CARTPOLE, exploration_episodes=10, on_epoch=keep_epoch_2)
-        resumed = train_bco(config, demos, CARTPOLE, exploration_episodes=10, resume=checkpoints[0])
+        options = BcoOptions(exploration_episodes=10)
+        whole = train_bco(config, demos, CARTPOLE, options, on_epoch=keep_epoch_2)
+        resumed = train_bco(config, demos, CARTPOLE, options, resume=checkpoints[0])
 
         def without_speed(history):
             return [{k: v for k, v in epoch.items() if k != "samples_per_s"} for epoch in history]
@@ -147,7 +149,7 @@ class TestTrainBCO:
     def test_alpha_iterations_explore_with_the_policy(self, expert_demos):
         demos = observations_only(expert_demos)
         config = replace(CONFIG, epochs=5)
-        result = train_bco(config, demos, CARTPOLE, exploration_episodes=4, iterations=2)
+        result = train_bco(config, demos, CARTPOLE, BcoOptions(exploration_episodes=4, iterations=2))
         note = next(n for n in result.notes if n.startswith("bco:"))
         print("\n" + note)
         assert "2 x 4 episodes" in note
@@ -155,7 +157,7 @@ class TestTrainBCO:
     def test_continuous_env(self):
         demos = collect(get_expert(PENDULUM), PENDULUM, episodes=2, seed=100)
         result = train_bco(
-            replace(CONFIG, epochs=3), observations_only(demos), PENDULUM, exploration_episodes=3
+            replace(CONFIG, epochs=3), observations_only(demos), PENDULUM, BcoOptions(exploration_episodes=3)
         )
         actions = result.policy.predict(demos.observations[:5]).actions
         assert actions.shape == (5, 1) and actions.dtype == np.float32
@@ -176,12 +178,15 @@ class TestRejects:
     def test_nothing_to_label(self):
         demos = Demonstrations(np.zeros((3, 4), np.float32), None, episode_ids=np.arange(3))
         with pytest.raises(ValueError, match="observations"):
-            train_bco(CONFIG, demos, CARTPOLE, exploration_episodes=2)
+            train_bco(CONFIG, demos, CARTPOLE, BcoOptions(exploration_episodes=2))
 
-    @pytest.mark.parametrize("field", ["exploration_episodes", "iterations"])
-    def test_non_positive_counts(self, expert_demos, field):
+    @pytest.mark.parametrize(
+        ("field", "value"),
+        [("exploration_episodes", 0), ("iterations", 0), ("iterations", 51), ("iterations", 2.0)],
+    )
+    def test_options_out_of_bounds(self, field, value):
         with pytest.raises(ValueError, match=field):
-            train_bco(CONFIG, observations_only(expert_demos), CARTPOLE, **{field: 0})
+            BcoOptions(**{field: value})
 
     def test_unknown_env(self, expert_demos):
         with pytest.raises(ValueError, match="unsupported environment"):

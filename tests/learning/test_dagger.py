@@ -10,6 +10,7 @@ import torch
 from learning.algos import dagger_state
 from learning.algos.bc import train_bc
 from learning.algos.dagger import MixturePolicy, aggregate, relabel, train_dagger
+from learning.algos.options import DaggerOptions
 from learning.data.demonstrations import ActionSpec
 from learning.envs.experts import get_expert
 from learning.envs.rollout import collect, evaluate
@@ -41,8 +42,7 @@ class TestTrainDagger:
             CONFIG,
             few_demos,
             CARTPOLE,
-            iterations=4,
-            episodes_per_iteration=4,
+            DaggerOptions(iterations=4, episodes_per_iteration=4),
             on_iteration=figures.append,
             on_epoch=lambda metrics, state: epochs.append(metrics.epoch),
         )
@@ -69,7 +69,7 @@ class TestTrainDagger:
         assert epochs.count(1) == 4  # on_epoch follows every iteration's training
 
     def test_one_iteration_is_plain_bc(self, few_demos):
-        dagger = train_dagger(CONFIG, few_demos, CARTPOLE, iterations=1)
+        dagger = train_dagger(CONFIG, few_demos, CARTPOLE, DaggerOptions(iterations=1))
         bc = train_bc(CONFIG, few_demos)
         for a, b in zip(
             dagger.policy.model.state_dict().values(), bc.policy.model.state_dict().values(), strict=True
@@ -83,8 +83,7 @@ class TestTrainDagger:
             replace(CONFIG, max_steps=50),
             demos,
             PENDULUM,
-            iterations=2,
-            episodes_per_iteration=2,
+            DaggerOptions(iterations=2, episodes_per_iteration=2),
             on_iteration=figures.append,
         )
         assert [f["transitions"] for f in figures] == [20, 20 + 2 * 200]
@@ -92,11 +91,11 @@ class TestTrainDagger:
 
 
 class TestResume:
-    OPTIONS = {"iterations": 3, "episodes_per_iteration": 2}
+    OPTIONS = DaggerOptions(iterations=3, episodes_per_iteration=2)
 
     def run(self, demos, **kwargs):
         config = replace(CONFIG, max_steps=60)
-        return train_dagger(config, demos, CARTPOLE, **self.OPTIONS, **kwargs)
+        return train_dagger(config, demos, CARTPOLE, self.OPTIONS, **kwargs)
 
     def test_resumed_after_an_iteration_ends_as_the_uninterrupted_run(self, few_demos):
         checkpoints: list[bytes] = []
@@ -126,8 +125,8 @@ class TestResume:
         checkpoints: list[bytes] = []
         self.run(few_demos, on_checkpoint=checkpoints.append)
         with pytest.raises(ValueError, match="different DAgger run"):
-            train_dagger(replace(CONFIG, max_steps=60), few_demos, CARTPOLE, iterations=3,
-                         episodes_per_iteration=2, seed=1, resume=checkpoints[0])
+            train_dagger(replace(CONFIG, max_steps=60), few_demos, CARTPOLE, self.OPTIONS, seed=1,
+                         resume=checkpoints[0])
         with pytest.raises(ValueError, match="not a bcserve DAgger checkpoint"):
             self.run(few_demos, resume=b"\x08\x00\x00\x00\x00\x00\x00\x00{}      ")
 
@@ -188,8 +187,10 @@ class TestRejects:
             train_dagger(CONFIG, demos, CARTPOLE)
 
     @pytest.mark.parametrize(
-        ("field", "value"), [("iterations", 0), ("episodes_per_iteration", 0), ("beta", 1.5), ("beta", -0.1)]
+        ("field", "value"),
+        [("iterations", 0), ("iterations", 51), ("episodes_per_iteration", 0), ("beta", 1.5), ("beta", -0.1),
+         ("beta", True)],
     )
-    def test_bad_options(self, few_demos, field, value):
+    def test_bad_options(self, field, value):
         with pytest.raises(ValueError, match=field):
-            train_dagger(CONFIG, few_demos, CARTPOLE, **{field: value})
+            DaggerOptions(**{field: value})

@@ -1,0 +1,107 @@
+"""What a job row stores in ``params``: one model per job kind.
+
+The routes build these (after their checks) and store ``to_json()``; the worker's handlers
+parse the stored JSON with the same model. Rows stored by earlier versions still parse:
+keys they lack take the defaults below, keys no longer used are ignored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    ValidationInfo,
+    field_validator,
+)
+
+from app.schemas.evaluations import CollectCreate
+from learning.algos.options import AlgorithmOptions, options_for
+from learning.envs.chunk_execution import Execution
+from learning.train.config import TrainConfig
+
+
+class JobParams(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    @property
+    def kind(self) -> str:
+        raise NotImplementedError
+
+    def to_json(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+
+def _train_config(value: Any) -> TrainConfig:
+    return value if isinstance(value, TrainConfig) else TrainConfig.from_dict(value)
+
+
+StoredTrainConfig = Annotated[
+    TrainConfig, PlainValidator(_train_config), PlainSerializer(lambda c: c.to_dict(), return_type=dict)
+]
+"""A ``TrainConfig``, stored as ``TrainConfig.to_dict()``."""
+
+
+class TrainJobParams(JobParams):
+    """A train or dagger job: the dataset, the policy to add a version to, how to train it."""
+
+    dataset_id: str
+    policy_name: str
+    algorithm: Literal["bc", "bco", "dagger"] = "bc"
+    preset: Literal["conservative", "standard", "aggressive"] | None = None
+    env_id: str | None = None
+    """The env BCO explores and DAgger rolls out in (required for those, checked at POST)."""
+    config: StoredTrainConfig
+    options: Annotated[AlgorithmOptions, PlainSerializer(asdict, return_type=dict)] = Field(
+        default_factory=dict, validate_default=True  # jobs stored before options: the defaults
+    )
+    """The algorithm's options (``learning.algos.options``)."""
+
+    @field_validator("options", mode="plain")
+    @classmethod
+    def _options(cls, value: Any, info: ValidationInfo) -> AlgorithmOptions:
+        values = value if isinstance(value, dict) else asdict(value)
+        return options_for(info.data.get("algorithm", "bc"), values)
+
+    @property
+    def kind(self) -> str:
+        return "dagger" if self.algorithm == "dagger" else "train"
+
+
+class EvaluateJobParams(JobParams):
+    """An evaluation: which version to roll out, where, how often."""
+
+    policy: str
+    version: int
+    policy_version_id: int
+    env_id: str
+    episodes: int
+    seed: int
+    max_steps: int | None = None
+    execute_steps: int | None = None
+    """Chunked policies: receding horizon (absent in jobs stored before policy families)."""
+    temporal_ensemble: float | None = None
+    """Chunked policies: ACT temporal ensembling weight (absent likewise)."""
+
+    @property
+    def kind(self) -> str:
+        return "evaluate"
+
+    def execution(self) -> Execution | None:
+        """How a chunked policy executes its chunks; None: the policy's own default."""
+        if self.execute_steps is None and self.temporal_ensemble is None:
+            return None
+        return Execution(self.execute_steps or 1, self.temporal_ensemble)
+
+
+class CollectJobParams(CollectCreate, JobParams):
+    """A collection of expert demonstrations: the request as the route accepted it."""
+
+    @property
+    def kind(self) -> str:
+        return "collect"
