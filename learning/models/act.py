@@ -1,11 +1,13 @@
 """``act``: a small transformer that predicts a chunk of future actions (ACT, Zhao et al. 2023).
 
-Tokens: the current observation and ``history`` past ones (each projected to ``d_model``,
-plus a learnt position embedding), an optional CVAE latent token, and ``chunk_size``
+Tokens: the current observation and ``history`` past ones (each encoded to ``d_model`` by
+an MLP of the common ``hidden_dims``, as ACT encodes its proprioception, plus a learnt
+position embedding), an optional CVAE latent token, and ``chunk_size``
 learnt action queries; one transformer encoder runs over all of them and the query
 outputs are read out as the chunk (DETR-style, without a separate decoder stack, which
 keeps predict in a few milliseconds on a CPU).
-Loss: L1 on the standardised chunk, masked where the chunk runs past the episode's end.
+Loss: MSE (``loss``: or ACT's L1) on the standardised chunk, masked where the chunk runs
+past the episode's end.
 
 With ``cvae`` a small MLP encodes (observations, demonstrated chunk) into a Gaussian
 latent during training (KL to N(0, I) weighted by ``kl_weight``, as in ACT); at predict
@@ -14,13 +16,14 @@ time the latent is the prior's mean, 0.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
-from learning.checks import check_bool, check_int, check_real, fail
+from learning.checks import check_bool, check_choice, check_int, check_real, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
 from learning.models.windows import window_batch, window_inputs
@@ -30,13 +33,15 @@ if TYPE_CHECKING:
     from learning.train.config import TrainConfig
 
 MAX_CHUNK = 100
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 MAX_HISTORY = 32
 
 
 @dataclass(frozen=True)
 class ACTConfig(FamilyConfig):
-    """Options of ``act``. The default sizes train in a couple of minutes on 2 CPU cores and
-    predict in a few milliseconds; presets change the common options only (lr, batch)."""
+    """Options of ``act``; the observation encoder takes the common hidden_dims and activation.
+    The default sizes train in a couple of minutes on 2 CPU cores and predict in a few
+    milliseconds; presets change the common options only (sizes, lr, batch)."""
 
     chunk_size: int = 10
     """Future actions predicted per observation."""
@@ -56,10 +61,16 @@ class ACTConfig(FamilyConfig):
     """Size of the CVAE latent."""
     kl_weight: float = 10.0
     """Weight of the KL term with cvae."""
+    loss: str = "mse"
+    """Chunk loss on standardised actions: mse | l1 (ACT's). L1 fits the conditional median
+    with sign-only gradients: on scripted experts (saturated, bang-bang torques, most actions
+    near 0) it underfits the rare large actions and Pendulum-v1 never swings up."""
     execute_steps: int = 1
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning."""
-    temporal_ensemble: float | None = 0.01
-    """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps."""
+    temporal_ensemble: float | None = None
+    """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's
+    0.01 averages chunks predicted up to chunk_size steps ago, which lags behind a fast
+    feedback task (Pendulum-v1 0.60 normalised against 1.03 re-planning every step)."""
 
     def __post_init__(self) -> None:
         check_int("chunk_size", self.chunk_size, 1, MAX_CHUNK)
@@ -73,6 +84,7 @@ class ACTConfig(FamilyConfig):
         check_bool("cvae", self.cvae)
         check_int("latent_dim", self.latent_dim, 1, 256)
         check_real("kl_weight", self.kl_weight, 0.0)
+        check_choice("loss", self.loss, ("mse", "l1"))
         check_int("execute_steps", self.execute_steps, 1, self.chunk_size)
         if self.temporal_ensemble is not None:
             check_real("temporal_ensemble", self.temporal_ensemble, 0.0, 10.0, high_open=False)
@@ -89,7 +101,7 @@ class ACTModel(PolicyModel):
         super().__init__(spec, train=train, generator=generator)
         o = ACTConfig.from_dict(spec.options)
         self.chunk_size, self.history, self.cvae = o.chunk_size, o.history, o.cvae
-        self.latent_dim, self.kl_weight = o.latent_dim, o.kl_weight
+        self.latent_dim, self.kl_weight, self.loss_type = o.latent_dim, o.kl_weight, o.loss
         self.normalizer = Normalizer(
             observation_dim=spec.observation_dim,
             action=spec.action,
@@ -101,7 +113,11 @@ class ACTModel(PolicyModel):
         with torch.random.fork_rng():
             if generator is not None:  # nn's initialisers draw from the global RNG
                 torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
-            self.observation_in = nn.Linear(width, o.d_model)
+            dims = [width, *spec.hidden_dims]
+            encoder: list[nn.Module] = []
+            for fan_in, fan_out in itertools.pairwise(dims):
+                encoder += [nn.Linear(fan_in, fan_out), _ACTIVATIONS[spec.activation]()]
+            self.observation_in = nn.Sequential(*encoder, nn.Linear(dims[-1], o.d_model))
             self.positions = nn.Parameter(0.02 * torch.randn(o.history + 1 + int(o.cvae), o.d_model))
             self.queries = nn.Parameter(0.02 * torch.randn(o.chunk_size, o.d_model))
             layer = nn.TransformerEncoderLayer(
@@ -129,7 +145,9 @@ class ACTModel(PolicyModel):
         return self.action_out(self.norm(out[:, -self.chunk_size :]))  # (B, C, A)
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        """L1 on the standardised chunk, masked past the episode's end [+ kl_weight * KL]."""
+        """MSE (or L1) on the standardised chunk, masked past the episode's end [+ kl_weight * KL].
+        Validation also reports ``"selection"``, the first action's error: the chunk's later
+        steps are predicted open-loop and overfit long before the executed first one does."""
         window, actions, mask = window_batch(batch)  # (B, H+1, in), (B, C, A), (B, C)
         weights = mask[..., None].to(actions.dtype)  # (B, C, 1)
         latent = kl = None
@@ -140,10 +158,14 @@ class ACTModel(PolicyModel):
             latent = mu + torch.exp(0.5 * log_var) * noise
             kl = (-0.5 * (1 + log_var - mu.square() - log_var.exp()).sum(dim=-1)).mean()
         chunk = self.decode(window, latent)
-        l1 = ((chunk - actions).abs() * weights).sum() / (weights.sum() * actions.shape[-1]).clamp_min(1.0)
+        err = (chunk - actions).abs() if self.loss_type == "l1" else (chunk - actions).square()
+        fit = (err * weights).sum() / (weights.sum() * actions.shape[-1]).clamp_min(1.0)
+        metrics = {"loss": fit.detach()}
+        if not batch.training:  # the kept weights are those that best predict the next action
+            metrics["selection"] = err[:, 0].mean().detach()
         if kl is None:
-            return l1, {"loss": l1.detach()}
-        return l1 + self.kl_weight * kl, {"loss": l1.detach(), "kl": kl.detach()}
+            return fit, metrics
+        return fit + self.kl_weight * kl, metrics | {"kl": kl.detach()}
 
     def serve(
         self,

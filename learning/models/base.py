@@ -24,8 +24,9 @@ them all from it: a seed must give the same model, or resume is not bit-identica
   Preparation reads them and hands sequence windows instead of rows (see :class:`Batch`);
 - ``loss(batch) -> (loss, metrics)``: the scalar to backpropagate, and detached scalar
   tensors averaged per epoch by the loop - ``"loss"`` (required: the un-regularised loss
-  reported as train/val loss), ``"accuracy"`` for discrete actions, anything else the family
-  wants to show;
+  reported as train/val loss), ``"accuracy"`` for discrete actions, on validation batches
+  optionally ``"selection"`` (what the kept best-validation weights minimise, when that is
+  not the loss itself), anything else the family wants to show;
 - ``serve(observations, goals, history, generator) -> dict[str, Tensor]``: raw inputs
   (B, obs_dim), (B, goal_dim), (B, history, obs_dim) -> the :class:`Prediction` fields, in
   env units. It is what ONNX export traces for the families that export.

@@ -4,7 +4,8 @@ Per step: ``loss, metrics = model.loss(batch)`` -> ``loss.backward()`` -> one fu
 step (``learning.train.optim``). Batches are slices of a per-epoch gathered permutation
 (one member) or of one bootstrap draw per member, as rows or as sequence windows
 (``learning.models.base.Batch``). Metrics are reduced once per epoch (one sync); the
-best-validation weights are kept; ``checkpoint``/``restore`` make training resumable
+best-validation weights are kept (lowest validation ``"selection"`` where the family reports
+one, else lowest validation loss); ``checkpoint``/``restore`` make training resumable
 bit for bit.
 """
 
@@ -115,6 +116,8 @@ class Trainer:
         self.epoch = 0  # epochs completed
         self.step = 0
         self.best_val_loss: float | None = None
+        self.best_selection: float | None = None
+        """The kept epoch's validation ``"selection"`` metric (the family's, else its loss)."""
         self.best_epoch = 0
         self.epochs_since_best = 0
         self.history: list[dict] = []
@@ -254,8 +257,10 @@ class Trainer:
         val_loss = val_metrics.get("loss")
         if val_loss is not None and not math.isfinite(val_loss):
             raise FloatingPointError(f"validation loss is {val_loss} at epoch {self.epoch}")
-        if val_loss is None or self.best_val_loss is None or val_loss < self.best_val_loss:
+        selection = val_metrics.get("selection", val_loss)
+        if selection is None or self.best_selection is None or selection < self.best_selection:
             self.best_val_loss, self.best_epoch, self.epochs_since_best = val_loss, self.epoch, 0
+            self.best_selection = selection
             for b, p in zip(self.best, self.params, strict=True):
                 b.copy_(p.detach())
         else:
@@ -295,6 +300,7 @@ class Trainer:
             "epoch": self.epoch,
             "step": self.step,
             "best_val_loss": self.best_val_loss,
+            "best_selection": self.best_selection,
             "best_epoch": self.best_epoch,
             "epochs_since_best": self.epochs_since_best,
             "history": self.history,
@@ -318,6 +324,7 @@ class Trainer:
             self.generator.set_state(tensors["rng"])
             self.epoch, self.step = int(state["epoch"]), int(state["step"])
             self.best_val_loss, self.best_epoch = state["best_val_loss"], int(state["best_epoch"])
+            self.best_selection = state.get("best_selection", self.best_val_loss)
             self.epochs_since_best = int(state["epochs_since_best"])
             self.history, self.notes = list(state["history"]), list(state["notes"])
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
