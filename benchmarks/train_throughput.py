@@ -28,7 +28,10 @@ transitions. Each runs with subnormal floats kept (torch's default: "before") an
 wall times and the engine's ratio to the naive loop with default settings (targets: >= 5x
 discrete, >= 3x continuous); the per-epoch overhead (wall time minus the gradient steps'
 time, over the epochs: data preparation, validation and bookkeeping); and per-epoch step
-throughput, whose slowest epoch should take at most 1.5x the first's time.
+throughput, whose slowest epoch should take at most 1.5x the first's time - as wall time
+(what a user waits; on a shared machine one epoch of tens of ms can lose its core to another
+process) and as this thread's CPU time per whole epoch (what subnormals would slow down; it
+leaves out the time the scheduler gave other processes).
 """
 
 from __future__ import annotations
@@ -309,17 +312,24 @@ def real_data(steps: int) -> None:
         torch.set_flush_denormal(True)
 
 
-def real_engine_run(demos: Demonstrations, steps: int) -> tuple[float, list[dict]]:
-    """(wall seconds of the whole train_bc call, its per-epoch history)."""
+def real_engine_run(demos: Demonstrations, steps: int) -> tuple[float, list[dict], list[float]]:
+    """(wall seconds of the whole train_bc call, its per-epoch history, CPU seconds per epoch).
+
+    The CPU seconds are this thread's (``time.thread_time``) between consecutive ``on_epoch``
+    calls: a whole epoch (steps, validation, bookkeeping) without the time the scheduler gave
+    other processes; the first entry is None (it would include the data preparation).
+    """
     config = TrainConfig(hidden_dims=REAL_HIDDEN, batch_size=BATCH, max_steps=steps)
+    marks: list[float] = []
     started = time.perf_counter()
-    result = train_bc(config, demos)
-    return time.perf_counter() - started, result.history
+    result = train_bc(config, demos, on_epoch=lambda *_: marks.append(time.thread_time()))
+    wall = time.perf_counter() - started
+    return wall, result.history, [b - a for a, b in pairwise(marks)]
 
 
-def report_real(kind: str, runs: dict[bool, tuple[float, tuple[float, list[dict]]]]) -> None:
+def report_real(kind: str, runs: dict[bool, tuple[float, tuple[float, list[dict], list[float]]]]) -> None:
     naive_default = runs[False][0]  # the textbook loop as a user runs it: torch's defaults
-    for flushed, (naive, (wall, history)) in runs.items():
+    for flushed, (naive, (wall, history, cpu)) in runs.items():
         label = "after (flushed)" if flushed else "before (kept)  "
         ratio = naive_default / wall
         verdict = f"target >= {TARGETS[kind]:.0f}x: {'met' if ratio >= TARGETS[kind] else 'NOT met'}"
@@ -337,6 +347,14 @@ def report_real(kind: str, runs: dict[bool, tuple[float, tuple[float, list[dict]
         print(f"      epoch step throughput: first {rates[0]:,.0f}, slowest {min(rates):,.0f}, last "
               f"{rates[-1]:,.0f} samples/s; slowest epoch {sag:.2f}x the first's time "
               f"(limit {SAG_LIMIT}x: {'met' if sag <= SAG_LIMIT else 'NOT met'})")
+        full = [(c, n) for c, n in zip(cpu, steps[1:], strict=True) if n == steps[0]]  # epochs 2.., full ones
+        if full:
+            per_step = [c / n for c, n in full]
+            cpu_sag = max(per_step) / per_step[0]
+            print(f"      epoch CPU time (thread time, whole epoch, epochs 2-{len(full) + 1}): first "
+                  f"{per_step[0] * 1e3:.2f} ms/step, slowest {max(per_step) * 1e3:.2f}, median "
+                  f"{sorted(per_step)[len(per_step) // 2] * 1e3:.2f}; slowest {cpu_sag:.2f}x the first "
+                  f"(limit {SAG_LIMIT}x: {'met' if cpu_sag <= SAG_LIMIT else 'NOT met'})")
 
 
 if __name__ == "__main__":

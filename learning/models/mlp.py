@@ -211,6 +211,8 @@ class MLPLoss(torch.autograd.Function):
     def forward(  # type: ignore[override]
         ctx: Any, model: MLPPolicy, x: Tensor, y: Tensor, masks: list[Tensor] | None, *params: Tensor
     ) -> tuple[Tensor, ...]:
+        # The metrics are non-differentiable: no zero gradients are made for them in backward.
+        ctx.set_materialize_grads(False)
         mlp, ops = model.mlp, model.mlp.cached_operands()
         cache: tuple[list[Tensor], list[Tensor]] = ([], [])
         z = mlp.forward(x, dropout_masks=masks, cache=cache, operands=ops)  # (E, B, out)
@@ -246,7 +248,10 @@ class MLPLoss(torch.autograd.Function):
         return loss, mean
 
     @staticmethod
-    def backward(ctx: Any, grad_loss: Tensor, *_: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+    def backward(ctx: Any, grad_loss: Tensor | None, *_: Tensor | None) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        if grad_loss is None:  # not materialised: nothing flowed into the loss
+            ctx.cache = ctx.grad = None
+            return (None,) * (4 + 2 * ctx.model.mlp.num_layers)
         mlp = ctx.model.mlp
         weights, biases, grad_x = mlp.backward(
             ctx.grad.mul_(grad_loss),
