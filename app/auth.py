@@ -11,6 +11,7 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app.db.models import ApiKeyRow
 from app.errors import Forbidden, Unauthorized
@@ -52,11 +53,16 @@ def create_key(session: Session, *, name: str | None, role: str) -> tuple[ApiKey
     return row, key
 
 
-def _identify(request: Request, key: str) -> tuple[str, str] | None:
-    """(role, name) of a key: a database key's own name, ``BCSERVE_API_KEYS[i]`` otherwise."""
+def _configured(request: Request, key: str) -> tuple[str, str] | None:
+    """(role, name) of a key from ``BCSERVE_API_KEYS``: named ``BCSERVE_API_KEYS[i]``."""
     for i, configured in enumerate(request.app.state.settings.parsed_api_keys()):
         if hmac.compare_digest(configured.key.encode(), key.encode()):
             return configured.role, f"BCSERVE_API_KEYS[{i}]"
+    return None
+
+
+def _stored(request: Request, key: str) -> tuple[str, str] | None:
+    """(role, name) of a key created through /v1/keys, read on every request (revocable)."""
     with request.app.state.read_sessionmaker() as session:
         row = session.scalar(select(ApiKeyRow).where(ApiKeyRow.key_sha256 == hash_key(key)))
         return (row.role, row.name or f"key {row.id}") if row else None
@@ -71,15 +77,18 @@ def auth_enabled(request: Request) -> bool:
     return request.app.state.auth_enabled
 
 
-def require_key(request: Request, _declared: BearerDep = None) -> None:
-    """Router dependency for /v1 and /v2: no-op without keys configured."""
+async def require_key(request: Request, _declared: BearerDep = None) -> None:
+    """Router dependency for /v1 and /v2: no-op without keys configured.
+
+    Async, so a request with no key to look up in the database (auth off, or a configured
+    key) takes no threadpool hop: on the predict path that hop cost more than the forward."""
     if not auth_enabled(request):
         return
     header = request.headers.get("authorization", "")
     scheme, _, key = header.partition(" ")
     if scheme.lower() != "bearer" or not key.strip():
         raise Unauthorized("send 'Authorization: Bearer <key>'")
-    identity = _identify(request, key.strip())
+    identity = _configured(request, key.strip()) or await run_in_threadpool(_stored, request, key.strip())
     if identity is None:
         raise Unauthorized("the API key is not valid")
     role, request.state.key_name = identity
