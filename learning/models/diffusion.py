@@ -40,7 +40,10 @@ MAX_HISTORY = 32
 TIME_FEATURES = 32
 """Sinusoidal features of the diffusion step fed to the denoiser."""
 CLIP = 5.0
-"""Predicted clean chunks are clipped to +-CLIP standardised units at every DDIM step."""
+"""Without action bounds, predicted clean chunks are clipped to +-CLIP standardised units at
+every DDIM step; with them, to the action box (Diffusion Policy clips to its [-1, 1]-scaled
+action range). A fixed +-5 std cut off InvertedPendulum-v5's corrective first actions,
+25-36 std out since the expert barely acts once the pole is upright."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +60,10 @@ class DiffusionConfig(FamilyConfig):
     """DDIM steps at predict time (at most diffusion_steps)."""
     num_samples: int = 4
     """Chunks drawn per observation at predict time; their spread is the uncertainty."""
-    execute_steps: int = 4
-    """Default receding horizon of evaluations: actions of a chunk executed before re-planning."""
+    execute_steps: int = 1
+    """Default receding horizon of evaluations: actions of a chunk executed before re-planning.
+    1 re-plans every step (Pendulum-v1: 1.01 normalised, 0.87 executing 4 open-loop); an
+    evaluation may choose more (Diffusion Policy executes 8 of 16)."""
     temporal_ensemble: float | None = None
     """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps."""
 
@@ -115,6 +120,10 @@ class DiffusionModel(PolicyModel):
             observation_mask=spec.observation_mask,
         )
         self.action_dim = self.normalizer.action_dim
+        low, high = spec.action.low, spec.action.high
+        bounded = low is not None and high is not None and all(map(math.isfinite, [*low, *high]))
+        self.box = (torch.tensor(low), torch.tensor(high)) if bounded else None
+        """The action box (act_dim,) x 2 in env units, or None."""
         self.register_buffer("alphas_cumprod", squared_cosine_alphas_cumprod(o.diffusion_steps))
         width = o.horizon * self.action_dim
         dims = [width + (o.history + 1) * self.normalizer.input_dim + TIME_FEATURES, *spec.hidden_dims]
@@ -133,24 +142,38 @@ class DiffusionModel(PolicyModel):
         return self.denoiser(x).view_as(noisy)
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        """DDPM denoising MSE on the padded standardised chunk (1, B, C, A) given (1, B, H+1, in)."""
+        """DDPM denoising MSE on the padded standardised chunk (1, B, C, A) given (1, B, H+1, in).
+
+        Validation batches draw their steps and noise from a fixed seed (the loss compares
+        across epochs) and also report ``"selection"``: the MSE of the DDIM-sampled first
+        action, what rollouts execute; the denoising loss at random noise levels is a poor
+        guide to which epoch samples best.
+        """
         window, actions, _ = window_batch(batch)  # padded chunks: every step is learnt
-        b, g = actions.shape[0], batch.generator
+        b = actions.shape[0]
+        g = batch.generator if batch.training else torch.Generator().manual_seed(0)
         t = torch.randint(self.diffusion_steps, (b,), generator=g)  # (B,)
         noise = torch.randn(actions.shape, generator=g)  # (B, C, A)
         abar = self.alphas_cumprod[t][:, None, None]  # (B, 1, 1)
         noisy = abar.sqrt() * actions + (1 - abar).sqrt() * noise
         mse = (self.denoise(noisy, t, window.flatten(1)) - actions).square().mean()
-        return mse, {"loss": mse.detach()}
+        if batch.training:
+            return mse, {"loss": mse.detach()}
+        sampled = self.sample(window.flatten(1), g)  # (B, C, A)
+        return mse, {"loss": mse, "selection": (sampled[:, 0] - actions[:, 0]).square().mean()}
 
     def sample(self, condition: Tensor, generator: torch.Generator | None) -> Tensor:
         """DDIM from (N, cond) flat normalised windows -> (N, C, A) standardised chunks."""
         n = condition.shape[0]
+        if self.box is None:
+            low, high = torch.full((self.action_dim,), -CLIP), torch.full((self.action_dim,), CLIP)
+        else:
+            low, high = (self.normalizer.standardize_actions(b.to(condition.dtype)) for b in self.box)
         x = torch.randn((n, self.chunk_size, self.action_dim), generator=generator)
         steps = torch.linspace(self.diffusion_steps - 1, 0, self.sampling_steps).round().long().tolist()
         for i, t in enumerate(steps):
             abar = self.alphas_cumprod[t]
-            x0 = self.denoise(x, torch.full((n,), t), condition).clamp(-CLIP, CLIP)
+            x0 = self.denoise(x, torch.full((n,), t), condition).clamp(low, high)
             if i + 1 == len(steps):
                 return x0
             abar_prev = self.alphas_cumprod[steps[i + 1]]
