@@ -49,6 +49,11 @@ if TYPE_CHECKING:
     from learning.train.config import TrainConfig
 
 
+LOSS_GRAD = torch.ones(())
+"""The gradient the training loop starts ``loss.backward`` with (a shared float32 1, never
+written): a hand-written backward may skip multiplying by it when it receives this tensor."""
+
+
 @dataclass(frozen=True)
 class FamilyConfig:
     """Base of the family configs: dict round trip with unknown keys refused."""

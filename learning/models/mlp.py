@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from learning.models.base import Batch, FamilyConfig, PolicyModel
+from learning.models.base import LOSS_GRAD, Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
 
 if TYPE_CHECKING:
@@ -218,17 +218,18 @@ class MLPLoss(torch.autograd.Function):
         z = mlp.forward(x, dropout_masks=masks, cache=cache, operands=ops)  # (E, B, out)
         members, batch, width = z.shape
         reg = model.train_config.action_reg_coef if model.train_config else 0.0
+        rows, all_rows, scale, all_rows_default = model.loss_constants(members, batch, width, z.dtype)
         if model.discrete:
             logp = torch.log_softmax(z, dim=-1)  # (E, B, K)
             nll = logp.gather(-1, y).sum().neg_()
-            accuracy = (z.argmax(dim=-1, keepdim=True) == y).sum() / (members * batch)
+            accuracy = (z.argmax(dim=-1, keepdim=True) == y).sum() / all_rows_default
             grad = logp.exp_().scatter_add_(-1, y, model.minus_ones(y, z.dtype))  # softmax - onehot
-            loss = nll / batch
+            loss = nll / rows
             if reg:
                 loss = loss + torch.dot(z.view(-1), z.view(-1)) * (reg / (width * batch))
                 grad.add_(z, alpha=2 * reg / width)
-            ctx.grad = grad.mul_(1.0 / batch)
-            mean = nll / (members * batch)
+            ctx.grad = grad.mul_(scale)
+            mean = nll / all_rows
             ctx.mark_non_differentiable(mean, accuracy)
             ctx.model, ctx.cache, ctx.masks = model, cache, masks
             return loss, mean, accuracy
@@ -236,13 +237,13 @@ class MLPLoss(torch.autograd.Function):
             s, ds_dz = model.normalizer.standardized(z)
             err = s - y  # (E, B, A)
             sse = torch.dot(err.view(-1), err.view(-1))
-            loss = sse / (batch * width)
+            loss = sse / rows
             if reg:
                 loss = loss + torch.dot(s.reshape(-1), s.reshape(-1)) * (reg / (batch * width))
                 err.add_(s, alpha=reg)
-            grad = err.mul_(2.0 / (batch * width))
+            grad = err.mul_(scale)
             ctx.grad = grad if ds_dz is None else grad.mul_(ds_dz)
-            mean = sse / (members * batch * width)
+            mean = sse / all_rows
         ctx.mark_non_differentiable(mean)
         ctx.model, ctx.cache, ctx.masks = model, cache, masks
         return loss, mean
@@ -254,7 +255,7 @@ class MLPLoss(torch.autograd.Function):
             return (None,) * (4 + 2 * ctx.model.mlp.num_layers)
         mlp = ctx.model.mlp
         weights, biases, grad_x = mlp.backward(
-            ctx.grad.mul_(grad_loss),
+            ctx.grad if grad_loss is LOSS_GRAD else ctx.grad.mul_(grad_loss),  # LOSS_GRAD is 1
             ctx.cache,
             ctx.masks,
             mlp.cached_operands(),
@@ -303,6 +304,7 @@ class MLPPolicy(PolicyModel):
         )
         self._params = [*self.mlp.weights, *self.mlp.biases]
         self._minus_ones: Tensor | None = None
+        self._constants: tuple[tuple[int, int, int, torch.dtype], tuple[Tensor, ...]] | None = None
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         if not batch.training:
@@ -338,6 +340,25 @@ class MLPPolicy(PolicyModel):
         if cached is None or cached.shape != like.shape or cached.dtype != dtype:
             self._minus_ones = cached = torch.full(like.shape, -1.0, dtype=dtype)
         return cached
+
+    def loss_constants(
+        self, members: int, batch: int, width: int, dtype: torch.dtype
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The loss's divisors and gradient scale as cached 0-dim tensors, built once per shape.
+
+        (rows, all rows, gradient scale, all rows in the default dtype): B, E*B, 1/B for
+        cross-entropy; B*A, E*B*A, 2/(B*A) for MSE. An op with a Python number makes a tensor
+        of it and converts it every call; with these the results are bit for bit the same.
+        """
+        key = (members, batch, width, dtype)
+        if self._constants is None or self._constants[0] != key:
+            n = batch if self.discrete else batch * width
+            grad_scale = 1.0 / n if self.discrete else 2.0 / n
+            values = [torch.tensor(float(v), dtype=dtype) for v in (n, members * n, grad_scale)]
+            values.append(torch.tensor(float(members * batch)))
+            self._constants = (key, tuple(values))
+        rows, all_rows, scale, all_rows_default = self._constants[1]
+        return rows, all_rows, scale, all_rows_default
 
     def head(self, z: Tensor) -> Tensor:
         """Raw MLP output (E, B, out) -> actions in env units (continuous) or logits (discrete)."""

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
-from learning.models.base import Batch, PolicyModel
+from learning.models.base import LOSS_GRAD, Batch, PolicyModel
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
 from learning.train.optim import FusedAdamW
@@ -109,7 +109,6 @@ class Trainer:
         self.names = [name for name, _ in named]
         self.params = [p for _, p in named]
         self.optimizer = FusedAdamW(self.params, lr=config.lr, weight_decay=config.weight_decay)
-        self._one = torch.ones(())
         # Action ids get a trailing axis so batches gather straight into (E, B, 1).
         self.train_targets = data.train_y[:, None] if model.discrete else data.train_y
         self.best = [p.detach().clone() for p in self.params]
@@ -152,7 +151,7 @@ class Trainer:
 
     def _train_step(self, batch: Batch) -> dict[str, Tensor]:
         loss, metrics = self.model.loss(batch)
-        loss.backward(self._one if loss.dtype == self._one.dtype else None)  # no ones_like per step
+        loss.backward(LOSS_GRAD if loss.dtype == LOSS_GRAD.dtype else None)  # no ones_like per step
         self.optimizer.step()
         return metrics
 
