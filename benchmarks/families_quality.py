@@ -16,7 +16,8 @@ Each family trains through ``learning.algos.bc.train_bc`` (the one training loop
 its default options and a budget of gradient steps (``FAMILIES``; ``mlp``: the standard
 preset's 100 epochs, as plain BC); every policy is evaluated on EVAL_EPISODES episodes on reset seeds
 disjoint from the demos', chunked families executing chunks by their stored default
-(``act``: temporal ensembling, ``diffusion``: receding horizon). Printed per row: mean +-
+(both re-plan every step), and once more with the execution of ``ALSO_EXECUTED``
+(``act te0.01``: ACT's temporal ensembling; ``diffusion x4``: 4 steps per chunk). Printed per row: mean +-
 std return, success rate (Reacher: final fingertip distance < 2 cm), normalised score
 (policy - random) / (demonstrator - random) and the training wall time.
 """
@@ -36,6 +37,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from learning.algos.bc import train_bc
+from learning.envs.chunk_execution import Execution
 from learning.envs.demonstrators import BimodalReacher, pausing_reacher
 from learning.envs.experts import get_expert
 from learning.envs.rollout import EvalResult, collect, evaluate, normalized_score, random_baseline
@@ -52,6 +54,12 @@ FAMILIES: dict[str, dict[str, Any]] = {
     "diffusion": {"policy_type": "diffusion", "max_steps": 5000},
 }
 """Config overrides per family: default options, a budget of gradient steps."""
+ALSO_EXECUTED: dict[str, tuple[str, Execution]] = {
+    "act": ("act te0.01", Execution(temporal_ensemble=0.01)),
+    "diffusion": ("diffusion x4", Execution(execute_steps=4)),
+}
+"""A second evaluation of the same trained chunked policy with another chunk execution
+(ACT's temporal ensembling at its paper's 0.01; Diffusion Policy's receding horizon of 4)."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +105,11 @@ def run_case(case: Case) -> list[Row]:
         actor = policy_actor(trained.policy, seed=EVAL_SEED)
         result = evaluate(actor, case.env_id, episodes=EVAL_EPISODES, seed=EVAL_SEED)
         rows.append(Row(case, family, result, seconds))
+        if family in ALSO_EXECUTED:
+            label, execution = ALSO_EXECUTED[family]
+            actor = policy_actor(trained.policy, execution=execution, seed=EVAL_SEED)
+            again = evaluate(actor, case.env_id, episodes=EVAL_EPISODES, seed=EVAL_SEED)
+            rows.append(Row(case, label, again))
         print(f"  {case.name:<9} {case.env_id:<20} {family:<10} trained in {seconds:5.1f} s", file=sys.stderr)
     return rows
 
