@@ -422,3 +422,8 @@ class TestFamilies:
         add_family("g", "gmm")
         r = client.post("/v1/predict", json={"policy": "g", "observation": OBS, "history": [OBS]})
         assert_problem(r, 422, "history")
+
+    def test_goal_for_a_policy_without_goals_is_refused(self, client, add_family):
+        add_family("n", "act", chunk_size=2, d_model=16)
+        r = client.post("/v1/predict", json={"policy": "n", "observation": OBS, "goal": [0.1]})
+        assert_problem(r, 422, "goal")

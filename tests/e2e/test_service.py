@@ -140,6 +140,27 @@ class TestRedisBroker:
             listed = {p.name: p for p in client.policies.list()}
         assert (listed["served"].latest_version, listed["served"].aliases) == (2, {})
 
+    def test_diffusion_trains_in_the_worker_evaluates_and_serves_chunks(self, redis_service):
+        dataset = collect(redis_service, "Pendulum-v1", episodes=2, seed=3)
+        config = {"policy_type": "diffusion", "hidden_dims": [32], "max_steps": 20, "horizon": 4}
+        job = train(redis_service, dataset.id, "chunks", **config)
+        assert job.status == "succeeded", job
+        result = evaluate(redis_service, "chunks", episodes=2, seed=5, max_steps=12)
+        assert len(result["returns"]) == 2 and np.isfinite(result["returns"]).all()
+        obs, past = [1.0, 0.0, 0.1], [[0.99, 0.1, 0.2]]  # default history: 1 past observation
+        with redis_service.http() as http:
+            assert http.get("/v1/policies/chunks/versions/1").json()["policy_type"] == "diffusion"
+            ask = {"policy": "chunks", "observations": [obs, obs], "history": [past, past], "seed": 9}
+            first, again = (http.post("/v1/predict", json=ask) for _ in range(2))
+            assert first.status_code == 200, first.text
+            body = first.json()
+            assert np.asarray(body["action_chunks"]).shape == (2, 4, 1)
+            assert body["actions"] == [chunk[0] for chunk in body["action_chunks"]]
+            assert body == again.json()  # same seed, same samples
+            assert len(body["uncertainty"]["std"]) == 2
+            wrong = http.post("/v1/predict", json={**ask, "history": [past * 2, past * 2]})
+            assert wrong.status_code == 422 and "history" in wrong.json()["detail"], wrong.text
+
     def test_bco_from_observations_only(self, redis_service):
         expert = collect(redis_service, "CartPole-v1", episodes=10, seed=50)
         with redis_service.client() as client:
