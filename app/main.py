@@ -16,7 +16,7 @@ from app.db.migrate import schema_problem
 from app.db.session import Transaction, make_engine, make_sessionmaker, reader
 from app.docs import install_docs
 from app.errors import install_handlers
-from app.observability import install_metrics
+from app.observability import install_metrics, mark_dead
 from app.openapi import V1_PROBLEMS, install_problem_schema, problems
 from app.queue import make_celery
 from app.services.artifacts import sweep_orphans
@@ -52,6 +52,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if not app.state.auth_enabled:
             log.warning("BCSERVE_API_KEYS is not set: no authentication, loopback only")
         yield
+        mark_dead()
         app.state.engine.dispose()
 
     app = FastAPI(

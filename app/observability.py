@@ -1,12 +1,13 @@
 """Prometheus metrics (prefix ``bcserve_``, base units, no id labels).
 
 HTTP requests and latency by route template (a plain ASGI middleware); predictions by
-policy and version; loaded policies; build info; and the job metrics that
-``app.job_metrics`` reads from the database at scrape time.
+policy and version (``/v1/predict`` and the OIP's infer); loaded policies; build info;
+and the job metrics that ``app.job_metrics`` reads from the database at scrape time.
 
 With several API processes (``bcserve api --processes N``) the counters and histograms go
 through prometheus_client's multiprocess files (``PROMETHEUS_MULTIPROC_DIR``, set by the
-CLI), so a scrape of any one process reports the sum over all of them.
+CLI), so a scrape of any one process reports the sum over all of them; so does the policy
+cache gauge (``livesum``: the live processes' caches).
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
     Counter,
+    Gauge,
     Histogram,
     generate_latest,
 )
 from prometheus_client.core import GaugeMetricFamily
-from prometheus_client.multiprocess import MultiProcessCollector
+from prometheus_client.multiprocess import MultiProcessCollector, mark_process_dead
 from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -103,7 +105,7 @@ class PredictMetrics:
 
 
 class ProcessCollector(Collector):
-    """Build info and the size of this process's policy cache, computed at scrape time."""
+    """Build info, computed at scrape time."""
 
     def __init__(self, app: FastAPI) -> None:
         self.app = app
@@ -114,10 +116,25 @@ class ProcessCollector(Collector):
                                  labels=list(self.build))
         info.add_metric(list(self.build.values()), 1)
         yield info
-        yield GaugeMetricFamily(
-            "bcserve_policy_cache_policies", "Policies loaded in this API process's cache",
-            value=len(self.app.state.policy_cache),
-        )
+
+
+def cache_gauge(registry: CollectorRegistry) -> Gauge:
+    """Policies loaded in the policy caches, set by each cache when it changes.
+
+    With several API processes the value is each live process's, summed (``livesum``): a
+    process that stops cleanly takes its value away (``mark_dead``), a SIGKILLed one's
+    value stays until the next ``bcserve api`` start clears the folder."""
+    return Gauge(
+        "bcserve_policy_cache_policies",
+        "Policies loaded in the API's policy caches (summed over the live API processes)",
+        multiprocess_mode="livesum", registry=registry,
+    )
+
+
+def mark_dead() -> None:
+    """This API process is stopping: its live gauges leave the multiprocess sums."""
+    if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        mark_process_dead(os.getpid())
 
 
 def install_metrics(app: FastAPI) -> None:
@@ -133,6 +150,9 @@ def install_metrics(app: FastAPI) -> None:
     )
     app.state.metrics_registry = registry
     app.state.predict_metrics = PredictMetrics(registry)
+    cached = cache_gauge(registry)
+    cached.set(len(app.state.policy_cache))
+    app.state.policy_cache.observer = cached.set
     scraped = registry
     if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):  # every process's values, summed from the files
         scraped = CollectorRegistry()

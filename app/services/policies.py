@@ -265,6 +265,8 @@ class PolicyCache:
         self.store, self.capacity = store, capacity
         self._items: OrderedDict[int, LoadedPolicy] = OrderedDict()
         self._lock = threading.Lock()
+        self.observer: Callable[[int], None] = lambda size: None
+        """Told the number of loaded policies whenever it changes (the metrics gauge)."""
 
     def get(self, version: PolicyVersion) -> LoadedPolicy:
         return self.get_by_id(version.id, lambda: version)
@@ -281,6 +283,7 @@ class PolicyCache:
             self._items[version.id] = policy
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)
+            self.observer(len(self._items))
         return policy
 
     def _load(self, version: PolicyVersion) -> LoadedPolicy:

@@ -49,13 +49,27 @@ def continuous_policy(ensemble_size: int) -> Policy:
     return train_bc(TrainConfig(hidden_dims=(32,), epochs=3, ensemble_size=ensemble_size), demos).policy
 
 
+def act_policy() -> Policy:
+    """A small ``act`` policy: chunks of 4 actions, one past observation, 2 steps executed."""
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(600, 5)).astype(np.float32)
+    actions = np.tanh(obs[:, :2]).astype(np.float32)
+    spec = ActionSpec("continuous", 2, None, [-1.0, -1.0], [1.0, 1.0])
+    demos = Demonstrations(obs, actions, np.repeat(np.arange(6), 100), action_spec=spec)
+    config = TrainConfig.from_dict({"policy_type": "act", "chunk_size": 4, "history": 1, "execute_steps": 2,
+                                    "hidden_dims": [16], "d_model": 16, "feedforward_dim": 32, "epochs": 2})
+    return train_bc(config, demos).policy
+
+
 def register(database_url: str, artifact_url: str, name: str, policy: Policy, *, lose_weights: bool = False):
     store = open_store(artifact_url)
     weights, config_json = policy.to_files()
     engine = make_engine(database_url)
+    family = policy.spec.policy_type
+    config = {} if family == "mlp" else {"policy_type": family, **policy.spec.options}  # as a train job's
     with make_sessionmaker(engine).begin() as session:
         add_policy_version(
-            session, policy_name=name, algorithm="bc", config={}, env_id=None,
+            session, policy_name=name, algorithm="bc", config=config, env_id=None,
             observation_dim=policy.spec.observation_dim, action=policy.spec.action.to_dict(),
             goal_dims=list(policy.spec.goal_dims), ensemble_size=policy.spec.ensemble_size, metrics={},
             weights_sha256="0" * 64 if lose_weights else store.put_bytes(weights),
@@ -111,7 +125,8 @@ class Server:
 
 @pytest.fixture(scope="session")
 def policies() -> dict[str, Policy]:
-    return {"cartpole": cartpole_policy(3), "single": cartpole_policy(1), "arm": continuous_policy(3)}
+    return {"cartpole": cartpole_policy(3), "single": cartpole_policy(1), "arm": continuous_policy(3),
+            "chunky": act_policy()}
 
 
 def make_server(directory: Path, policies: dict[str, Policy]) -> Server:
@@ -134,7 +149,8 @@ def make_server(directory: Path, policies: dict[str, Policy]) -> Server:
 
 @pytest.fixture(scope="session")
 def server(tmp_path_factory, policies) -> Iterator[Server]:
-    """An API process serving cartpole (v1: 3 members, v2: one), single, arm and lost (no weights)."""
+    """An API process serving cartpole (v1: 3 members, v2: one), single, arm, chunky (act) and
+    lost (no weights)."""
     served = make_server(tmp_path_factory.mktemp("client-api"), policies)
     served.start()
     try:

@@ -22,6 +22,7 @@ from bcserve_client import (
     Policy,
     PolicyVersion,
     Prediction,
+    RateLimited,
     RemotePolicy,
     ServerError,
     ServiceUnavailable,
@@ -169,6 +170,60 @@ def test_retries_until_a_briefly_down_server_is_back(tmp_path, policies):
         client.close()
 
 
+class Throttling:
+    """A tiny real ASGI app behind uvicorn: answers 429 (Retry-After: 0) ``refusals`` times,
+    then 200 with an empty policy list, and records every request it received."""
+
+    def __init__(self, refusals: int) -> None:
+        self.refusals, self.seen = refusals, []
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            return
+        self.seen.append(f"{scope['method']} {scope['path']}")
+        refuse = len(self.seen) <= self.refusals
+        body = (b'{"type":"about:blank","title":"Too Many Requests","status":429,"detail":"slow down"}'
+                if refuse else b"[]")
+        headers = [(b"content-type", b"application/problem+json" if refuse else b"application/json")]
+        await send({"type": "http.response.start", "status": 429 if refuse else 200,
+                    "headers": headers + ([(b"retry-after", b"0")] if refuse else [])})
+        await send({"type": "http.response.body", "body": body})
+
+
+@pytest.fixture
+def throttling():
+    import uvicorn
+
+    app = Throttling(refusals=2)
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
+        time.sleep(0.02)
+    yield app, f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    thread.join(10)
+
+
+class TestRateLimited:
+    def test_idempotent_call_waits_out_429_as_retry_after_says(self, throttling):
+        app, url = throttling
+        started = time.monotonic()
+        with Client(url, retries=3, backoff=30.0) as client:  # its own backoff would wait >= 15 s
+            assert client.policies.list() == []
+        assert app.seen == ["GET /v1/policies"] * 3 and time.monotonic() - started < 10
+
+    def test_write_is_not_retried_on_429(self, throttling):
+        app, url = throttling
+        with Client(url, retries=3, backoff=0.01) as client, pytest.raises(RateLimited) as caught:
+            client.datasets.collect("CartPole-v1", episodes=1)
+        assert caught.value.status == 429 and caught.value.detail == "slow down"
+        assert app.seen == ["POST /v1/datasets/collect"]
+
+
 class TestRemotePolicy:
     def test_balances_cartpole_in_a_gymnasium_loop(self, server):
         with server.client(READ) as client:
@@ -194,3 +249,22 @@ class TestRemotePolicy:
                 obs, *_ = envs.step(actions)
         envs.close()
         assert policy.requests == 20 and policy.last.version == 2  # no alias: the latest
+
+    def test_executes_the_chunks_of_an_act_policy(self, server, policies):
+        """chunky predicts 4 actions per call and executes 2 (its config) before asking again,
+        sending the last observation it saw as the history."""
+        act = policies["chunky"]
+        observations = np.random.default_rng(8).normal(size=(7, 5)).astype(np.float32)
+        with server.client(READ) as client:
+            policy = RemotePolicy(client, "chunky")
+            actions = [policy(obs) for obs in observations]
+            assert policy.requests == 4 and policy.history == 1 and policy.execute_steps == 2
+            policy.reset()
+            again = policy(observations[3])
+        for step, action in enumerate(actions):
+            asked = step - step % 2  # the step whose observation the chunk was predicted from
+            past = observations[max(asked - 1, 0)]
+            chunk = act.predict(observations[asked][None], history=past[None, None]).action_chunks[0]
+            np.testing.assert_allclose(action, chunk[step % 2], rtol=1e-5, atol=1e-6)
+        fresh = act.predict(observations[3][None], history=observations[3][None, None]).action_chunks[0]
+        np.testing.assert_allclose(again, fresh[0], rtol=1e-5, atol=1e-6)  # reset: no history, new chunk

@@ -166,3 +166,24 @@ def test_bad_tensors_are_400_with_the_reason(server, case):
     r = post(server, body, header_length)
     assert r.status_code == 400, (r.status_code, r.text)
     assert fragment.lower() in r.json()["error"].lower(), r.json()
+
+
+def test_infer_is_counted_like_v1_predict(server, triton_client):
+    """OIP calls show in the same prediction metrics as /v1/predict: by policy and version."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    def scrape() -> dict:
+        text = httpx.get(f"{server.url}/metrics").text
+        return {(s.name, tuple(sorted(s.labels.items()))): s.value
+                for family in text_string_to_metric_families(text) for s in family.samples}
+
+    labels = (("policy", "single"), ("version", "1"))
+    counted = [("bcserve_predictions_total", labels), ("bcserve_predicted_observations_total", labels),
+               ("bcserve_predict_duration_seconds_count", (("policy", "single"),))]
+    before = scrape()
+    obs = np.zeros((3, 4), np.float32)
+    infer(triton_client, "single", obs, binary=False)
+    infer(triton_client, "single", obs, binary=True, version="1")
+    after = scrape()
+    assert [after[k] - before.get(k, 0.0) for k in counted] == [2, 6, 2]
+    assert after[("bcserve_policy_cache_policies", ())] >= 1

@@ -99,9 +99,11 @@ def test_alias_moves_are_seen_by_every_process(tmp_path):
 
 
 def test_metrics_of_any_process_count_every_process(tmp_path):
+    from prometheus_client.mmap_dict import MmapedDict
     from prometheus_client.parser import text_string_to_metric_families
 
     url, api = start_api(tmp_path)
+    cached: set[float] = set()
     try:
         for _ in range(30):
             assert ask(url) == 2
@@ -112,5 +114,11 @@ def test_metrics_of_any_process_count_every_process(tmp_path):
             assert samples[("bcserve_predictions_total", (("policy", "multi"), ("version", "2")))] == 30
             assert samples[("bcserve_predict_duration_seconds_count", (("policy", "multi"),))] == 30
             assert any(name == "bcserve_build_info" for name, _ in samples)
+            cached.add(samples[("bcserve_policy_cache_policies", ())])
+        # every process keeps its own cache; any process reports the sum of them all
+        per_process = [value for path in (tmp_path / "var" / "prometheus").glob("gauge_livesum_*.db")
+                       for _, value, _, _ in MmapedDict.read_all_values_from_file(str(path))]
+        assert len(per_process) == 2 and set(per_process) <= {0.0, 1.0}, per_process
+        assert cached == {sum(per_process)} and sum(per_process) >= 1, (cached, per_process)
     finally:
         stop_api(api)
