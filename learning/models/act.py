@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -71,6 +71,11 @@ class ACTConfig(FamilyConfig):
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's
     0.01 averages chunks predicted up to chunk_size steps ago, which lags behind a fast
     feedback task (Pendulum-v1 0.60 normalised against 1.03 re-planning every step)."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "conservative": {"d_model": 16, "feedforward_dim": 32},
+        "aggressive": {"d_model": 64, "num_layers": 2, "num_heads": 4, "feedforward_dim": 128},
+    }
 
     def __post_init__(self) -> None:
         check_int("chunk_size", self.chunk_size, 1, MAX_CHUNK)

@@ -4,7 +4,8 @@ A family is a pair registered by its ``policy_type`` in :mod:`learning.models.re
 (as lerobot pairs ``configuration_X`` with ``modeling_X``):
 
 **Config** - a frozen dataclass subclassing :class:`FamilyConfig`, one field per family
-option with a default and a docstring. ``__post_init__`` validates with
+option with a default and a docstring, and ``PRESETS``, its sizes per training preset.
+``__post_init__`` validates with
 :mod:`learning.checks` (``ValueError("<field>: must be <allowed>, got <value>")``);
 ``from_dict`` refuses unknown keys and names the allowed ones. The options sit in the
 training config next to the common ones (``TrainConfig.options``) and in the artifact
@@ -57,6 +58,10 @@ written): a hand-written backward may skip multiplying by it when it receives th
 @dataclass(frozen=True)
 class FamilyConfig:
     """Base of the family configs: dict round trip with unknown keys refused."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+    """Option overrides per training preset (``conservative``, ``aggressive``); the field
+    defaults are the ``standard`` sizes. A request's own options win over them."""
 
     @classmethod
     def from_dict(cls, d: Any) -> Self:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -66,6 +66,11 @@ class DiffusionConfig(FamilyConfig):
     evaluation may choose more (Diffusion Policy executes 8 of 16)."""
     temporal_ensemble: float | None = None
     """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "conservative": {"sampling_steps": 5, "num_samples": 2},
+        "aggressive": {"horizon": 16, "sampling_steps": 16, "num_samples": 8},
+    }
 
     def __post_init__(self) -> None:
         check_int("horizon", self.horizon, 1, MAX_HORIZON)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor
@@ -46,6 +46,11 @@ class GMMConfig(FamilyConfig):
     weighted by its (detached) variance ** beta, so narrow components (actions that barely
     vary) do not drown the mean gradients of broad ones and hard samples are fitted rather
     than explained away by a wide component; 0 is the plain NLL."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "conservative": {"num_modes": 3},
+        "aggressive": {"num_modes": 8},
+    }
 
     def __post_init__(self) -> None:
         check_int("num_modes", self.num_modes, 1, MAX_MODES)

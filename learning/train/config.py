@@ -147,7 +147,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None = None, preset: str | None = None) -> TrainConfig:
-        """Start from `preset` (default `standard`) and apply the overrides in `d`."""
+        """Start from `preset` (default `standard`: common sizes, and the family's own from its
+        config's ``PRESETS``) and apply the overrides in `d`."""
         if preset is None:
             preset = "standard"
         if preset not in PRESETS:
@@ -160,7 +161,7 @@ class TrainConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"{unknown[0]}: unknown config key (allowed: {', '.join(sorted(names))})")
-        options = {k: d.pop(k) for k in set(d) - common}
+        options = family.config.PRESETS.get(preset, {}) | {k: d.pop(k) for k in set(d) - common}
         if "augmentation" in d:
             d["augmentation"] = Augmentation.from_dict(d["augmentation"], base.augmentation)
         return replace(base, **d, options=family.config.from_dict(options))

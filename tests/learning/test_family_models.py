@@ -8,7 +8,9 @@ from learning.models.act import ACTConfig, ACTModel
 from learning.models.base import Batch
 from learning.models.diffusion import DiffusionConfig, DiffusionModel
 from learning.models.gmm import GMMConfig, GMMModel
+from learning.models.mlp import MLPConfig
 from learning.serving.policy import PolicySpec
+from learning.train.config import TrainConfig
 
 OBS, ACT, B = 5, 2, 16
 
@@ -90,7 +92,8 @@ class TestDiffusion:
     def test_learns_to_denoise_and_samples_seeded_chunks(self):
         gen = torch.Generator().manual_seed(0)
         model = DiffusionModel(spec("diffusion", {"horizon": 4}), generator=gen)
-        window, chunk = torch.randn(1, B, 2, OBS, generator=gen), torch.randn(1, B, 4, ACT, generator=gen)
+        window = torch.randn(1, B, 2, OBS, generator=gen)
+        chunk = torch.rand(1, B, 4, ACT, generator=gen) * 1.6 - 0.8  # inside the box: sampling clips to it
         first, last = fit(model, Batch(window, chunk, generator=gen), steps=100)
         assert last < first
         obs, past = torch.randn(3, OBS), torch.randn(3, 1, OBS)
@@ -112,8 +115,20 @@ class TestDiffusion:
         (lambda: ACTConfig(chunk_size=4, execute_steps=5), "execute_steps"),
         (lambda: DiffusionConfig(sampling_steps=200, diffusion_steps=100), "sampling_steps"),
         (lambda: DiffusionConfig(history=-1), "history"),
+        (lambda: GMMConfig(nll_beta=2.0), "nll_beta"),
+        (lambda: ACTConfig(loss="huber"), "loss"),
     ],
 )
 def test_bad_options_name_the_field(make, field):
     with pytest.raises(ValueError, match=field):
         make()
+
+
+def test_presets_size_each_family_and_a_requests_options_win():
+    standard = TrainConfig.from_dict({"policy_type": "act"})
+    assert standard.family_options == ACTConfig()
+    big = TrainConfig.from_dict({"policy_type": "act", "num_layers": 3}, preset="aggressive")
+    options = big.family_options
+    assert (options.d_model, options.num_layers, big.hidden_dims) == (64, 3, (512, 512, 256))
+    assert TrainConfig.from_dict({"policy_type": "gmm"}, preset="conservative").family_options.num_modes == 3
+    assert TrainConfig.from_dict({}, preset="aggressive").family_options == MLPConfig()  # common sizes only
