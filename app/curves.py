@@ -5,11 +5,6 @@ from __future__ import annotations
 import io
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
 
 def _plot(ax: Any, metrics: dict[str, Any], name: str) -> None:
     """Train and validation series of one metric (``loss`` or ``accuracy``) per epoch."""
@@ -24,9 +19,13 @@ def _plot(ax: Any, metrics: dict[str, Any], name: str) -> None:
 
 def render_curves(metrics: dict[str, Any], title: str) -> bytes:
     """Train/validation loss per epoch, and accuracy beside it for discrete actions."""
+    # A Figure of its own, not pyplot's global state (requests run on several threads), imported
+    # on first use: matplotlib would add a second to every API start.
+    from matplotlib.figure import Figure
+
     has_accuracy = bool(metrics.get("val_accuracy") or metrics.get("train_accuracy"))
-    fig, axes = plt.subplots(1, 2 if has_accuracy else 1, figsize=(10 if has_accuracy else 6, 4),
-                             squeeze=False)
+    fig = Figure(figsize=(10 if has_accuracy else 6, 4))
+    axes = fig.subplots(1, 2 if has_accuracy else 1, squeeze=False)
     loss_ax = axes[0][0]
     _plot(loss_ax, metrics, "loss")
     if all(v > 0 for k in ("train_loss", "val_loss") for v in metrics.get(k) or []):
@@ -43,5 +42,4 @@ def render_curves(metrics: dict[str, Any], title: str) -> bytes:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
     return buf.getvalue()

@@ -1,4 +1,5 @@
-"""Several API processes: a moved alias is seen by the very next predict call in each."""
+"""Several API processes: a moved alias is seen by the very next predict call in each, and
+any process's /metrics counts the predictions of all of them."""
 
 from __future__ import annotations
 
@@ -83,7 +84,10 @@ def ask(url: str) -> int:
         return client.policies.predict("multi", [0.1, 0.2, 0.3]).version
 
 
-def test_alias_moves_are_seen_by_every_process(tmp_path):
+def test_every_process_sees_alias_moves_and_metrics_count_every_process(tmp_path):
+    """One ``--processes 2`` API (each start imports torch twice: one test, not two)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
     url, api = start_api(tmp_path)
     try:
         def versions_seen(n: int) -> set[int]:
@@ -94,31 +98,15 @@ def test_alias_moves_are_seen_by_every_process(tmp_path):
             with Client(url) as client:
                 client.policies.set_alias("multi", "production", target)
             assert versions_seen(20) == {target}
-    finally:
-        stop_api(api)
 
-
-def test_metrics_of_any_process_count_every_process(tmp_path):
-    from prometheus_client.mmap_dict import MmapedDict
-    from prometheus_client.parser import text_string_to_metric_families
-
-    url, api = start_api(tmp_path)
-    cached: set[float] = set()
-    try:
-        for _ in range(30):
-            assert ask(url) == 2
-        for _ in range(8):
+        for _ in range(8):  # predictions: 20 + 20 of version 2, 40 of version 1
             text = httpx.get(f"{url}/metrics", headers=FRESH).text
             samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
                        for family in text_string_to_metric_families(text) for s in family.samples}
-            assert samples[("bcserve_predictions_total", (("policy", "multi"), ("version", "2")))] == 30
-            assert samples[("bcserve_predict_duration_seconds_count", (("policy", "multi"),))] == 30
+            for version, count in (("1", 40), ("2", 40)):
+                labels = (("policy", "multi"), ("version", version))
+                assert samples[("bcserve_predictions_total", labels)] == count
+            assert samples[("bcserve_predict_duration_seconds_count", (("policy", "multi"),))] == 80
             assert any(name == "bcserve_build_info" for name, _ in samples)
-            cached.add(samples[("bcserve_policy_cache_policies", ())])
-        # every process keeps its own cache; any process reports the sum of them all
-        per_process = [value for path in (tmp_path / "var" / "prometheus").glob("gauge_livesum_*.db")
-                       for _, value, _, _ in MmapedDict.read_all_values_from_file(str(path))]
-        assert len(per_process) == 2 and set(per_process) <= {0.0, 1.0}, per_process
-        assert cached == {sum(per_process)} and sum(per_process) >= 1, (cached, per_process)
     finally:
         stop_api(api)

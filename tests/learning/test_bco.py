@@ -25,6 +25,11 @@ from learning.train.config import TrainConfig
 CARTPOLE = "CartPole-v1"
 PENDULUM = "Pendulum-v1"
 CONFIG = TrainConfig(hidden_dims=(64, 64), epochs=20, batch_size=256)
+
+
+def short_idm(config: TrainConfig) -> TrainConfig:
+    """An inverse model on a tenth of its step budget: for tests of the flow, not of quality."""
+    return replace(inverse_dynamics_config(config), max_steps=200)
 EXPERT_RETURN_MARK = 450.0
 """BCO from 10 expert episodes should nearly match the expert (500) on CartPole."""
 
@@ -136,8 +141,9 @@ class TestTrainBCO:
                 checkpoints.append(state.to_bytes())
 
         options = BcoOptions(exploration_episodes=10)
-        whole = train_bco(config, demos, CARTPOLE, options, on_epoch=keep_epoch_2)
-        resumed = train_bco(config, demos, CARTPOLE, options, resume=checkpoints[0])
+        idm = short_idm(config)
+        whole = train_bco(config, demos, CARTPOLE, options, on_epoch=keep_epoch_2, idm_config=idm)
+        resumed = train_bco(config, demos, CARTPOLE, options, resume=checkpoints[0], idm_config=idm)
 
         def without_speed(history):
             return [{k: v for k, v in epoch.items() if k != "samples_per_s"} for epoch in history]
@@ -149,15 +155,18 @@ class TestTrainBCO:
     def test_alpha_iterations_explore_with_the_policy(self, expert_demos):
         demos = observations_only(expert_demos)
         config = replace(CONFIG, epochs=5)
-        result = train_bco(config, demos, CARTPOLE, BcoOptions(exploration_episodes=4, iterations=2))
+        options = BcoOptions(exploration_episodes=4, iterations=2)
+        result = train_bco(config, demos, CARTPOLE, options, idm_config=short_idm(config))
         note = next(n for n in result.notes if n.startswith("bco:"))
         print("\n" + note)
         assert "2 x 4 episodes" in note
 
     def test_continuous_env(self):
         demos = collect(get_expert(PENDULUM), PENDULUM, episodes=2, seed=100)
+        config = replace(CONFIG, epochs=3)
         result = train_bco(
-            replace(CONFIG, epochs=3), observations_only(demos), PENDULUM, BcoOptions(exploration_episodes=3)
+            config, observations_only(demos), PENDULUM, BcoOptions(exploration_episodes=3),
+            idm_config=short_idm(config),
         )
         actions = result.policy.predict(demos.observations[:5]).actions
         assert actions.shape == (5, 1) and actions.dtype == np.float32
