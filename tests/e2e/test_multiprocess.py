@@ -86,9 +86,11 @@ def ask(url: str) -> int:
 
 def test_every_process_sees_alias_moves_and_metrics_count_every_process(tmp_path):
     """One ``--processes 2`` API (each start imports torch twice: one test, not two)."""
+    from prometheus_client.mmap_dict import MmapedDict
     from prometheus_client.parser import text_string_to_metric_families
 
     url, api = start_api(tmp_path)
+    cached: set[float] = set()
     try:
         def versions_seen(n: int) -> set[int]:
             return {ask(url) for _ in range(n)}
@@ -108,5 +110,11 @@ def test_every_process_sees_alias_moves_and_metrics_count_every_process(tmp_path
                 assert samples[("bcserve_predictions_total", labels)] == count
             assert samples[("bcserve_predict_duration_seconds_count", (("policy", "multi"),))] == 80
             assert any(name == "bcserve_build_info" for name, _ in samples)
+            cached.add(samples[("bcserve_policy_cache_policies", ())])
+        # every process keeps its own cache (of versions 1 and 2); any process reports the sum
+        per_process = [value for path in (tmp_path / "var" / "prometheus").glob("gauge_livesum_*.db")
+                       for _, value, _, _ in MmapedDict.read_all_values_from_file(str(path))]
+        assert len(per_process) == 2 and set(per_process) <= {0.0, 1.0, 2.0}, per_process
+        assert cached == {sum(per_process)} and sum(per_process) >= 2, (cached, per_process)
     finally:
         stop_api(api)
