@@ -117,6 +117,8 @@ class PolicyVersion:
     action: dict[str, Any]
     goal_dims: list[int]
     ensemble_size: int
+    policy_type: str = "mlp"
+    """The policy family: mlp, gmm, act or diffusion."""
     env_id: str | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
     evaluations: list[dict[str, Any]] = field(default_factory=list)

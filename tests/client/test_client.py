@@ -48,6 +48,7 @@ class TestTypedAnswers:
             assert [v.version for v in versions] == [1, 2]
             assert all(isinstance(v, PolicyVersion) for v in versions)
             assert versions[0].ensemble_size == 3 and versions[0].created_at.year >= 2024
+            assert versions[0].policy_type == "mlp"
             alias = client.policies.set_alias("cartpole", "staging", 1)
             assert (alias.alias, alias.version) == ("staging", 1)
             seen(lambda: "staging" in client.policies.get("cartpole").aliases)

@@ -92,7 +92,7 @@ export function policyPage() {
       h("td", {}, v.job_id ? link(`/ui/jobs/${v.job_id}`, h("code", {}, short(v.job_id))) : "—"),
       h("td", {}, v.dataset_id ? link(`/ui/datasets/${v.dataset_id}`, h("code", {}, short(v.dataset_id))) : "—"),
       h("td", {}, v.algorithm + (v.ensemble_size > 1 ? ` ×${v.ensemble_size}` : "")),
-      h("td", {}, (v.config || {}).policy_type || "mlp"),
+      h("td", {}, v.policy_type),
       h("td", { class: "num" }, num((v.metrics || {}).best_val_loss, 4)),
       h("td", {}, evaluationText(bestEvaluation(v))),
       h("td", { class: "notes" }, v.description ? h("div", {}, v.description) : h("span", { class: "muted" }, "—"), ...tagList(v.tags)),
