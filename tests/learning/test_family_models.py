@@ -96,7 +96,7 @@ class TestDiffusion:
         chunk = torch.rand(1, B, 4, ACT, generator=gen) * 1.6 - 0.8  # inside the box: sampling clips to it
         first, last = fit(model, Batch(window, chunk, generator=gen), steps=100)
         assert last < first
-        obs, past = torch.randn(3, OBS), torch.randn(3, 1, OBS)
+        obs, past = window[0, :3, 1], window[0, :3, :1]  # trained windows: samples inside the box
         with torch.no_grad():
             a, b = (model.serve(obs, None, past, torch.Generator().manual_seed(1)) for _ in range(2))
             c = model.serve(obs, None, past, torch.Generator().manual_seed(2))
