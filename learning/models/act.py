@@ -12,6 +12,10 @@ past the episode's end.
 With ``cvae`` a small MLP encodes (observations, demonstrated chunk) into a Gaussian
 latent during training (KL to N(0, I) weighted by ``kl_weight``, as in ACT); at predict
 time the latent is the prior's mean, 0.
+
+Uncertainty: an ``act`` policy is one deterministic member (``ensemble_size`` is refused for
+it), so its ``std`` is zeros, exactly as a single-member ``mlp``'s: it carries no estimate.
+Use ``gmm`` or an ``mlp`` ensemble where a spread is needed, ``diffusion`` for sample spread.
 """
 
 from __future__ import annotations
