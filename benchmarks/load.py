@@ -204,11 +204,14 @@ async def run_clients(url: str, clients: int, duration: float,
                       mix: dict[str, float]) -> Results:
     results = Results()
     routes, weights = list(mix), list(mix.values())
+    # Clients are made before the clock starts: each loads its TLS context (tens of ms of
+    # CPU), which inside the window made the /healthz reference look like 2-5 requests/s.
+    https = [httpx.AsyncClient(base_url=url, timeout=60) for _ in range(clients)]
     stop = time.monotonic() + duration
 
     async def client_loop(seed: int) -> None:
         rng = random.Random(seed)
-        async with httpx.AsyncClient(base_url=url, timeout=60) as http:
+        async with https[seed] as http:
             while time.monotonic() < stop:
                 route = rng.choices(routes, weights)[0]
                 start = time.perf_counter()
