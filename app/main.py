@@ -54,6 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         mark_dead()
         app.state.engine.dispose()
+        app.state.serving_engine.dispose()
 
     app = FastAPI(
         title="bcserve",
@@ -68,7 +69,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = make_engine(settings.database_url)
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
     app.state.read_sessionmaker = make_sessionmaker(reader(app.state.engine))  # GETs, key lookups
-    app.state.connect = reader(app.state.engine).connect  # Core connections for the predict hot path
+    # The predict hot path reads on the event loop from its own pool: request sessions that
+    # wait on SQLite's write lock (uploads under load) can exhaust the main pool, and a checkout
+    # waiting on the loop then stalled every request until the lock's busy timeout (503s).
+    app.state.serving_engine = make_engine(settings.database_url)
+    app.state.connect = reader(app.state.serving_engine).connect  # Core connections, reads only
     app.state.store = open_store(settings.artifact_url, data_dir=settings.data_dir)
     app.state.celery = make_celery(settings)
     app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)

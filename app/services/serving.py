@@ -6,6 +6,7 @@ import inspect
 from typing import Any
 
 import numpy as np
+from sqlalchemy.orm import Session
 
 from app.db.models import PolicyVersion
 from app.errors import InvalidInput
@@ -19,11 +20,11 @@ def served_policy(state: Any, name: str, version: int | str | None) -> tuple[int
     with state.connect() as conn:
         version_id, number = resolve_version(conn, name, version)
 
-    def row() -> PolicyVersion:
-        with state.read_sessionmaker() as session:
-            return session.get_one(PolicyVersion, version_id)
+        def row() -> PolicyVersion:  # a cache miss: the version's row, on the same connection
+            with Session(bind=conn) as session:
+                return session.get_one(PolicyVersion, version_id)
 
-    return number, state.policy_cache.get_by_id(version_id, row)
+        return number, state.policy_cache.get_by_id(version_id, row)
 
 
 def check_batch(state: Any, rows: int) -> None:
