@@ -106,7 +106,10 @@ class GMMModel(PolicyModel):
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """(beta-weighted) NLL of standardised actions (E, B, A) given inputs (E, B, in),
-        summed over members; ``"loss"`` is the plain NLL."""
+        summed over members; ``"loss"`` is the plain NLL. Validation also reports ``"selection"``,
+        the served action's (most likely component's mean) squared error: the NLL rewards
+        ever narrower components and bottomed out at epoch 17 of 140 on Pendulum-v1, whose
+        weights never swing up (normalised 0.23-0.93 over seeds 0-2)."""
         generator = batch.generator if batch.training else None
         log_w, means, log_std = self.mixture(batch.observations, generator)
         z = (batch.actions[:, :, None, :] - means) * torch.exp(-log_std)  # (E, B, K, A)
@@ -114,7 +117,12 @@ class GMMModel(PolicyModel):
         log_joint = log_w + log_normal.sum(dim=-1)  # (E, B, K)
         log_p = torch.logsumexp(log_joint, dim=-1)  # (E, B)
         nll = -log_p.mean(dim=1)  # (E,)
-        if not self.nll_beta or not batch.training:
+        if not batch.training:  # the kept weights are those whose served action is closest
+            e, b, _, a = means.shape
+            chosen = means.gather(2, log_w.argmax(dim=-1)[..., None, None].expand(e, b, 1, a))[:, :, 0]
+            selection = (chosen - batch.actions).square().mean()
+            return nll.sum(), {"loss": nll.detach().mean(), "selection": selection.detach()}
+        if not self.nll_beta:
             return nll.sum(), {"loss": nll.detach().mean()}
         # beta-NLL per component and dimension, in EM form: d(log p)/d(mean_k, log_std_k) is
         # r_k * d(log N_k), so the means and stds learn from sum_k sg(r_k var_k^beta) log N_k,

@@ -64,6 +64,16 @@ class TestGMM:
             a, b = (model.serve(obs, generator=torch.Generator().manual_seed(7))["actions"] for _ in range(2))
         assert torch.equal(a, b)
 
+    def test_validation_selects_on_the_served_actions_error(self):
+        gen = torch.Generator().manual_seed(1)
+        model = GMMModel(spec("gmm", {"num_modes": 3}), generator=gen)
+        obs, actions = torch.randn(B, OBS, generator=gen), torch.randn(B, ACT, generator=gen)
+        _, metrics = model.loss(Batch(model.normalizer.inputs(obs)[None], actions[None], training=False))
+        with torch.no_grad():
+            served = model.serve(obs)["actions"]
+        standardised = (served - model.normalizer.to_env(actions)) / model.normalizer.action_std
+        assert torch.allclose(metrics["selection"], standardised.square().mean())
+
 
 class TestACT:
     @pytest.mark.parametrize("cvae", [False, True])
