@@ -7,6 +7,7 @@ from typing import Any
 from celery import Celery
 
 from app.config import Settings
+from app.embedded_broker import install as install_embedded_broker
 
 QUEUE_OF_KIND = {"train": "train", "dagger": "train", "evaluate": "evaluate", "collect": "collect"}
 """Job kind -> the named queue its task goes to, so a short evaluation never waits behind a
@@ -52,6 +53,7 @@ def celery_config(settings: Settings) -> dict[str, Any]:
 
 
 def make_celery(settings: Settings) -> Celery:
+    install_embedded_broker()
     app = Celery("bcserve")
     app.conf.update(celery_config(settings))
     return app

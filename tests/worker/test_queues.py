@@ -33,3 +33,42 @@ def test_worker_takes_the_queues_it_is_given():
 def test_unknown_queues_are_refused(text):
     with pytest.raises(ValueError, match="--queues"):
         parse_queues(text)
+
+
+DECLARE_QUEUES = """
+import sys, time
+from pathlib import Path
+from app.config import Settings
+from app.queue import make_celery
+celery = make_celery(Settings(broker_url=sys.argv[1]))
+go = Path(sys.argv[2])
+deadline = time.monotonic() + 60
+while not go.exists() and time.monotonic() < deadline:
+    time.sleep(0.001)
+with celery.connection_for_write() as connection:
+    for i in range(30):
+        connection.default_channel.queue_declare(f"q{i}")
+"""
+
+
+def test_processes_creating_the_embedded_brokers_queues_at_once_all_succeed(tmp_path):
+    """A fresh broker.db: kombu's table and queue-row creation raced across processes
+    (an API and a worker starting together), and the losers died of IntegrityError."""
+    import subprocess
+    import sys
+    import time
+
+    from tests.e2e.conftest import ROOT
+
+    broker, go = f"sqla+sqlite:///{tmp_path / 'broker.db'}", tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, "-c", DECLARE_QUEUES, broker, str(go)], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for _ in range(6)]
+    try:
+        time.sleep(5)  # all of them imported and waiting at the start line
+        go.touch()
+        outputs = [proc.communicate(timeout=90)[0].decode(errors="replace") for proc in procs]
+    finally:
+        for proc in procs:
+            proc.kill()
+    failed = [out[-1500:] for proc, out in zip(procs, outputs, strict=True) if proc.returncode != 0]
+    assert not failed, failed
