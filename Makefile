@@ -41,7 +41,7 @@ $(CHROMIUM):
 browser: $(CHROMIUM)
 
 test: install-dev services browser
-	$(PY) -m pytest
+	$(PY) -m pytest --durations=25
 
 lint: install-dev
 	$(VENV)/bin/ruff check learning app worker tests benchmarks client
