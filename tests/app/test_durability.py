@@ -27,8 +27,10 @@ from tests.conftest import make_database
 from tests.helpers import assert_problem, register_version
 from tests.live import committing_app, serve
 
-N = 100
-"""Writes per route: each one read back before the next."""
+N = 25
+"""Writes per route: each one read back before the next. The ten routes write at once, so
+250 interleaved writes per database; a route that answers before its commit is caught on
+most of its writes, so more of them only repeat the check (100 took 76 s of CI's 879 s)."""
 
 
 def npz(i: int) -> bytes:
