@@ -12,6 +12,9 @@ Two backends share one interface (:class:`ArtifactStore`):
 Readers that need a file on disk (numpy/h5py parsing, file downloads) call
 :meth:`ArtifactStore.local_path`: the stored file itself for the local store, a copy in a
 bounded local cache for S3.
+
+Removal (:meth:`ArtifactStore.remove_unless`) sets an artifact aside before it asks whether
+a row still needs it, so an upload that deduplicates onto it at that moment cannot lose it.
 """
 
 from __future__ import annotations
@@ -19,7 +22,9 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from collections.abc import Iterable, Iterator
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 from urllib.parse import urlparse
@@ -66,10 +71,11 @@ class ArtifactStore:
         os.close(fd)
         return Path(name)
 
-    def put_file(self, staged: Path, sha256: str | None = None) -> str:
+    def put_file(self, staged: Path, sha256: str | None = None, *, keep: bool = False) -> str:
         """Move a staged file into the store (hashing it unless ``sha256`` is given).
 
-        On success the staged file is gone; on failure it is left for the caller."""
+        On success the staged file is gone, unless ``keep`` (the caller then removes it);
+        on failure it is left for the caller."""
         raise NotImplementedError
 
     def put_bytes(self, data: bytes) -> str:
@@ -117,6 +123,56 @@ class ArtifactStore:
     def delete(self, sha256: str) -> None:
         raise NotImplementedError
 
+    def remove_unless(self, sha256: str, needed: Callable[[], bool]) -> bool:
+        """Remove an artifact unless ``needed()`` (a query: does a row name it?); True if removed.
+
+        An upload or a collection may deduplicate onto the artifact meanwhile, committing its
+        row after storing. So the artifact is set aside first and ``needed`` asked after
+        that: a row committed before the question keeps the artifact (it is put back), and
+        one committed after it finds the artifact gone when it checks after its commit and
+        stores it again (``app.services.datasets.restore_removed``)."""
+        token = self._set_aside(sha256)
+        if token is None:
+            return False
+        if needed():
+            self._put_back(sha256, token)
+            return False
+        self._discard(token)
+        return True
+
+    def settle_set_aside(self, needed: Callable[[str], bool], before: float) -> int:
+        """Finish removals a killed process left half done (set aside before ``before``):
+        put back what ``needed(sha256)``, discard the rest; returns how many were settled."""
+        settled = 0
+        for token in list(self._set_aside_tokens()):
+            sha256, set_at_ns = token.split(".")[:2]
+            if int(set_at_ns) >= before * 1e9:
+                continue  # a removal in progress in another process
+            if needed(sha256):
+                self._put_back(sha256, token)
+            else:
+                self._discard(token)
+            settled += 1
+        return settled
+
+    @staticmethod
+    def _aside_name(sha256: str) -> str:
+        """``<sha256>.<set-aside time, ns>.<unique>``: unique per removal, dated for the sweep."""
+        return f"{check_sha256(sha256)}.{time.time_ns()}.{uuid.uuid4().hex}"
+
+    def _set_aside(self, sha256: str) -> str | None:
+        """Move the artifact out of reach under a fresh token; None if there is none."""
+        raise NotImplementedError
+
+    def _put_back(self, sha256: str, token: str) -> None:
+        raise NotImplementedError
+
+    def _discard(self, token: str) -> None:
+        raise NotImplementedError
+
+    def _set_aside_tokens(self) -> Iterator[str]:
+        raise NotImplementedError
+
     def check(self) -> None:
         """Raise if the store cannot be reached or written (used by /readyz)."""
         raise NotImplementedError
@@ -153,6 +209,7 @@ class LocalArtifactStore(ArtifactStore):
         self.root = Path(root)
         self.tmp_dir = self.root / "tmp"
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        self.aside_dir = self.root / "aside"
 
     def _path(self, sha256: str) -> Path:
         return self.root / shard(sha256)
@@ -172,23 +229,52 @@ class LocalArtifactStore(ArtifactStore):
             raise ArtifactNotFound(sha256)
         return path
 
-    def put_file(self, staged: Path, sha256: str | None = None) -> str:
+    def put_file(self, staged: Path, sha256: str | None = None, *, keep: bool = False) -> str:
         staged = Path(staged)
         if sha256 is None:
             sha256 = hash_file(staged)
         final = self._path(sha256)
         if final.exists():
-            staged.unlink(missing_ok=True)
+            if not keep:
+                staged.unlink(missing_ok=True)
             os.utime(final)  # in use again: not an old orphan for the sweep (app.services.artifacts)
             return sha256
         final.parent.mkdir(parents=True, exist_ok=True)
         with staged.open("rb") as f:
             os.fsync(f.fileno())
-        os.replace(staged, final)
+        if not keep:
+            os.replace(staged, final)
+            return sha256
+        try:
+            os.link(staged, final)  # the same bytes under both names, no copy
+        except FileExistsError:  # stored by another process meanwhile
+            os.utime(final)
         return sha256
 
     def delete(self, sha256: str) -> None:
         self._path(sha256).unlink(missing_ok=True)
+
+    def _set_aside(self, sha256: str) -> str | None:
+        self.aside_dir.mkdir(exist_ok=True)
+        token = self._aside_name(sha256)
+        try:
+            os.replace(self._path(sha256), self.aside_dir / token)
+        except FileNotFoundError:
+            return None
+        return token
+
+    def _put_back(self, sha256: str, token: str) -> None:
+        try:
+            os.replace(self.aside_dir / token, self._path(sha256))  # same bytes if stored again
+        except FileNotFoundError:  # settled by a sweep meanwhile
+            pass
+
+    def _discard(self, token: str) -> None:
+        (self.aside_dir / token).unlink(missing_ok=True)
+
+    def _set_aside_tokens(self) -> Iterator[str]:
+        if self.aside_dir.is_dir():
+            yield from (p.name for p in self.aside_dir.iterdir())
 
     def check(self) -> None:
         self._check_staging()

@@ -175,7 +175,7 @@ class S3ArtifactStore(ArtifactStore):
 
     # --- writing ------------------------------------------------------------------------
 
-    def put_file(self, staged: Path, sha256: str | None = None) -> str:
+    def put_file(self, staged: Path, sha256: str | None = None, *, keep: bool = False) -> str:
         staged = Path(staged)
         if sha256 is None:
             sha256 = hash_file(staged)
@@ -186,7 +186,8 @@ class S3ArtifactStore(ArtifactStore):
                 self.key(sha256),
                 ExtraArgs={"ContentType": "application/octet-stream", "Metadata": {"sha256": sha256}},
             )
-        staged.unlink(missing_ok=True)
+        if not keep:
+            staged.unlink(missing_ok=True)
         return sha256
 
     # --- reading ------------------------------------------------------------------------
@@ -284,6 +285,39 @@ class S3ArtifactStore(ArtifactStore):
         check_sha256(sha256)
         self._client().delete_object(Bucket=self.bucket, Key=self.key(sha256))
         self._cache_path(sha256).unlink(missing_ok=True)
+
+    def _aside_key(self, token: str) -> str:
+        return f"{self.prefix}/aside/{token}" if self.prefix else f"aside/{token}"
+
+    def _set_aside(self, sha256: str) -> str | None:
+        token, client = self._aside_name(sha256), self._client()
+        source = {"Bucket": self.bucket, "Key": self.key(sha256)}
+        try:
+            client.copy_object(Bucket=self.bucket, Key=self._aside_key(token), CopySource=source)
+        except Exception as exc:
+            if _not_found(exc):
+                return None
+            raise
+        self.delete(sha256)
+        return token
+
+    def _put_back(self, sha256: str, token: str) -> None:
+        source = {"Bucket": self.bucket, "Key": self._aside_key(token)}
+        try:
+            self._client().copy_object(Bucket=self.bucket, Key=self.key(sha256), CopySource=source)
+        except Exception as exc:
+            if not _not_found(exc):  # else settled by a sweep meanwhile
+                raise
+        self._discard(token)
+
+    def _discard(self, token: str) -> None:
+        self._client().delete_object(Bucket=self.bucket, Key=self._aside_key(token))
+
+    def _set_aside_tokens(self) -> Iterator[str]:
+        paginator = self._client().get_paginator("list_objects_v2")
+        prefix = self._aside_key("")
+        for page in paginator.paginate(Bucket=self.bucket, Prefix=prefix):
+            yield from (obj["Key"][len(prefix) :] for obj in page.get("Contents", []))
 
     def check(self) -> None:
         try:

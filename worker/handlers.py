@@ -10,7 +10,14 @@ from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, PolicyVersion
 from app.schemas.job_params import CollectJobParams, EvaluateJobParams, TrainJobParams
-from app.services.datasets import add_dataset, get_dataset, load_demonstrations, store_arrays, twin_of
+from app.services.datasets import (
+    add_dataset,
+    get_dataset,
+    load_demonstrations,
+    restore_removed,
+    store_arrays,
+    twin_of,
+)
 from app.services.policies import (
     add_evaluation,
     add_trained_version,
@@ -224,4 +231,6 @@ def collect_demos(ctx: JobContext) -> dict[str, Any]:
         )
         return {"dataset_id": dataset.id, "mean_return": (dataset.episode_return or {}).get("mean")}
 
-    return ctx.finish(add_collected)
+    result = ctx.finish(add_collected)
+    restore_removed(ctx.store, demos, sha)  # a twin deleted meanwhile took the shared file
+    return result

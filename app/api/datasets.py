@@ -94,12 +94,16 @@ def _create(
     fmt: str,
 ) -> Dataset:
     """The twin check reads on its own connection, so the write transaction (``session``)
-    starts only when the row is inserted, after the artifacts are stored."""
+    starts only when the row is inserted, after the artifacts are stored. Committed here, so
+    that files a concurrent deletion of the twin removed are stored again before the 201."""
     with request.app.state.read_sessionmaker() as reads:
         twin = service.twin_of(reads, upload.sha256)
-    return service.create_dataset(
+    dataset = service.create_dataset(
         session=session, store=store, upload=upload, demos=demos, fmt=fmt, twin=twin
     )
+    session.commit()
+    service.restore_removed(store, demos, dataset.arrays_sha256, upload)
+    return dataset
 
 
 @router.post(

@@ -1,10 +1,12 @@
 """Sweeping what a killed process left behind: staged temp files and unreferenced artifacts.
 
 An upload stages its bytes, stores its artifacts, then commits its row; a process killed in
-between leaves a temp file or an artifact no row names. The API sweeps both at start. Only
-what was last written more than ``older_than_s`` ago is a candidate, so the files of uploads
-and jobs still in progress in other processes (written moments ago) are never touched; a
-local artifact that an upload deduplicates onto is touched, so it counts as new again.
+between leaves a temp file or an artifact no row names, and one killed while removing an
+artifact leaves it set aside (``ArtifactStore.remove_unless``). The API sweeps all three at
+start. Only what was last written more than ``older_than_s`` ago is a candidate, so the files
+of uploads and jobs still in progress in other processes (written moments ago) are never
+touched; a local artifact that an upload deduplicates onto is touched, so it counts as new
+again, and removal itself asks the database again after setting the artifact aside.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ log = logging.getLogger(__name__)
 class Swept:
     temp_files: int
     artifacts: int
+    set_aside: int = 0
 
 
 def referenced_artifacts(session: Session) -> set[str]:
@@ -39,6 +42,22 @@ def referenced_artifacts(session: Session) -> set[str]:
     return refs
 
 
+def is_referenced(session: Session, sha256: str) -> bool:
+    """Whether any row names the artifact (a fresh query: what is committed now)."""
+    for table in Base.metadata.sorted_tables:
+        for column in table.columns:
+            if column.name.endswith("sha256") and session.scalar(
+                select(column).where(column == sha256).limit(1)
+            ):
+                return True
+    return False
+
+
+def remove_unreferenced(session: Session, store: ArtifactStore, sha256: str) -> bool:
+    """Remove an artifact that no row names, safe against a row committed meanwhile."""
+    return store.remove_unless(sha256, lambda: is_referenced(session, sha256))
+
+
 def sweep_orphans(
     *, session: Session, store: ArtifactStore, older_than_s: float, limit: int = 100_000
 ) -> Swept:
@@ -48,8 +67,11 @@ def sweep_orphans(
     temp_files = store.remove_temp_files_older_than(before)
     candidates = list(islice(store.artifacts_older_than(before), limit))
     orphans = set(candidates) - referenced_artifacts(session) if candidates else set()
-    for sha256 in orphans:
-        store.delete(sha256)
-    if temp_files or orphans:
-        log.info("swept %d temp file(s) and %d unreferenced artifact(s)", temp_files, len(orphans))
-    return Swept(temp_files=temp_files, artifacts=len(orphans))
+    removed = sum(remove_unreferenced(session, store, sha256) for sha256 in orphans)
+    settled = store.settle_set_aside(lambda sha256: is_referenced(session, sha256), before)
+    if temp_files or removed or settled:
+        log.info(
+            "swept %d temp file(s) and %d unreferenced artifact(s); settled %d set-aside artifact(s)",
+            temp_files, removed, settled,
+        )
+    return Swept(temp_files=temp_files, artifacts=removed, set_aside=settled)

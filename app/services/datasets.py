@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, Job, PolicyVersion
 from app.errors import InvalidInput, NotFound
+from app.services.artifacts import remove_unreferenced
 from app.storage import ArtifactStore
 from learning.data import loading, quality
 from learning.data.demonstrations import ActionSpec, Demonstrations
@@ -80,7 +81,7 @@ def create_dataset(
     except DataError as exc:
         raise _invalid(exc) from None
     arrays_sha, _ = store_arrays(store, demos)
-    store.put_file(upload.path, upload.sha256)
+    store.put_file(upload.path, upload.sha256, keep=True)  # kept for restore_removed
     return add_dataset(
         session=session,
         demos=demos,
@@ -140,6 +141,21 @@ def add_dataset(
     return dataset
 
 
+def restore_removed(
+    store: ArtifactStore, demos: Demonstrations, arrays_sha256: str, upload: Upload | None = None
+) -> None:
+    """After the row's commit: store again what a removal running meanwhile took.
+
+    An upload or collection with the same content as another dataset shares its files; a
+    deletion of that dataset between our storing and our commit removes them
+    (``ArtifactStore.remove_unless`` explains why checking after the commit is enough)."""
+    if not store.exists(arrays_sha256):
+        stored, _ = store_arrays(store, demos)
+        assert stored == arrays_sha256, "canonical arrays are written deterministically"
+    if upload is not None and not store.exists(upload.sha256):
+        store.put_file(upload.path, upload.sha256, keep=True)
+
+
 def load_demonstrations(store: ArtifactStore, dataset: Dataset) -> Demonstrations:
     """The canonical arrays of a dataset, with the action spec stored at upload."""
     demos, _ = loading.load_demonstrations(store.local_path(dataset.arrays_sha256))
@@ -156,7 +172,8 @@ def get_dataset(session: Session, dataset_id: str) -> Dataset:
 def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -> dict:
     """Delete the row; keep the files while a policy version or another dataset needs them.
 
-    The deletion is committed before any file goes: a failed commit leaves row and files."""
+    The deletion is committed before any file goes: a failed commit leaves row and files.
+    An upload of the same content committing meanwhile keeps them too (``restore_removed``)."""
     dataset = get_dataset(session, dataset_id)
     trained_on = session.scalar(select(func.count()).where(PolicyVersion.dataset_id == dataset_id))
     active = session.scalars(
@@ -172,16 +189,19 @@ def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -
     )
     session.commit()
     if trained_on or training_now:
-        detail = (
+        kept, detail = True, (
             f"dataset deleted; its files are kept because {trained_on} policy "
             f"version(s) were trained on it and {training_now} training job(s) are using it, "
             "and versions must stay reproducible"
         )
-    elif shared:
-        detail = "dataset deleted; its files are kept because another dataset has the same content"
     else:
-        store.delete(dataset.sha256)
-        store.delete(dataset.arrays_sha256)
-        detail = "dataset and its files deleted"
-    kept = bool(trained_on or training_now or shared)
+        # Each file is set aside, then asked for again: a twin may commit meanwhile.
+        removed = [] if shared else [
+            remove_unreferenced(session, store, sha) for sha in (dataset.sha256, dataset.arrays_sha256)
+        ]
+        kept = not removed or not all(removed)
+        detail = (
+            "dataset deleted; its files are kept because another dataset has the same content"
+            if kept else "dataset and its files deleted"
+        )
     return {"id": dataset_id, "deleted": True, "artifact_kept": kept, "detail": detail}

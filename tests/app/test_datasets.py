@@ -310,6 +310,38 @@ def test_delete_keeps_files_a_queued_training_job_needs(client):
     assert client.app.state.store.exists(created["sha256"])
 
 
+def test_a_twin_committed_after_its_twin_was_deleted_stores_the_files_again(client):
+    """The race of an upload with the deletion of a dataset of the same content, in the
+    order that lost files: the upload deduplicates onto the stored files, the deletion sees
+    no twin row and removes them, then the upload commits. Its check after the commit
+    (``restore_removed``, what the route and the collect job run) stores them again."""
+    from app.services import datasets as service
+
+    content = npz_bytes(**discrete_arrays())
+    first = upload(client, content).json()
+    store = client.app.state.store
+    staged = store.temp_file()
+    staged.write_bytes(content)
+    twin = service.Upload(staged, first["sha256"], len(content), "twin", None, None)
+    demos, fmt = service.parse_upload(twin)
+    arrays_sha, _ = service.store_arrays(store, demos)
+    store.put_file(staged, twin.sha256, keep=True)
+    with client.app.state.sessionmaker() as session:  # both deduplicated onto the first's files
+        assert arrays_sha == service.get_dataset(session, first["id"]).arrays_sha256
+
+    assert client.delete(f"/v1/datasets/{first['id']}").json()["detail"] == "dataset and its files deleted"
+    assert not store.exists(first["sha256"]) and not store.exists(arrays_sha)
+    with client.app.state.sessionmaker.begin() as session:
+        row = service.add_dataset(
+            session=session, demos=demos, name="twin", env_id=None, fmt=fmt, goal_dims=[],
+            sha256=twin.sha256, size_bytes=twin.size, arrays_sha256=arrays_sha, twin=None,
+        )
+    service.restore_removed(store, demos, arrays_sha, twin)
+    staged.unlink()
+    assert client.get(f"/v1/datasets/{row.id}/download").content == content
+    assert service.load_demonstrations(store, row).observations.shape == demos.observations.shape
+
+
 def test_upload_stores_its_artifacts_without_waiting_for_the_sqlite_write_lock(tmp_path):
     """SQLite has one write lock: an upload waits for it only to insert its row, never while
     it stores its artifacts (32 clients uploading at once timed out on the lock when it did)."""
@@ -335,7 +367,8 @@ def test_upload_stores_its_artifacts_without_waiting_for_the_sqlite_write_lock(t
         sending.start()
         try:
             deadline = time.monotonic() + 20  # under the 30 s busy timeout
-            while app.state.store.total_bytes() == 0 or any(app.state.store.tmp_dir.iterdir()):
+            stored = lambda: list(app.state.store.artifacts_older_than(time.time() + 60))  # noqa: E731
+            while len(stored()) < 2:  # the upload's bytes and its canonical arrays
                 assert time.monotonic() < deadline, "the upload did not store its artifacts while locked out"
                 time.sleep(0.05)
             time.sleep(0.2)

@@ -9,6 +9,7 @@ import hashlib
 import logging
 import socket
 import threading
+import time
 import uuid
 
 import pytest
@@ -153,6 +154,47 @@ class TestBothStores:
             store.local_path(digest)
         store.delete(digest)  # deleting what is gone is not an error
         assert store.total_bytes() == 0
+
+    def test_put_file_can_keep_the_staged_file(self, store):
+        for _ in range(2):  # stored, then deduplicated
+            staged = store.temp_file()
+            staged.write_bytes(DATA)
+            assert store.put_file(staged, keep=True) == sha(DATA)
+            assert staged.read_bytes() == DATA
+            staged.unlink()
+        assert store.read_bytes(sha(DATA)) == DATA
+
+    def test_remove_unless_needed(self, store):
+        digest = store.put_bytes(DATA)
+        assert not store.remove_unless(digest, lambda: True)
+        assert store.read_bytes(digest) == DATA
+        assert store.remove_unless(digest, lambda: False)
+        assert not store.exists(digest)
+        assert not store.remove_unless(digest, lambda: False)  # nothing to remove
+        assert store.total_bytes() == 0
+
+    def test_bytes_stored_again_while_a_removal_asks_are_kept(self, store):
+        """While ``needed`` runs the artifact is out of reach: an upload of the same bytes
+        stores them anew, and the set-aside copy put back over them holds the same bytes."""
+        digest = store.put_bytes(DATA)
+
+        def needed() -> bool:
+            assert not store.exists(digest)
+            assert store.put_bytes(DATA) == digest
+            return True  # that upload's row committed before the question
+
+        assert not store.remove_unless(digest, needed)
+        assert store.read_bytes(digest) == DATA
+
+    def test_a_removal_killed_half_way_is_settled_by_the_sweep(self, store):
+        kept, gone = store.put_bytes(b"kept"), store.put_bytes(b"gone")
+        for digest in (kept, gone):
+            assert store._set_aside(digest) is not None  # the process dies here
+        assert not store.exists(kept) and not store.exists(gone)
+        assert store.settle_set_aside(lambda s: True, before=time.time() - 60) == 0  # in progress
+        assert store.settle_set_aside(lambda s: s == kept, before=time.time() + 1) == 2
+        assert store.read_bytes(kept) == b"kept" and not store.exists(gone)
+        assert store.settle_set_aside(lambda s: True, before=time.time() + 1) == 0
 
     def test_missing_and_malformed_names(self, store):
         assert not store.exists("0" * 64)
