@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from functools import cache
 
 from fastapi import APIRouter, Depends, FastAPI
 
@@ -25,6 +26,24 @@ from app.storage import open_store
 from learning.runtime import configure_torch
 
 log = logging.getLogger("bcserve")
+
+
+@cache
+def v1_router() -> APIRouter:
+    """The /v1 routes, built once per process: including a router without a prefix builds
+    every route's dependency tree to check its path, and the result is kept in the router
+    (a second app, e.g. each API test's, no longer pays for it)."""
+    # Routes are matched in order, each a regex: the inference routes come first, so a predict
+    # call is matched at once instead of after every other route (a third of its time).
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)], responses=problems(*V1_PROBLEMS))
+    v1.include_router(predict.router)
+    v1.include_router(evaluations.router)  # before datasets: /datasets/collect
+    v1.include_router(datasets.router)
+    v1.include_router(jobs.router)
+    v1.include_router(training.router)
+    v1.include_router(policies.router)
+    v1.include_router(keys.router)
+    return v1
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -79,17 +98,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)
 
     install_handlers(app)
-    # Routes are matched in order, each a regex: the inference routes come first, so a predict
-    # call is matched at once instead of after every other route (a third of its time).
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)], responses=problems(*V1_PROBLEMS))
-    v1.include_router(predict.router)
-    v1.include_router(evaluations.router)  # before datasets: /datasets/collect
-    v1.include_router(datasets.router)
-    v1.include_router(jobs.router)
-    v1.include_router(training.router)
-    v1.include_router(policies.router)
-    v1.include_router(keys.router)
-    app.include_router(v1)
+    app.include_router(v1_router())
     app.include_router(oip.router, dependencies=[Depends(require_key)])
     app.include_router(oip.health_router)  # probes, like /healthz and /readyz
     install_metrics(app)
