@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import random
+import ssl
 import time
 from collections.abc import Callable
+from functools import cache
 from typing import Any
 
 import httpx
@@ -14,6 +16,14 @@ from bcserve_client.errors import ConnectionFailed, error_for
 
 RETRY_STATUSES = frozenset({429, 503})
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "PUT", "DELETE"})
+
+
+@cache
+def tls_context() -> ssl.SSLContext:
+    """httpx's default verifying context (certifi, or SSL_CERT_FILE/SSL_CERT_DIR), made once
+    per process: httpx otherwise loads the CA bundle for every client, plain http:// ones
+    included (~100 ms of CPU each on a busy 2-core box)."""
+    return httpx.create_ssl_context()
 
 
 class Transport:
@@ -36,7 +46,7 @@ class Transport:
         if not isinstance(timeout, httpx.Timeout):
             timeout = httpx.Timeout(timeout, connect=min(timeout, 10.0))
         self.url = url.rstrip("/")
-        self.http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+        self.http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout, verify=tls_context())
         self.retries, self.backoff, self.max_backoff, self.sleep = retries, backoff, max_backoff, sleep
 
     def close(self) -> None:
