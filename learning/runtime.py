@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import torch
+from threadpoolctl import threadpool_limits
 
 SUBNORMAL = 1e-39
 """Below float32's smallest normal number (1.18e-38)."""
 
 
 def configure_torch(threads: int) -> None:
-    """Flush subnormal floats to zero; ``threads`` intra-op threads and one inter-op thread.
+    """Flush subnormal floats to zero; ``threads`` intra-op threads and one inter-op thread,
+    and as many for numpy's BLAS (the numpy forward of small predict batches, which would
+    otherwise wake a thread per core for a 1 x 256 x 256 product).
 
     Subnormals appear as training converges (saturated softmax gradients, Adam's second
     moments) and x86 float units are many times slower on them: 10 CartPole demos trained
@@ -18,6 +21,7 @@ def configure_torch(threads: int) -> None:
     """
     torch.set_flush_denormal(True)
     torch.set_num_threads(threads)
+    threadpool_limits(threads, user_api="blas")
     try:
         torch.set_num_interop_threads(1)
     except RuntimeError:  # already set, or the inter-op pool already started, in this process

@@ -19,6 +19,7 @@ from learning.data.demonstrations import ActionSpec
 from learning.models.base import PolicyModel, Prediction
 from learning.models.mlp import ACTIVATIONS
 from learning.models.registry import DEFAULT_POLICY_TYPE, get_family
+from learning.serving.small_batch import SmallBatchMLP
 from learning.train.config import MAX_ENSEMBLE_SIZE
 
 FORMAT = "bcserve-policy"
@@ -132,6 +133,8 @@ class Policy:
     def __init__(self, spec: PolicySpec, model: PolicyModel) -> None:
         self.spec = spec
         self.model = model.eval()
+        self._small = SmallBatchMLP.of(model)
+        """numpy forward for a few observations (``mlp`` only); None: always torch."""
 
     @property
     def goal_conditioned(self) -> bool:
@@ -147,7 +150,7 @@ class Policy:
         """Actions and uncertainty for (B, obs_dim) observations [and (B, goal_dim) goals,
         (B, history, obs_dim) past observations (oldest first) for a model that takes a
         history, and a ``seed`` for a stochastic family's sampling]."""
-        obs = _as_batch(observations, "observations", self.spec.observation_dim)
+        obs = _checked(observations, "observations", self.spec.observation_dim)
         goal_t = None
         if self.goal_conditioned:
             if goals is None:
@@ -155,14 +158,18 @@ class Policy:
                     f"goals: this policy is goal-conditioned (goal_dims {list(self.spec.goal_dims)}); "
                     "pass one goal per observation"
                 )
-            goal_t = _as_batch(goals, "goals", len(self.spec.goal_dims))
+            goal_t = _checked(goals, "goals", len(self.spec.goal_dims))
             if goal_t.shape[0] != obs.shape[0]:
                 raise ValueError(f"goals: got {goal_t.shape[0]} goals for {obs.shape[0]} observations")
         elif goals is not None:
             raise ValueError("goals: this policy is not goal-conditioned")
         history_t = self._history(history, obs.shape[0])
+        if self._small is not None and self._small.fits(obs.shape[0]):
+            return self._small.predict(obs, goal_t)
         generator = None if seed is None else torch.Generator().manual_seed(seed)
-        return self.model.predict(obs, goal_t, history_t, generator)
+        return self.model.predict(
+            torch.from_numpy(obs), None if goal_t is None else torch.from_numpy(goal_t), history_t, generator
+        )
 
     def _history(self, history: Any, batch: int) -> torch.Tensor | None:
         steps = self.model.history
@@ -206,7 +213,8 @@ class Policy:
         return cls(spec, model)
 
 
-def _as_batch(values: Any, name: str, width: int) -> torch.Tensor:
+def _checked(values: Any, name: str, width: int) -> np.ndarray:
+    """(batch, width) finite float32, C-contiguous; anything else is a ValueError naming it."""
     try:
         arr = np.asarray(values, dtype=np.float32)
     except (TypeError, ValueError):
@@ -215,7 +223,7 @@ def _as_batch(values: Any, name: str, width: int) -> torch.Tensor:
         raise ValueError(f"{name}: expected shape (batch, {width}), got {arr.shape}")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: contains NaN or Inf")
-    return torch.from_numpy(np.ascontiguousarray(arr))
+    return np.ascontiguousarray(arr)
 
 
 def load_safetensors(data: bytes, what: str) -> dict[str, torch.Tensor]:

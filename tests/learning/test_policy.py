@@ -86,6 +86,46 @@ class TestPredict:
             plain.predict(obs, np.zeros((4, 2)))
 
 
+class TestSmallBatchPath:
+    """The numpy forward for a few observations answers as the torch path (``model.predict``)."""
+
+    @pytest.mark.parametrize(
+        "kind,members,config",
+        [
+            ("continuous", 1, {}),
+            ("continuous", 3, {"activation": "tanh", "observation_mask": (1,)}),
+            ("continuous", 2, {"bound_actions": True, "activation": "elu", "hidden_dims": (16, 8)}),
+            ("discrete", 1, {}),
+            ("discrete", 3, {"activation": "elu"}),
+        ],
+    )
+    @pytest.mark.parametrize("batch", [1, 3])
+    def test_matches_torch(self, kind, members, config, batch):
+        policy, demos = trained(kind, members, **config)
+        obs = demos.observations[:batch]
+        assert policy._small is not None and policy._small.fits(batch)
+        fast = policy.predict(obs)
+        slow = policy.model.predict(torch.from_numpy(obs))
+        for name in ("actions", "std", "probabilities", "entropy", "agreement"):
+            a, b = getattr(fast, name), getattr(slow, name)
+            assert (a is None) == (b is None), name
+            if a is not None:
+                assert a.dtype == b.dtype and a.shape == b.shape, name
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name)
+
+    def test_goal_conditioned(self):
+        policy, demos = trained("continuous", 2, goal_dims=(0, 1))
+        obs, goals = demos.observations[:2], demos.observations[2:4, :2]
+        slow = policy.model.predict(torch.from_numpy(obs), torch.from_numpy(goals))
+        np.testing.assert_allclose(policy.predict(obs, goals).actions, slow.actions, rtol=1e-5, atol=1e-6)
+
+    def test_large_batches_and_other_families_use_torch(self):
+        policy, _ = trained("continuous", 1, hidden_dims=(512, 512))
+        assert not policy._small.fits(2)
+        act, _ = trained("continuous", 1, policy_type="act")
+        assert act._small is None
+
+
 class TestFiles:
     @pytest.mark.parametrize("kind", KINDS)
     def test_round_trip(self, kind):
