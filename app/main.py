@@ -14,7 +14,7 @@ from app.auth import require_key
 from app.config import Settings, get_settings
 from app.dashboard.routes import install_dashboard
 from app.db.migrate import schema_problem
-from app.db.session import Transaction, make_engine, make_sessionmaker, reader
+from app.db.session import KeptConnections, Transaction, make_engine, make_sessionmaker, reader
 from app.docs import install_docs
 from app.errors import install_handlers
 from app.observability import install_metrics, mark_dead
@@ -72,6 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.warning("BCSERVE_API_KEYS is not set: no authentication, loopback only")
         yield
         mark_dead()
+        app.state.serving_connections.close()
         app.state.engine.dispose()
         app.state.serving_engine.dispose()
 
@@ -92,7 +93,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # wait on SQLite's write lock (uploads under load) can exhaust the main pool, and a checkout
     # waiting on the loop then stalled every request until the lock's busy timeout (503s).
     app.state.serving_engine = make_engine(settings.database_url)
-    app.state.connect = reader(app.state.serving_engine).connect  # Core connections, reads only
+    app.state.serving_connections = KeptConnections(reader(app.state.serving_engine))
+    app.state.connect = app.state.serving_connections  # Core connections, reads only, kept open
     app.state.store = open_store(settings.artifact_url, data_dir=settings.data_dir)
     app.state.celery = make_celery(settings)
     app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)
@@ -101,6 +103,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(v1_router())
     app.include_router(oip.router, dependencies=[Depends(require_key)])
     app.include_router(oip.health_router)  # probes, like /healthz and /readyz
+    app.add_middleware(predict.PredictShortcut)  # before install_metrics: inside its middleware
     install_metrics(app)
     install_docs(app)
     app.include_router(health.router)

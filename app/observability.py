@@ -47,6 +47,8 @@ def route_template(scope: Scope) -> str:
 class MetricsMiddleware:
     def __init__(self, app: ASGIApp, requests: Counter, latency: Histogram) -> None:
         self.app, self.requests, self.latency = app, requests, latency
+        self._children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+        """Labelled (latency, requests) children by (method, route template, status)."""
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -63,9 +65,14 @@ class MetricsMiddleware:
         try:
             await self.app(scope, receive, send_and_record)
         finally:
-            template = route_template(scope)
-            self.latency.labels(scope["method"], template).observe(time.perf_counter() - start)
-            self.requests.labels(scope["method"], template, str(status[0])).inc()
+            key = (scope["method"], route_template(scope), status[0])
+            children = self._children.get(key)
+            if children is None:  # the label sets the metrics keep children for anyway
+                children = self._children[key] = (
+                    self.latency.labels(key[0], key[1]), self.requests.labels(key[0], key[1], str(key[2]))
+                )
+            children[0].observe(time.perf_counter() - start)
+            children[1].inc()
 
 
 class PredictMetrics:

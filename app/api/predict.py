@@ -1,7 +1,9 @@
 """POST /v1/predict: actions (and ensemble uncertainty) for one or many observations.
 
-The hot path: the body is validated by pydantic-core straight from bytes, the version is
-resolved in one query, and resolution + forward + serialisation run in one threadpool hop.
+The hot path: ``PredictShortcut`` hands ``POST /v1/predict`` to ``predict`` before
+FastAPI's routing and dependency resolution (40 % of a single-observation call), the body is
+validated by pydantic-core straight from bytes, the version is resolved in one query, and
+small batches are answered on the event loop (larger ones in one threadpool hop).
 """
 
 from __future__ import annotations
@@ -10,11 +12,14 @@ import time
 
 import numpy as np
 import orjson
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.routing import Route
+from starlette.types import ASGIApp, Receive, Scope, Send
 
+from app.auth import require_key
 from app.docs import body_schema
 from app.errors import InvalidInput
 from app.openapi import problems
@@ -122,3 +127,53 @@ async def predict(request: Request) -> Response:
     if rows <= INLINE_ROWS:  # a thread hop costs more than answering a few rows here
         return Response(_answer(request, body, start), media_type="application/json")
     return Response(await run_in_threadpool(_answer, request, body, start), media_type="application/json")
+
+
+PATH = "/v1/predict"
+
+
+class PredictShortcut:
+    """ASGI middleware that answers ``POST /v1/predict`` with ``predict`` itself.
+
+    FastAPI's route matching and dependency resolution cost more than the forward pass of
+    a single observation; this does what they do for this one route: ``require_key`` (the
+    ``/v1`` router's dependency), the endpoint, and the app's exception handlers
+    (problem+json). Other requests go on to the app. The route stays declared for the
+    OpenAPI schema, and ``scope["route"]`` is set to it, so the HTTP metrics label it. Added
+    inside ``MetricsMiddleware`` and, like every user middleware, inside Starlette's
+    ``ServerErrorMiddleware``, which still turns an unexpected exception into the 500.
+    """
+
+    ROUTE = Route(PATH, predict, methods=["POST"])
+    """What ``scope["route"]`` names (the metrics' route label): the full path, as declared."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] != PATH or scope["method"] != "POST":
+            await self.app(scope, receive, send)
+            return
+        app: FastAPI = scope["app"]
+        scope["route"] = self.ROUTE
+        request = Request(scope, receive)
+        try:
+            await require_key(request)
+            response = await predict(request)
+        except Exception as exc:
+            handler = _handler(app, exc)
+            if handler is None:
+                raise
+            response = await handler(request, exc)
+        await response(scope, receive, send)
+
+
+def _handler(app: FastAPI, exc: Exception):  # type: ignore[no-untyped-def]
+    """The app's handler for ``exc`` (most specific class first), but not the catch-all
+    ``Exception`` one: unexpected errors propagate to ``ServerErrorMiddleware`` as elsewhere."""
+    for cls in type(exc).__mro__:
+        if cls is Exception:
+            return None
+        if cls in app.exception_handlers:
+            return app.exception_handlers[cls]
+    return None

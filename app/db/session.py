@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from types import TracebackType
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import NullPool
 
@@ -79,3 +82,48 @@ class Transaction:
         with self.session:  # close() rolls back whatever was not committed
             if exc_type is None:
                 self.session.commit()
+
+
+class KeptConnections:
+    """``with kept() as conn``: a Core connection that stays checked out between uses.
+
+    The predict path reads one indexed row per call; checking a connection out of the pool
+    and back in (events, the reset's rollback) cost more than the read. A connection is handed
+    back here instead, with no transaction open (one SQLAlchemy began is rolled back; the
+    DBAPI's own, e.g. a raw cursor's on PostgreSQL, too, which is free when there is none),
+    and reused by the next call: every read is still a fresh one. An invalidated or closed
+    connection is dropped, and so is any beyond ``idle`` kept at once (back to the pool).
+    """
+
+    def __init__(self, engine: Engine, idle: int = 4) -> None:
+        self.engine, self.idle = engine, idle
+        self._free: deque[Connection] = deque()
+
+    @contextmanager
+    def __call__(self) -> Iterator[Connection]:
+        try:
+            conn = self._free.pop()
+        except IndexError:
+            conn = self.engine.connect()
+        try:
+            yield conn
+        finally:
+            self._give_back(conn)
+
+    def _give_back(self, conn: Connection) -> None:
+        try:
+            if not conn.invalidated and not conn.closed:
+                if conn.in_transaction():
+                    conn.rollback()
+                conn.connection.dbapi_connection.rollback()  # type: ignore[union-attr]
+                if len(self._free) < self.idle:
+                    self._free.append(conn)
+                    return
+        except Exception:  # a broken connection: not kept
+            conn.invalidate()
+        conn.close()
+
+    def close(self) -> None:
+        """Return every kept connection to the pool (before ``engine.dispose()``)."""
+        while self._free:
+            self._free.pop().close()

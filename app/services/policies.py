@@ -8,6 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import Connection, Select, bindparam, func, select
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
 from app.db.models import AliasChange, Dataset, Evaluation, Policy, PolicyAlias, PolicyVersion, utcnow
@@ -230,12 +231,18 @@ def _first_row(conn: Connection, key: str, query: Select, values: dict[str, Any]
         order = tuple(sql.positiontup or ()) if sql.positional else None
         compiled = _DRIVER_SQL[(conn.dialect.name, key)] = (sql.string, order)
     text, order = compiled
-    cursor = conn.connection.cursor()
+    params = values if order is None else tuple(values[k] for k in order)
+    dbapi_error = conn.dialect.loaded_dbapi.Error
     try:
-        cursor.execute(text, values if order is None else tuple(values[k] for k in order))
-        return cursor.fetchone()
-    finally:
-        cursor.close()
+        cursor = conn.connection.cursor()
+        try:
+            cursor.execute(text, params)
+            return cursor.fetchone()
+        finally:
+            cursor.close()
+    except dbapi_error as exc:  # e.g. the server restarted under a kept connection: 503, and a new one
+        conn.invalidate(exc)
+        raise DBAPIError.instance(text, params, exc, dbapi_error, dialect=conn.dialect) from exc
 
 
 def resolve_version(conn: Connection, name: str, version: int | str | None) -> tuple[int, int]:
