@@ -20,6 +20,7 @@ from app.db.registry import add_policy_version
 from app.db.session import make_engine, make_sessionmaker
 from app.storage import open_store
 from bcserve_client import Client
+from bcserve_client.transport import tls_context
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.serving.policy import Policy
@@ -102,7 +103,7 @@ class Server:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
-                if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
+                if httpx.get(f"{self.url}/healthz", timeout=1, verify=tls_context()).status_code == 200:
                     return
             except httpx.HTTPError:
                 pass

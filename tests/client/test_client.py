@@ -146,8 +146,10 @@ class TestErrors:
 def test_retries_until_a_briefly_down_server_is_back(tmp_path, policies):
     """The API is not up yet when the call starts; the client backs off and gets its answer."""
     server = make_server(tmp_path, policies)
-    # backoff capped at 8 s: 30 retries wait minutes, for an API that starts slowly on a busy machine
-    client = Client(server.url, "admin-test-key", retries=30, backoff=0.5)
+    # doubling from 0.5 s, capped at 1 s here (8 s shipped), so the answer follows the start
+    # within a second; 300 retries still wait minutes, for an API that starts slowly
+    client = Client(server.url, "admin-test-key", retries=300, backoff=0.5)
+    client.transport.max_backoff = 1.0
     results: list = []
 
     def call_it() -> None:

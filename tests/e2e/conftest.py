@@ -16,6 +16,7 @@ import httpx
 import pytest
 
 from bcserve_client import Client, Job
+from bcserve_client.transport import tls_context
 from tests.conftest import REDIS_URL, make_database
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,7 +43,7 @@ class Service:
 
     def http(self) -> httpx.Client:
         """Plain HTTP, for what the client has no verb for (``/metrics``)."""
-        return httpx.Client(base_url=self.url, timeout=60)
+        return httpx.Client(base_url=self.url, timeout=60, verify=tls_context())
 
     def start_worker(self, *args: str, **env: str) -> subprocess.Popen:
         """Another ``bcserve worker ARGS`` (e.g. ``--queues train``), with ``env`` overrides."""

@@ -18,6 +18,7 @@ import httpx
 import numpy as np
 from sqlalchemy import create_engine, text
 
+from bcserve_client.transport import tls_context
 from tests.conftest import make_database
 from tests.e2e.conftest import ROOT, _free_port
 
@@ -70,7 +71,7 @@ def api(directory: Path, database_url: str) -> Iterator[tuple[subprocess.Popen, 
 
 def _healthy(url: str) -> bool:
     try:
-        return httpx.get(f"{url}/healthz", timeout=2).status_code == 200
+        return httpx.get(f"{url}/healthz", timeout=2, verify=tls_context()).status_code == 200
     except httpx.HTTPError:
         return False
 
@@ -109,7 +110,7 @@ def restart_and_check(directory: Path, database_url: str) -> None:
     """Start the API again: no row, and it swept what the killed one left."""
     time.sleep(SWEEP_AFTER_S + 0.5)
     with api(directory, database_url) as (_, url):
-        listed = httpx.get(f"{url}/v1/datasets", timeout=30).json()
+        listed = httpx.get(f"{url}/v1/datasets", timeout=30, verify=tls_context()).json()
         assert listed["count"] == 0, listed
     var = directory / "var"
     assert artifacts(var) == [] and temp_files(var) == []

@@ -19,6 +19,7 @@ from sqlalchemy import select
 from app.config import Settings
 from app.db.models import Job
 from app.db.session import make_engine, make_sessionmaker
+from bcserve_client.transport import tls_context
 from tests.conftest import make_database
 from tests.e2e.conftest import Service, start_service, stop_service
 from tests.e2e.servers import private_postgres, private_redis
@@ -71,7 +72,7 @@ def versions_of(service: Service, policy: str) -> list[str]:
 
 def readiness(service: Service) -> tuple[int, str]:
     try:
-        r = httpx.get(f"{service.url}/readyz", timeout=10)
+        r = httpx.get(f"{service.url}/readyz", timeout=10, verify=tls_context())
     except httpx.HTTPError as exc:
         return 0, str(exc)
     return r.status_code, r.text

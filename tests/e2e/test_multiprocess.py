@@ -18,6 +18,7 @@ from app.db.registry import add_policy_version
 from app.db.session import make_engine, make_sessionmaker
 from app.storage import open_store
 from bcserve_client import Client
+from bcserve_client.transport import tls_context
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.train.config import TrainConfig
@@ -62,7 +63,7 @@ def start_api(tmp_path, processes: int = 2) -> tuple[str, subprocess.Popen]:
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):  # a liveness probe: this API has no broker of its own to be ready with
         try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+            if httpx.get(f"{url}/healthz", timeout=1, verify=tls_context()).status_code == 200:
                 break
         except httpx.HTTPError:
             time.sleep(0.1)
@@ -102,7 +103,7 @@ def test_every_process_sees_alias_moves_and_metrics_count_every_process(tmp_path
             assert versions_seen(20) == {target}
 
         for _ in range(8):  # predictions: 20 + 20 of version 2, 40 of version 1
-            text = httpx.get(f"{url}/metrics", headers=FRESH).text
+            text = httpx.get(f"{url}/metrics", headers=FRESH, verify=tls_context()).text
             samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
                        for family in text_string_to_metric_families(text) for s in family.samples}
             for version, count in (("1", 40), ("2", 40)):
