@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import torch
-from threadpoolctl import threadpool_limits
+
+try:
+    from threadpoolctl import threadpool_limits
+except ImportError:  # a virtualenv made before it was a dependency: numpy's BLAS keeps its default
+    threadpool_limits = None
 
 SUBNORMAL = 1e-39
 """Below float32's smallest normal number (1.18e-38)."""
@@ -21,7 +25,8 @@ def configure_torch(threads: int) -> None:
     """
     torch.set_flush_denormal(True)
     torch.set_num_threads(threads)
-    threadpool_limits(threads, user_api="blas")
+    if threadpool_limits is not None:
+        threadpool_limits(threads, user_api="blas")
     try:
         torch.set_num_interop_threads(1)
     except RuntimeError:  # already set, or the inter-op pool already started, in this process
