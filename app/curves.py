@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import io
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def _plot(ax: Any, metrics: dict[str, Any], name: str) -> None:
@@ -17,8 +20,20 @@ def _plot(ax: Any, metrics: dict[str, Any], name: str) -> None:
     ax.grid(alpha=0.3)
 
 
-def render_curves(metrics: dict[str, Any], title: str) -> bytes:
-    """Train/validation loss per epoch, and accuracy beside it for discrete actions."""
+def kept_epoch(metrics: dict[str, Any]) -> int | None:
+    """The epoch (1-based) whose weights the job keeps: the stored ``best_epoch`` (families
+    that select on a validation "selection" metric keep another epoch than the lowest
+    val_loss), else, for jobs stored before it, the lowest val_loss; None without either."""
+    val = metrics.get("val_loss") or []
+    best = metrics.get("best_epoch")
+    if type(best) is int and 1 <= best <= len(val):
+        return best
+    return min(range(len(val)), key=val.__getitem__) + 1 if val else None
+
+
+def curves_figure(metrics: dict[str, Any], title: str) -> Figure:
+    """Train/validation loss per epoch, and accuracy beside it for discrete actions, with the
+    kept epoch marked (a matplotlib ``Figure``)."""
     # A Figure of its own, not pyplot's global state (requests run on several threads), imported
     # on first use: matplotlib would add a second to every API start.
     from matplotlib.figure import Figure
@@ -30,8 +45,7 @@ def render_curves(metrics: dict[str, Any], title: str) -> bytes:
     _plot(loss_ax, metrics, "loss")
     if all(v > 0 for k in ("train_loss", "val_loss") for v in metrics.get(k) or []):
         loss_ax.set_yscale("log")
-    if val := metrics.get("val_loss"):
-        best = min(range(len(val)), key=val.__getitem__) + 1
+    if (best := kept_epoch(metrics)) is not None:
         for ax in axes[0]:
             ax.axvline(best, color="grey", linestyle="--", linewidth=1, label=f"kept (epoch {best})")
         loss_ax.legend()
@@ -40,6 +54,12 @@ def render_curves(metrics: dict[str, Any], title: str) -> bytes:
         axes[0][1].set_ylim(0, 1.02)
     fig.suptitle(title)
     fig.tight_layout()
+    return fig
+
+
+def render_curves(metrics: dict[str, Any], title: str) -> bytes:
+    """``curves_figure`` as a PNG."""
+    fig = curves_figure(metrics, title)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     return buf.getvalue()

@@ -321,6 +321,7 @@ class PreviousTrainer:
             samples_per_s=steps * self.batch / max(elapsed, 1e-9),
             train_accuracy=values[1] / train_rows if discrete else None,
             val_accuracy=val_acc if discrete else None,
+            best_epoch=self.best_epoch,
         )
 
     def load_best(self) -> None:

@@ -58,7 +58,7 @@ class EpochReporter:
             if self.first_epoch > 1 and self.rounds == 1:  # continued from a checkpoint
                 self.metrics.setdefault("resumed_at_epoch", []).append(self.first_epoch)
         for key, value in row.items():
-            if key in ("epoch", "step", "best_val_loss", "samples_per_s") or value is None:
+            if key in ("epoch", "step", "best_val_loss", "best_epoch", "samples_per_s") or value is None:
                 continue
             series = self.metrics.setdefault(key, [])
             del series[row["epoch"] - 1 :]  # after a resume, replace the replayed epochs
@@ -67,6 +67,7 @@ class EpochReporter:
             epoch=row["epoch"],
             step=row.get("step"),
             best_val_loss=row.get("best_val_loss"),
+            best_epoch=row.get("best_epoch"),
             samples_per_s=row.get("samples_per_s"),
         )
         done = row.get("step", 0) if self.by_steps else row["epoch"]
@@ -139,7 +140,12 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
     reporter = EpochReporter(ctx, config.max_steps or config.epochs, by_steps)
     reporter.metrics = dict(ctx.metrics)  # a redelivered job continues its metrics
     result = _fit(ctx, params, demos, tuple(dataset.goal_dims), reporter)
-    metrics = {**reporter.metrics, "best_val_loss": result.best_val_loss, "notes": result.notes}
+    metrics = {
+        **reporter.metrics,
+        "best_val_loss": result.best_val_loss,
+        "best_epoch": result.best_epoch,  # the kept epoch: the curves mark it
+        "notes": result.notes,
+    }
     ctx.report(0.99, metrics, force=True)
 
     def publish(session: Session) -> dict[str, Any]:

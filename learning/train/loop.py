@@ -45,13 +45,16 @@ class EpochMetrics:
     val_loss: float | None
     """Same loss on the validation split, averaged over members; None without validation."""
     best_val_loss: float | None
-    """Lowest val_loss so far (the kept weights)."""
+    """val_loss of the kept weights so far (the lowest val_loss for ``mlp``; families that
+    select on a validation ``"selection"`` metric keep that metric's best epoch)."""
     samples_per_s: float
     """Training transitions per second of the epoch's gradient steps (per member)."""
     train_accuracy: float | None = None
     """Discrete only: fraction of training batch actions predicted, averaged over members."""
     val_accuracy: float | None = None
     """Discrete only: the same on the validation split."""
+    best_epoch: int = 0
+    """Epoch (1-based) whose weights are kept so far (the last one without validation)."""
     terms: dict[str, float] = field(default_factory=dict)
     """Any other metric the family reports (training means), stored as ``train_<name>``."""
 
@@ -273,6 +276,7 @@ class Trainer:
             samples_per_s=steps * self.batch / max(elapsed, 1e-9),
             train_accuracy=train.pop("accuracy", None),
             val_accuracy=val_metrics.get("accuracy"),
+            best_epoch=self.best_epoch,
             terms=train,
         )
 

@@ -142,3 +142,32 @@ class TestParamsRoundTrip:
         )
         assert params.to_json()["options"] == {"iterations": 5, "episodes_per_iteration": 10, "beta": 0.5}
         assert params.kind == "dagger"
+
+
+class TestKeptEpoch:
+    """A family that keeps its best validation "selection" epoch (gmm: the served mode's error,
+    not the NLL) stores that epoch; the learning curves mark it, not the lowest val_loss."""
+
+    def test_gmm_job_marks_the_epoch_it_kept(self, env):
+        from app.curves import curves_figure
+
+        _, factory, store = env
+        demos = collect(get_expert("Pendulum-v1"), "Pendulum-v1", episodes=4, seed=0, max_steps=60)
+        sha, size = store_arrays(store, demos)
+        with factory.begin() as session:
+            dataset_id = add_dataset(session=session, demos=demos, name="pendulum", env_id="Pendulum-v1",
+                                     fmt="npz", goal_dims=[], sha256=sha, size_bytes=size, arrays_sha256=sha,
+                                     twin=None).id
+        config = {"policy_type": "gmm", "hidden_dims": [32], "epochs": 12, "batch_size": 16, "num_modes": 3}
+        train = {"dataset_id": dataset_id, "policy_name": "modes", "algorithm": "bc", "preset": None,
+                 "env_id": "Pendulum-v1", "config": config, "options": {}}
+        metrics = run(env, "train", train, train_policy).metrics
+        val, best = metrics["val_loss"], metrics["best_epoch"]
+        assert len(val) == metrics["epoch"] == 12 and 1 <= best <= 12
+        assert metrics["best_val_loss"] == val[best - 1]  # the kept epoch's NLL, not the lowest
+        assert best != min(range(12), key=val.__getitem__) + 1  # the NLL bottoms out elsewhere
+        with factory() as session:
+            assert get_version(session, "modes", 1).metrics["best_epoch"] == best
+        figure = curves_figure(metrics, "gmm")
+        [marker] = [line for line in figure.axes[0].get_lines() if line.get_label().startswith("kept")]
+        assert marker.get_label() == f"kept (epoch {best})" and list(marker.get_xdata()) == [best, best]

@@ -138,6 +138,7 @@ export function jobPage() {
       ...(m.epoch !== undefined ? [["Epoch", m.epoch]] : []),
       ...(m.step ? [["Step", num(m.step)]] : []),
       ...(m.best_val_loss !== undefined && m.best_val_loss !== null ? [["Best val loss", num(m.best_val_loss, 4)]] : []),
+      ...(m.best_epoch ? [["Kept epoch", m.best_epoch]] : []),
       ...(m.samples_per_s ? [["Samples / s", num(Math.round(m.samples_per_s))]] : []),
       ...(m.resumed_at_epoch ? [["Resumed at epoch", m.resumed_at_epoch.join(", ")]] : []),
     ];
