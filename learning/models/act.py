@@ -5,7 +5,9 @@ an MLP of the common ``hidden_dims``, as ACT encodes its proprioception, plus a 
 position embedding), an optional CVAE latent token, and ``chunk_size``
 learnt action queries; one transformer encoder runs over all of them and the query
 outputs are read out as the chunk (DETR-style, without a separate decoder stack, which
-keeps predict in a few milliseconds on a CPU).
+keeps predict in a few milliseconds on a CPU). With ``direct_head`` (the default) a linear
+read-out of the current observation's encoder features is added to the chunk, so the
+precise state feedback of the first actions does not have to pass the transformer.
 Loss: MSE (``loss``: or ACT's L1) on the standardised chunk, masked where the chunk runs
 past the episode's end.
 
@@ -69,6 +71,13 @@ class ACTConfig(FamilyConfig):
     """Chunk loss on standardised actions: mse | l1 (ACT's). L1 fits the conditional median
     with sign-only gradients: on scripted experts (saturated, bang-bang torques, most actions
     near 0) it underfits the rare large actions and Pendulum-v1 never swings up."""
+    direct_head: bool = True
+    """Add a linear read-out of the current observation's encoder features to the chunk (a
+    skip past the transformer; versions stored before this option have none). Without it the
+    executed first action passes the attention and the final LayerNorm only, and on
+    InvertedPendulum-v5's narrow LQR feedback training seeds 1 / 2 scored 0.40 / 0.72
+    normalised (1500 steps, 20 episodes), Pendulum-v1 0.79; with it 1.00 / 1.00 and 0.96.
+    (Weighting the loss towards the first chunk steps instead: 0.74 and 0.77.)"""
     execute_steps: int = 1
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning."""
     temporal_ensemble: float | None = None
@@ -80,6 +89,7 @@ class ACTConfig(FamilyConfig):
         "conservative": {"d_model": 16, "feedforward_dim": 32},
         "aggressive": {"d_model": 64, "num_layers": 2, "num_heads": 4, "feedforward_dim": 128},
     }
+    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"direct_head": False}
 
     def __post_init__(self) -> None:
         check_int("chunk_size", self.chunk_size, 1, MAX_CHUNK)
@@ -94,6 +104,7 @@ class ACTConfig(FamilyConfig):
         check_int("latent_dim", self.latent_dim, 1, 256)
         check_real("kl_weight", self.kl_weight, 0.0)
         check_choice("loss", self.loss, ("mse", "l1"))
+        check_bool("direct_head", self.direct_head)
         check_int("execute_steps", self.execute_steps, 1, self.chunk_size)
         if self.temporal_ensemble is not None:
             check_real("temporal_ensemble", self.temporal_ensemble, 0.0, 10.0, high_open=False)
@@ -108,7 +119,7 @@ class ACTModel(PolicyModel):
         self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
     ) -> None:
         super().__init__(spec, train=train, generator=generator)
-        o = ACTConfig.from_dict(spec.options)
+        o = ACTConfig.from_stored(spec.options)
         self.chunk_size, self.history, self.cvae = o.chunk_size, o.history, o.cvae
         self.latent_dim, self.kl_weight, self.loss_type = o.latent_dim, o.kl_weight, o.loss
         self.normalizer = Normalizer(
@@ -135,6 +146,7 @@ class ACTModel(PolicyModel):
             self.encoder = nn.TransformerEncoder(layer, o.num_layers, enable_nested_tensor=False)
             self.norm = nn.LayerNorm(o.d_model)
             self.action_out = nn.Linear(o.d_model, act_dim)
+            self.direct = nn.Linear(dims[-1], o.chunk_size * act_dim) if o.direct_head else None
             if o.cvae:
                 self.latent_in = nn.Linear(o.latent_dim, o.d_model)
                 self.posterior = nn.Sequential(
@@ -145,13 +157,17 @@ class ACTModel(PolicyModel):
 
     def decode(self, window: Tensor, latent: Tensor | None) -> Tensor:
         """(B, H+1, in) normalised window [+ (B, latent_dim)] -> (B, C, A) standardised chunk."""
-        tokens = self.observation_in(window)  # (B, H+1, d)
+        features = self.observation_in[:-1](window)  # (B, H+1, hidden)
+        tokens = self.observation_in[-1](features)  # (B, H+1, d)
         if latent is not None:
             tokens = torch.cat([self.latent_in(latent)[:, None, :], tokens], dim=1)  # (B, 1+H+1, d)
         tokens = tokens + self.positions
         queries = self.queries.expand(window.shape[0], -1, -1)  # (B, C, d)
         out = self.encoder(torch.cat([tokens, queries], dim=1))  # (B, T + C, d)
-        return self.action_out(self.norm(out[:, -self.chunk_size :]))  # (B, C, A)
+        chunk = self.action_out(self.norm(out[:, -self.chunk_size :]))  # (B, C, A)
+        if self.direct is not None:  # from the current observation's features
+            chunk = chunk + self.direct(features[:, -1]).unflatten(-1, (self.chunk_size, -1))
+        return chunk
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """MSE (or L1) on the standardised chunk, masked past the episode's end [+ kl_weight * KL].
@@ -170,6 +186,7 @@ class ACTModel(PolicyModel):
         err = (chunk - actions).abs() if self.loss_type == "l1" else (chunk - actions).square()
         fit = (err * weights).sum() / (weights.sum() * actions.shape[-1]).clamp_min(1.0)
         metrics = {"loss": fit.detach()}
+
         if not batch.training:  # the kept weights are those that best predict the next action
             metrics["selection"] = err[:, 0].mean().detach()
         if kl is None:

@@ -62,6 +62,15 @@ class FamilyConfig:
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
     """Option overrides per training preset (``conservative``, ``aggressive``); the field
     defaults are the ``standard`` sizes. A request's own options win over them."""
+    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {}
+    """Options added after versions were stored, with the value that rebuilds those versions
+    as they were trained (``from_stored``), where it differs from the field's default."""
+
+    @classmethod
+    def from_stored(cls, d: dict[str, Any]) -> Self:
+        """``from_dict`` of a stored spec's options: an option it lacks (stored before the
+        option existed) takes its ``STORED_DEFAULTS`` value."""
+        return cls.from_dict({**cls.STORED_DEFAULTS, **d})
 
     @classmethod
     def from_dict(cls, d: Any) -> Self:

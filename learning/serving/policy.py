@@ -88,7 +88,7 @@ class PolicySpec:
             policy_type = DEFAULT_POLICY_TYPE if version == 1 else d["policy_type"]
             options = {} if version == 1 else d["options"]
             family = get_family(policy_type)
-            options = family.config.from_dict(options).to_dict()
+            options = family.config.from_stored(options).to_dict()
             spec = cls(
                 observation_dim=_int(d["observation_dim"], "observation_dim", 1),
                 action=ActionSpec.from_dict(d["action"]),

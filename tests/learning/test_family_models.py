@@ -92,6 +92,21 @@ class TestACT:
         assert out["action_chunks"].shape == (3, 4, ACT)
         assert torch.equal(out["actions"], out["action_chunks"][:, 0])
 
+    def test_versions_stored_before_the_direct_head_load_without_it(self):
+        from learning.serving.policy import Policy
+
+        options = ACTConfig(chunk_size=4, d_model=16).to_dict()
+        assert options["direct_head"] is True and ACTModel(spec("act", options)).direct is not None
+        before = {k: v for k, v in options.items() if k != "direct_head"}  # as an earlier version stored it
+        stored = spec("act", before)
+        old = Policy(stored, ACTModel(stored, generator=torch.Generator().manual_seed(0)))
+        assert old.model.direct is None
+        loaded = Policy.from_files(*old.to_files())
+        obs = torch.randn(3, OBS)
+        with torch.no_grad():
+            a, b = loaded.model.serve(obs), old.model.serve(obs)
+        assert loaded.model.direct is None and torch.equal(a["action_chunks"], b["action_chunks"])
+
     def test_history_of_the_wrong_length_is_refused(self):
         model = ACTModel(spec("act", {"history": 2, "d_model": 16}))
         with pytest.raises(ValueError, match="history"):
