@@ -1,6 +1,15 @@
 """Learning quality of every policy family in real rollouts, where plain MSE cloning fails.
 
-Run: ``python benchmarks/families_quality.py [--only bimodal,pausing,unimodal] [--threads 1]``
+Run: ``python benchmarks/families_quality.py [--only bimodal,pausing,unimodal] [--families mlp,act]
+[--episodes 20] [--train-seeds 0,1,2] [--family-options JSON] [--also-executed JSON] [--threads 1]
+[--jobs 1]``
+
+``--family-options '{"diffusion": {"execute_steps": 4}, "act": {"max_steps": 3000}}'`` changes
+a family's config (its options, including the stored default execution, and the common ones)
+over ``FAMILIES``; ``--also-executed '{"diffusion": {"execute_steps": 4}}'`` replaces the
+extra evaluation executions of ``ALSO_EXECUTED`` (``{}``: none). ``--train-seeds`` trains every
+family once per seed (rows ``act s1``...), for the spread between seeds. ``--jobs N`` runs N
+cases (set x env) at once in worker processes; the table is the same.
 
 Demonstration sets, made by the project's own experts (``learning.envs.demonstrators``):
 
@@ -9,12 +18,13 @@ Demonstration sets, made by the project's own experts (``learning.envs.demonstra
   mean action keeps the arm straight);
 - ``pausing``: Reacher-v5, the demonstrator waits before starting and holds still for
   a random stretch mid-way;
-- ``unimodal``: the built-in experts of Pendulum-v1, InvertedPendulum-v5 and Reacher-v5
-  (today's learning-quality tasks with continuous actions).
+- ``unimodal``: the built-in experts of CartPole-v1, Pendulum-v1, InvertedPendulum-v5 and
+  Reacher-v5 (today's learning-quality tasks; CartPole's actions are discrete, which only
+  ``mlp`` learns: the continuous families are left out of its rows).
 
 Each family trains through ``learning.algos.bc.train_bc`` (the one training loop) with
 its default options and a budget of gradient steps (``FAMILIES``; ``mlp``: the standard
-preset's 100 epochs, as plain BC); every policy is evaluated on EVAL_EPISODES episodes on reset seeds
+preset's 100 epochs, as plain BC); every policy is evaluated on ``--episodes`` (20) episodes on reset seeds
 disjoint from the demos', chunked families executing chunks by their stored default
 (both re-plan every step), and once more with the execution of ``ALSO_EXECUTED``
 (``act te0.01``: ACT's temporal ensembling; ``diffusion x4``: 4 steps per chunk). Printed per row: mean +-
@@ -25,10 +35,13 @@ std return, success rate (Reacher: final fingertip distance < 2 cm), normalised 
 from __future__ import annotations
 
 import argparse
+import json
+import multiprocessing
 import os
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +54,7 @@ from learning.envs.chunk_execution import Execution
 from learning.envs.demonstrators import BimodalReacher, pausing_reacher
 from learning.envs.experts import get_expert
 from learning.envs.rollout import EvalResult, collect, evaluate, normalized_score, random_baseline
+from learning.models.registry import get_family
 from learning.serving.actor import policy_actor
 from learning.train.config import TrainConfig
 
@@ -54,9 +68,9 @@ FAMILIES: dict[str, dict[str, Any]] = {
     "diffusion": {"policy_type": "diffusion", "max_steps": 5000},
 }
 """Config overrides per family: default options, a budget of gradient steps."""
-ALSO_EXECUTED: dict[str, tuple[str, Execution]] = {
-    "act": ("act te0.01", Execution(temporal_ensemble=0.01)),
-    "diffusion": ("diffusion x4", Execution(execute_steps=4)),
+ALSO_EXECUTED: dict[str, Execution] = {
+    "act": Execution(temporal_ensemble=0.01),
+    "diffusion": Execution(execute_steps=4),
 }
 """A second evaluation of the same trained chunked policy with another chunk execution
 (ACT's temporal ensembling at its paper's 0.01; Diffusion Policy's receding horizon of 4)."""
@@ -75,6 +89,7 @@ CASES = {
     "bimodal": [Case("bimodal", "Reacher-v5", 200, lambda: BimodalReacher(seed=0))],
     "pausing": [Case("pausing", "Reacher-v5", 100, lambda: pausing_reacher(seed=0))],
     "unimodal": [
+        Case("expert", "CartPole-v1", 10, lambda: get_expert("CartPole-v1")),
         Case("expert", "Pendulum-v1", 20, lambda: get_expert("Pendulum-v1")),
         Case("expert", "InvertedPendulum-v5", 10, lambda: get_expert("InvertedPendulum-v5")),
         Case("expert", "Reacher-v5", 50, lambda: get_expert("Reacher-v5")),
@@ -90,33 +105,57 @@ class Row:
     train_s: float | None = None
 
 
-def run_case(case: Case) -> list[Row]:
+def execution_label(family: str, execution: Execution) -> str:
+    """``act te0.01`` (temporal ensembling), ``diffusion x4`` (4 steps per chunk)."""
+    if execution.temporal_ensemble is not None:
+        return f"{family} te{execution.temporal_ensemble:g}"
+    return f"{family} x{execution.execute_steps}"
+
+
+@dataclass(frozen=True)
+class Plan:
+    families: dict[str, dict[str, Any]]
+    """Config overrides per family trained."""
+    also_executed: dict[str, Execution]
+    episodes: int
+    train_seeds: tuple[int, ...]
+
+
+def run_case(case: Case, plan: Plan) -> list[Row]:
     assert DEMO_SEED + case.demos <= EVAL_SEED, "demo and evaluation seeds must not overlap"
+    episodes = plan.episodes
     demos = collect(case.demonstrator(), case.env_id, episodes=case.demos, seed=DEMO_SEED)
-    demonstrated = evaluate(case.demonstrator(), case.env_id, episodes=EVAL_EPISODES, seed=EVAL_SEED)
+    demonstrated = evaluate(case.demonstrator(), case.env_id, episodes=episodes, seed=EVAL_SEED)
     rows = [
         Row(case, "demonstrator", demonstrated),
-        Row(case, "random", random_baseline(case.env_id, episodes=EVAL_EPISODES, seed=EVAL_SEED)),
+        Row(case, "random", random_baseline(case.env_id, episodes=episodes, seed=EVAL_SEED)),
     ]
-    for family, overrides in FAMILIES.items():
-        started = time.perf_counter()
-        trained = train_bc(TrainConfig.from_dict(overrides), demos)
-        seconds = time.perf_counter() - started
-        actor = policy_actor(trained.policy, seed=EVAL_SEED)
-        result = evaluate(actor, case.env_id, episodes=EVAL_EPISODES, seed=EVAL_SEED)
-        rows.append(Row(case, family, result, seconds))
-        if family in ALSO_EXECUTED:
-            label, execution = ALSO_EXECUTED[family]
-            actor = policy_actor(trained.policy, execution=execution, seed=EVAL_SEED)
-            again = evaluate(actor, case.env_id, episodes=EVAL_EPISODES, seed=EVAL_SEED)
-            rows.append(Row(case, label, again))
-        print(f"  {case.name:<9} {case.env_id:<20} {family:<10} trained in {seconds:5.1f} s", file=sys.stderr)
+    discrete = demos.action_spec.type == "discrete"
+    for family, overrides in plan.families.items():
+        if discrete and not get_family(overrides.get("policy_type", "mlp")).discrete:
+            continue  # continuous actions only
+        for seed in plan.train_seeds:
+            name = family if len(plan.train_seeds) == 1 else f"{family} s{seed}"
+            started = time.perf_counter()
+            trained = train_bc(TrainConfig.from_dict({**overrides, "seed": seed}), demos)
+            seconds = time.perf_counter() - started
+            actor = policy_actor(trained.policy, seed=EVAL_SEED)
+            result = evaluate(actor, case.env_id, episodes=episodes, seed=EVAL_SEED)
+            rows.append(Row(case, name, result, seconds))
+            if family in plan.also_executed:
+                execution = plan.also_executed[family]
+                actor = policy_actor(trained.policy, execution=execution, seed=EVAL_SEED)
+                again = evaluate(actor, case.env_id, episodes=episodes, seed=EVAL_SEED)
+                label = execution_label(family, execution)
+                rows.append(Row(case, label if len(plan.train_seeds) == 1 else f"{label} s{seed}", again))
+            line = f"  {case.name:<9} {case.env_id:<20} {name:<10} trained in {seconds:5.1f} s"
+            print(line, file=sys.stderr, flush=True)
     return rows
 
 
 def _fmt_table(rows: list[Row]) -> str:
     header = (
-        f"{'set':<9} {'env':<20} {'demos':>5} {'policy':<13} {'return mean +- std':>21} "
+        f"{'set':<9} {'env':<20} {'demos':>5} {'policy':<17} {'return mean +- std':>21} "
         f"{'success':>7} {'norm':>6} {'train s':>7}"
     )
     lines = [header, "-" * len(header)]
@@ -132,7 +171,7 @@ def _fmt_table(rows: list[Row]) -> str:
         success = row.result.success_rate
         lines.append(
             f"{row.case.name if first else '':<9} {row.case.env_id if first else '':<20} "
-            f"{row.case.demos if first else '':>5} {row.policy:<13} "
+            f"{row.case.demos if first else '':>5} {row.policy:<17} "
             f"{row.result.mean_return:>9.2f} +- {row.result.std_return:<8.2f}"
             f"{'-' if success is None else f'{success:.2f}':>7} "
             f"{'-' if score is None else f'{score:.3f}':>6} "
@@ -141,26 +180,102 @@ def _fmt_table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def _run_indexed(
+    set_name: str, index: int, plan: Plan, threads: int
+) -> list[tuple[str, EvalResult, float | None]]:
+    """``run_case`` in a worker process (cases hold lambdas: named by set and index, and
+    their rows come back without them)."""
+    torch.set_num_threads(threads)
+    return [(r.policy, r.result, r.train_s) for r in run_case(CASES[set_name][index], plan)]
+
+
+def run_all(sets: list[str], plan: Plan, jobs: int, threads: int) -> list[Row]:
+    """Every case of ``sets``, ``jobs`` at a time in worker processes (1: in this one), in order."""
+    named = [(name, i) for name in sets for i in range(len(CASES[name]))]
+    if jobs == 1:
+        return [row for name, i in named for row in run_case(CASES[name][i], plan)]
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [(CASES[name][i], pool.submit(_run_indexed, name, i, plan, threads)) for name, i in named]
+        return [Row(case, *row) for case, future in futures for row in future.result()]
+
+
+def _json_object(text: str, what: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{what}: not JSON ({e})") from None
+    if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
+        raise SystemExit(f"{what}: must be an object of objects per family, got {text}")
+    unknown = sorted(set(value) - set(FAMILIES))
+    if unknown:
+        raise SystemExit(f"{what}: unknown family {unknown[0]!r} (families: {', '.join(FAMILIES)})")
+    return value
+
+
+def make_plan(args: argparse.Namespace) -> Plan:
+    """The families, options and executions the arguments ask for; SystemExit naming a bad one."""
+    chosen = args.families.split(",") if args.families else list(FAMILIES)
+    unknown = sorted(set(chosen) - set(FAMILIES))
+    if unknown:
+        raise SystemExit(f"--families: unknown family {unknown[0]!r} (families: {', '.join(FAMILIES)})")
+    options = _json_object(args.family_options, "--family-options")
+    families = {name: {**FAMILIES[name], **options.get(name, {})} for name in chosen}
+    for name, overrides in families.items():
+        try:
+            TrainConfig.from_dict(overrides)
+        except ValueError as e:
+            raise SystemExit(f"--family-options {name}: {e}") from None
+    if args.also_executed is None:
+        also = dict(ALSO_EXECUTED)
+    else:
+        try:
+            also = {k: Execution(**v) for k, v in _json_object(args.also_executed, "--also-executed").items()}
+        except TypeError as e:
+            raise SystemExit(f"--also-executed: {e} (fields: execute_steps, temporal_ensemble)") from None
+    for name, execution in also.items():
+        chunk = TrainConfig.from_dict(families.get(name, FAMILIES[name])).family_options
+        try:
+            execution.check(getattr(chunk, "chunk_size", getattr(chunk, "horizon", 1)))
+        except ValueError as e:
+            raise SystemExit(f"--also-executed {name}: {e}") from None
+    seeds = tuple(int(s) for s in args.train_seeds.split(","))
+    return Plan(families, {k: v for k, v in also.items() if k in families}, args.episodes, seeds)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="bimodal,pausing,unimodal", help="comma-separated sets to run")
+    parser.add_argument("--families", default=None, help="comma-separated families (default: all)")
+    parser.add_argument("--episodes", type=int, default=EVAL_EPISODES, help="evaluation episodes")
+    parser.add_argument("--train-seeds", default="0", help="comma-separated training seeds (default 0)")
+    parser.add_argument("--family-options", default="{}", help="JSON: config overrides per family")
+    parser.add_argument("--also-executed", default=None,
+                        help="JSON: a second execution per chunked family (default ALSO_EXECUTED)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    parser.add_argument("--jobs", type=int, default=1, help="cases run at once in worker processes")
     args = parser.parse_args()
+    plan = make_plan(args)
+    if plan.episodes < 1:
+        raise SystemExit(f"--episodes: must be >= 1, got {plan.episodes}")
+    sets = args.only.split(",")
+    if unknown := sorted(set(sets) - set(CASES)):
+        raise SystemExit(f"--only: unknown set {unknown[0]!r} (sets: {', '.join(CASES)})")
+    if args.jobs < 1:
+        raise SystemExit(f"--jobs: must be >= 1, got {args.jobs}")
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    rows: list[Row] = []
-    for name in args.only.split(","):
-        for case in CASES[name]:
-            rows.extend(run_case(case))
+    rows = run_all(sets, plan, args.jobs, args.threads)
     print(
         f"Policy families in rollouts: demos on reset seeds {DEMO_SEED}..N-1, evaluation on "
-        f"{EVAL_EPISODES} episodes, seeds {EVAL_SEED}..{EVAL_SEED + EVAL_EPISODES - 1}; "
-        f"torch threads {torch.get_num_threads()}"
+        f"{plan.episodes} episodes, seeds {EVAL_SEED}..{EVAL_SEED + plan.episodes - 1}; "
+        f"training seeds {', '.join(map(str, plan.train_seeds))}; torch threads {torch.get_num_threads()}"
     )
     print(
-        "mlp = plain BC (standard preset, 100 epochs); gmm/act/diffusion: default options, max_steps "
-        + ", ".join(f"{k} {v['max_steps']}" for k, v in FAMILIES.items() if "max_steps" in v)
-        + "; norm = (policy - random) / (demonstrator - random)"
+        "mlp = plain BC (standard preset, 100 epochs); configs: "
+        + "; ".join(f"{k} {json.dumps(v, sort_keys=True)}" for k, v in plan.families.items())
+        + "; second executions: "
+        + (", ".join(execution_label(k, v) for k, v in plan.also_executed.items()) or "none")
+        + "; norm = (policy - random) / (demonstrator - random); success: Reacher final distance < 2 cm"
     )
     print()
     print(_fmt_table(rows))
