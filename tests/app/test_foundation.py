@@ -97,6 +97,28 @@ class TestApiKeys:
         r = keyed.post("/v1/jobs/x/cancel", headers={"Authorization": "Bearer adminkey"})
         assert_problem(r, 404)  # past auth: the job does not exist
 
+    def test_predict_needs_a_key_and_read_keys_may_predict(self, keyed):
+        """POST /v1/predict skips FastAPI's routing (PredictShortcut): the same auth applies."""
+        from app.auth import hash_key
+        from app.db.models import ApiKeyRow
+
+        ask = {"policy": "nope", "observation": [0.0]}
+        missing = keyed.post("/v1/predict", json=ask)
+        assert_problem(missing, 401, "Bearer")
+        assert missing.headers["www-authenticate"] == "Bearer"
+        assert_problem(keyed.post("/v1/predict", json=ask, headers={"Authorization": "Bearer nope"}), 401)
+        with keyed.app.state.sessionmaker.begin() as session:
+            session.add(ApiKeyRow(key_sha256=hash_key("dbread"), role="read", name="ci"))
+        for key in ("readkey", "adminkey", "dbread"):  # past auth: the policy does not exist
+            answer = keyed.post("/v1/predict", json=ask, headers={"Authorization": f"Bearer {key}"})
+            assert_problem(answer, 404)
+        bad = keyed.post("/v1/predict", content=b"{", headers={"Authorization": "Bearer readkey",
+                                                               "Content-Type": "application/json"})
+        assert_problem(bad, 422)
+        scraped = keyed.get("/metrics").text
+        assert 'bcserve_http_requests_total{method="POST",route="/v1/predict",status="401"} 2.0' in scraped
+        assert 'bcserve_http_requests_total{method="POST",route="/v1/predict",status="404"} 3.0' in scraped
+
     def test_health_needs_no_key(self, keyed):
         assert keyed.get("/healthz").status_code == 200
 
