@@ -42,6 +42,7 @@ from app.config import Settings
 from app.queue import make_celery
 celery = make_celery(Settings(broker_url=sys.argv[1]))
 go = Path(sys.argv[2])
+Path(sys.argv[3]).touch()  # at the start line
 deadline = time.monotonic() + 60
 while not go.exists() and time.monotonic() < deadline:
     time.sleep(0.001)
@@ -61,10 +62,15 @@ def test_processes_creating_the_embedded_brokers_queues_at_once_all_succeed(tmp_
     from tests.e2e.conftest import ROOT
 
     broker, go = f"sqla+sqlite:///{tmp_path / 'broker.db'}", tmp_path / "go"
-    procs = [subprocess.Popen([sys.executable, "-c", DECLARE_QUEUES, broker, str(go)], cwd=ROOT,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for _ in range(6)]
+    ready = [tmp_path / f"ready-{i}" for i in range(6)]
+    procs = [subprocess.Popen([sys.executable, "-c", DECLARE_QUEUES, broker, str(go), str(at)], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for at in ready]
     try:
-        time.sleep(5)  # all of them imported and waiting at the start line
+        deadline = time.monotonic() + 60  # all of them imported and waiting at the start line
+        while not all(at.exists() for at in ready) and time.monotonic() < deadline:
+            if any(proc.poll() is not None for proc in procs):
+                break  # one died on its way there: its output says why
+            time.sleep(0.05)
         go.touch()
         outputs = [proc.communicate(timeout=90)[0].decode(errors="replace") for proc in procs]
     finally:
