@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from learning.models.base import LOSS_GRAD, Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
+from learning.private_torch import apply
 
 if TYPE_CHECKING:
     from learning.serving.policy import PolicySpec
@@ -221,15 +222,16 @@ class MLPLoss(torch.autograd.Function):
         rows, all_rows, scale, all_rows_default = model.loss_constants(members, batch, width, z.dtype)
         if model.discrete:
             logp = torch.log_softmax(z, dim=-1)  # (E, B, K)
-            nll = logp.gather(-1, y).sum().neg_()
-            accuracy = (z.argmax(dim=-1, keepdim=True) == y).sum() / all_rows_default
+            log_likelihood = logp.gather(-1, y).sum()  # -nll; divided by -B and -E*B below
+            hits = z.argmax(dim=-1, keepdim=True) == y
+            accuracy = torch.mean(hits, dtype=all_rows_default.dtype)
             grad = logp.exp_().scatter_add_(-1, y, model.minus_ones(y, z.dtype))  # softmax - onehot
-            loss = nll / rows
+            loss = log_likelihood / rows
             if reg:
                 loss = loss + torch.dot(z.view(-1), z.view(-1)) * (reg / (width * batch))
                 grad.add_(z, alpha=2 * reg / width)
             ctx.grad = grad.mul_(scale)
-            mean = nll / all_rows
+            mean = log_likelihood / all_rows
             ctx.mark_non_differentiable(mean, accuracy)
             ctx.model, ctx.cache, ctx.masks = model, cache, masks
             return loss, mean, accuracy
@@ -310,7 +312,7 @@ class MLPPolicy(PolicyModel):
         if not batch.training:
             return self._validation_loss(batch.observations, batch.actions)
         masks = self._dropout_masks(batch)
-        out = MLPLoss.apply(self, batch.observations, batch.actions, masks, *self._params)
+        out = apply(MLPLoss, self, batch.observations, batch.actions, masks, *self._params)
         return out[0], ({"loss": out[1], "accuracy": out[2]} if self.discrete else {"loss": out[1]})
 
     def _validation_loss(self, x: Tensor, y: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
@@ -346,15 +348,17 @@ class MLPPolicy(PolicyModel):
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The loss's divisors and gradient scale as cached 0-dim tensors, built once per shape.
 
-        (rows, all rows, gradient scale, all rows in the default dtype): B, E*B, 1/B for
-        cross-entropy; B*A, E*B*A, 2/(B*A) for MSE. An op with a Python number makes a tensor
-        of it and converts it every call; with these the results are bit for bit the same.
+        (rows, all rows, gradient scale, all rows in the default dtype): B*A, E*B*A, 2/(B*A)
+        for MSE; -B, -E*B, 1/B for cross-entropy (the divisors of the summed log-likelihood,
+        which give the nll's means exactly). An op with a Python number makes a tensor of it
+        and converts it every call; with these the results are bit for bit the same.
         """
         key = (members, batch, width, dtype)
         if self._constants is None or self._constants[0] != key:
             n = batch if self.discrete else batch * width
             grad_scale = 1.0 / n if self.discrete else 2.0 / n
-            values = [torch.tensor(float(v), dtype=dtype) for v in (n, members * n, grad_scale)]
+            divisors = (-n, -members * n) if self.discrete else (n, members * n)
+            values = [torch.tensor(float(v), dtype=dtype) for v in (*divisors, grad_scale)]
             values.append(torch.tensor(float(members * batch)))
             self._constants = (key, tuple(values))
         rows, all_rows, scale, all_rows_default = self._constants[1]

@@ -1,6 +1,7 @@
 """The one training loop: every family, BCO's inverse model and DAgger's retraining.
 
-Per step: ``loss, metrics = model.loss(batch)`` -> ``loss.backward()`` -> one fused AdamW
+Per step: ``loss, metrics = model.loss(batch)`` -> ``loss.backward()`` (the engine called
+directly, :func:`learning.private_torch.backward`) -> one fused AdamW
 step (``learning.train.optim``). Batches are slices of a per-epoch gathered permutation
 (one member) or of one bootstrap draw per member, as rows or as sequence windows
 (``learning.models.base.Batch``). Metrics are reduced once per epoch (one sync); the
@@ -20,6 +21,7 @@ import torch
 from torch import Tensor
 
 from learning.models.base import LOSS_GRAD, Batch, PolicyModel
+from learning.private_torch import backward
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
 from learning.train.optim import FusedAdamW
@@ -154,7 +156,8 @@ class Trainer:
 
     def _train_step(self, batch: Batch) -> dict[str, Tensor]:
         loss, metrics = self.model.loss(batch)
-        loss.backward(LOSS_GRAD if loss.dtype == LOSS_GRAD.dtype else None)  # no ones_like per step
+        # loss.backward() without its Python wrapper; no ones_like per step
+        backward(loss, LOSS_GRAD if loss.dtype == LOSS_GRAD.dtype else torch.ones_like(loss))
         self.optimizer.step()
         return metrics
 

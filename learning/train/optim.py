@@ -3,9 +3,10 @@
 ``torch.optim.AdamW(fused=True)`` runs the same kernel, but its ``step`` (parameter
 grouping, per-parameter step counters, hooks) costs more than the kernel itself on a
 small network - ``benchmarks/train_throughput.py`` prints both. So this calls the kernel
-behind it, ``torch._fused_adamw_``, directly with one shared step counter: the one place
-the engine uses a private torch API. ``tests/learning/test_loop.py`` checks it step for
-step against ``torch.optim.AdamW(fused=True)``, so a change in torch fails a test.
+behind it, ``torch._fused_adamw_`` (from :mod:`learning.private_torch`, the one module of
+private torch calls), directly with one shared step counter. ``tests/learning/test_loop.py``
+checks it step for step against ``torch.optim.AdamW(fused=True)``, so a change in torch
+fails a test.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor
+
+from learning.private_torch import fused_adamw_
 
 BETAS = (0.9, 0.999)
 EPS = 1e-8
@@ -39,7 +42,7 @@ class FusedAdamW:
             kept = [i for i, g in enumerate(grads) if g is not None]
             params, exp_avg, exp_avg_sq = ([t[i] for i in kept] for t in (params, exp_avg, exp_avg_sq))
             grads, steps = [grads[i] for i in kept], steps[: len(kept)]
-        torch._fused_adamw_(
+        fused_adamw_(
             params,
             grads,  # type: ignore[arg-type]
             exp_avg,

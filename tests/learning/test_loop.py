@@ -7,6 +7,7 @@ import pytest
 import torch
 from torch import nn
 
+from learning import private_torch
 from learning.algos.bc import train_bc
 from learning.models import registry
 from learning.models.base import Batch, FamilyConfig, PolicyModel
@@ -47,6 +48,61 @@ class TestFusedAdamW:
         optimizer.step()
         assert not torch.equal(params[0].detach(), torch.ones(3))
         assert torch.equal(params[1].detach(), torch.ones(2))
+
+
+class _Square(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, w):  # type: ignore[override]
+        ctx.save_for_backward(x, w)
+        return (x * w).square().sum(), x.sum().detach()
+
+    @staticmethod
+    def backward(ctx, grad, _):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        return grad * 2 * x * w * w, grad * 2 * x * x * w
+
+
+class TestPrivateTorch:
+    """``learning.private_torch``: the engine's ``run_backward`` and ``Function.apply``
+    without their Python wrappers; these fail here if torch changes them."""
+
+    def test_backward_accumulates_what_loss_backward_does(self):
+        torch.manual_seed(0)
+        w = torch.randn(3, 4, requires_grad=True)
+        reference = w.detach().clone().requires_grad_()
+        for _ in range(2):  # the second pass accumulates into the first's .grad
+            x = torch.randn(5, 3)
+            private_torch.backward((x @ w).tanh().sum(), torch.ones(()))
+            (x @ reference).tanh().sum().backward()
+        assert w.grad is not None
+        torch.testing.assert_close(w.grad, reference.grad, rtol=0, atol=0)
+
+    def test_backward_scales_by_its_gradient_and_frees_the_graph(self):
+        w = torch.ones(2, requires_grad=True)
+        loss = (w * 3).sum()
+        private_torch.backward(loss, torch.tensor(2.0))
+        assert w.grad is not None and w.grad.tolist() == [6.0, 6.0]
+        with pytest.raises(RuntimeError):
+            private_torch.backward(loss, torch.tensor(1.0))  # graph freed, as loss.backward() does
+
+    def test_backward_refuses_a_loss_without_grad(self):
+        with pytest.raises(RuntimeError, match="does not require grad"):
+            private_torch.backward(torch.ones(()), torch.ones(()))
+
+    def test_apply_equals_function_apply(self):
+        torch.manual_seed(0)
+        x, w = torch.randn(4), torch.randn(4, requires_grad=True)
+        reference = w.detach().clone().requires_grad_()
+        loss, metric = private_torch.apply(_Square, x, w)
+        expected, expected_metric = _Square.apply(x, reference)
+        assert torch.equal(loss, expected) and torch.equal(metric, expected_metric)
+        assert loss.grad_fn is not None and type(loss.grad_fn) is type(expected.grad_fn)
+        loss.backward()
+        expected.backward()
+        torch.testing.assert_close(w.grad, reference.grad, rtol=0, atol=0)
+
+    def test_fused_adamw_is_torch_kernel(self):
+        assert private_torch.fused_adamw_ is torch._fused_adamw_
 
 
 class TestWindows:
