@@ -61,15 +61,14 @@ class Service:
         proc.wait(20)
 
     def stop_workers(self) -> None:
+        """SIGKILL what is left of each worker (its process group): nothing after a test needs
+        a warm shutdown, which took 6-7 s a worker on a busy box (billiard's pool threads and
+        the broker poll wind down in steps); test_cli checks the graceful stop of bcserve up."""
         for proc in self.workers:
             if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-        for proc in self.workers:
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+        for proc in self.workers:
+            proc.wait(20)
 
     def logs(self) -> str:
         return "\n".join(
