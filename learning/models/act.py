@@ -70,7 +70,8 @@ class ACTConfig(FamilyConfig):
     loss: str = "mse"
     """Chunk loss on standardised actions: mse | l1 (ACT's). L1 fits the conditional median
     with sign-only gradients: on scripted experts (saturated, bang-bang torques, most actions
-    near 0) it underfits the rare large actions and Pendulum-v1 never swings up."""
+    near 0) it underfits the rare large actions and Pendulum-v1 never swings up (again with
+    direct_head: -0.12 normalised, success 0.0, 20 episodes, 1500 steps; mse 0.96)."""
     direct_head: bool = True
     """Add a linear read-out of the current observation's encoder features to the chunk (a
     skip past the transformer; versions stored before this option have none). Without it the
