@@ -17,6 +17,10 @@ small (obs 4, 2 discrete actions, [64, 64]) and standard (obs 17, 6 continuous a
 - the share of this CPU's fp32 matmul throughput (a large square matmul, measured here with
   the same thread count) that a training step reaches, counting 3x the forward FLOPs.
 Every figure is the best of ``--repeats`` interleaved runs: the machine may be shared.
+``--clock thread`` times every loop (naive included: its ``DataLoader`` runs in this thread)
+in this thread's CPU time instead of wall time, so that another process taking the core does
+not count: at load 10-13 on this 2-core box, two concurrent wall-time runs put the same
+standard-config loop at 0.93x and 1.58x the previous engine.
 
 Real data (``--section real``, also run by default): the demonstration files users upload,
 collected from the built-in experts: 10 CartPole-v1 episodes (discrete, 5000 transitions),
@@ -58,6 +62,15 @@ from learning.envs.rollout import collect
 from learning.runtime import configure_torch
 from learning.train.config import TrainConfig
 from learning.train.optim import FusedAdamW
+
+CLOCKS = {"wall": time.perf_counter, "thread": time.thread_time}
+_clock = [time.perf_counter]
+
+
+def clock() -> float:
+    """Seconds on the clock ``--clock`` chose: wall time, or this thread's CPU time."""
+    return _clock[0]()
+
 
 TRANSITIONS = 100_000
 EPISODES = 100
@@ -131,7 +144,7 @@ def naive_train(demos: Demonstrations, hidden: tuple[int, ...], steps: int | Non
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     loss_fn = nn.CrossEntropyLoss() if discrete else nn.MSELoss()
     loader = torch.utils.data.DataLoader(ItemDataset(obs, actions), batch_size=BATCH, shuffle=True)
-    started, seen, taken, total = time.perf_counter(), 0, 0, 0.0
+    started, seen, taken, total = clock(), 0, 0, 0.0
     while steps is None or taken < steps:
         for x, y in loader:
             optimizer.zero_grad()
@@ -145,7 +158,7 @@ def naive_train(demos: Demonstrations, hidden: tuple[int, ...], steps: int | Non
                 break
         if steps is None:
             break
-    return seen, time.perf_counter() - started
+    return seen, clock() - started
 
 
 # ------------------------------------------------------------------------------ engine
@@ -161,13 +174,13 @@ def engine_run(
     config = TrainConfig(
         hidden_dims=case.hidden, batch_size=BATCH, epochs=epochs, ensemble_size=members, lr=1e-3
     )
-    started = time.perf_counter()
+    started = clock()
     if loop == "new loop":
         result = train_bc(config, demos)
         steps, rates = result.steps, [h["samples_per_s"] for h in result.history]
     else:
         steps, rates = (train_plain_autograd if loop == "plain autograd" else train_previous)(config, demos)
-    wall = time.perf_counter() - started
+    wall = clock() - started
     return wall, steps * BATCH * members, max(rates)
 
 
@@ -189,12 +202,12 @@ def optimizer_step_us(case: Case, members: int, fused_direct: bool, reps: int = 
 
     best = math.inf
     for _ in range(5):
-        started = time.perf_counter()
+        started = clock()
         for _ in range(reps):
             for p, g in zip(params, grads, strict=True):
                 p.grad = g
             step()
-        best = min(best, (time.perf_counter() - started) / reps)
+        best = min(best, (clock() - started) / reps)
     return best * 1e6
 
 
@@ -206,9 +219,9 @@ def matmul_gflops(size: int = 2048, reps: int = 3) -> float:
 
 
 def _timed(fn) -> float:
-    started = time.perf_counter()
+    started = clock()
     fn()
-    return time.perf_counter() - started
+    return clock() - started
 
 
 def step_flops(case: Case) -> float:
@@ -225,12 +238,19 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs per figure, best kept")
     parser.add_argument("--section", choices=("all", "synthetic", "real"), default="all")
     parser.add_argument("--real-steps", type=int, default=2000, help="gradient steps on real data")
+    parser.add_argument(
+        "--clock", choices=tuple(CLOCKS), default="wall",
+        help="what the loops' seconds are: wall time (default), or this thread's CPU time (a shared box)",
+    )
     args = parser.parse_args()
+    _clock[0] = CLOCKS[args.clock]
     configure_torch(args.threads)
     print(
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
         f"{TRANSITIONS} transitions, batch {BATCH}, engine epochs {args.epochs}, "
-        f"best of {args.repeats}"
+        f"best of {args.repeats}, clock {args.clock}"
+        + (" (the loops' own per-epoch samples/s, 'steps only' and overhead stay wall time)"
+           if args.clock == "thread" else "")
     )
     if args.section in ("all", "synthetic"):
         synthetic(args)
@@ -321,9 +341,9 @@ def real_engine_run(demos: Demonstrations, steps: int) -> tuple[float, list[dict
     """
     config = TrainConfig(hidden_dims=REAL_HIDDEN, batch_size=BATCH, max_steps=steps)
     marks: list[float] = []
-    started = time.perf_counter()
+    started = clock()
     result = train_bc(config, demos, on_epoch=lambda *_: marks.append(time.thread_time()))
-    wall = time.perf_counter() - started
+    wall = clock() - started
     return wall, result.history, [b - a for a, b in pairwise(marks)]
 
 
@@ -341,9 +361,12 @@ def report_real(kind: str, runs: dict[bool, tuple[float, tuple[float, list[dict]
         step_s = sum(n * BATCH / r for n, r in zip(steps, rates, strict=True))
         overhead = (wall - step_s) / len(history)
         sag = rates[0] / min(rates)
-        print(f"      {len(history)} epochs of ~{steps[0]} steps; "
-              f"per-epoch overhead {overhead * 1e3:6.2f} ms "
-              f"({(wall - step_s) / wall:4.0%} of wall: preparation, validation, bookkeeping)")
+        if _clock[0] is time.perf_counter:
+            print(f"      {len(history)} epochs of ~{steps[0]} steps; "
+                  f"per-epoch overhead {overhead * 1e3:6.2f} ms "
+                  f"({(wall - step_s) / wall:4.0%} of wall: preparation, validation, bookkeeping)")
+        else:  # the loop's step times are wall time: no overhead from CPU seconds
+            print(f"      {len(history)} epochs of ~{steps[0]} steps; per-epoch overhead: --clock wall only")
         print(f"      epoch step throughput: first {rates[0]:,.0f}, slowest {min(rates):,.0f}, last "
               f"{rates[-1]:,.0f} samples/s; slowest epoch {sag:.2f}x the first's time "
               f"(limit {SAG_LIMIT}x: {'met' if sag <= SAG_LIMIT else 'NOT met'})")
