@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from learning.models.registry import FAMILIES, POLICY_TYPES, get_family
 from learning.serving.policy import FORMAT_VERSION, Policy, PolicySpec
@@ -49,16 +50,25 @@ class TestVersionOneArtifacts:
 
     @pytest.mark.parametrize("name", V1_CASES)
     def test_load_as_mlp_and_predict_the_same_numbers(self, name):
+        """Bit for bit through the torch forward that wrote the fixture; ``Policy.predict``
+        answers these few rows through numpy (``learning.serving.small_batch``), whose
+        BLAS sums in another order: the same numbers up to float32 rounding."""
         policy = load_v1(name)
         assert policy.spec.policy_type == "mlp"
         with np.load(FIXTURES / "policy_v1_expected.npz", allow_pickle=False) as expected:
+            obs = expected[f"{name}.observations"]
             goals = expected[f"{name}.goals"] if f"{name}.goals" in expected else None
-            got = policy.predict(expected[f"{name}.observations"], goals)
+            torch_path = policy.model.predict(
+                torch.from_numpy(obs), None if goals is None else torch.from_numpy(goals)
+            )
+            served = policy.predict(obs, goals)
             for field in ("actions", "std", "probabilities", "entropy", "agreement"):
                 if f"{name}.{field}" in expected:
-                    np.testing.assert_array_equal(getattr(got, field), expected[f"{name}.{field}"])
+                    want = expected[f"{name}.{field}"]
+                    np.testing.assert_array_equal(getattr(torch_path, field), want)
+                    np.testing.assert_allclose(getattr(served, field), want, rtol=1e-5, atol=1e-6)
                 else:
-                    assert getattr(got, field) is None
+                    assert getattr(torch_path, field) is None and getattr(served, field) is None
 
     @pytest.mark.parametrize("name", V1_CASES)
     def test_saved_again_they_are_version_2(self, name):
