@@ -39,8 +39,10 @@ away, e.g. Pendulum's bang-bang swing-up, instead of fitting them)."""
 class GMMConfig(FamilyConfig):
     """Options of ``gmm``; the trunk takes the common hidden_dims, activation, dropout, ensemble_size."""
 
-    num_modes: int = 5
-    """Mixture components K per ensemble member."""
+    num_modes: int = 3
+    """Mixture components K per ensemble member. 3 rather than 5: on Pendulum-v1's swing-up
+    (2000 steps, 20 episodes, training seeds 0/1/2) 5 modes scored 0.919/0.993/0.997
+    normalised, 3 scored 0.996/0.997/0.991 (``benchmarks/families_quality.py``)."""
     nll_beta: float = 1.0
     """beta-NLL (Seitzer et al. 2022) per component: a component's log-likelihood term is
     weighted by its (detached) variance ** beta, so narrow components (actions that barely
@@ -48,7 +50,7 @@ class GMMConfig(FamilyConfig):
     than explained away by a wide component; 0 is the plain NLL."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        "conservative": {"num_modes": 3},
+        "conservative": {"num_modes": 2},
         "aggressive": {"num_modes": 8},
     }
 

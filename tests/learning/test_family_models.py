@@ -155,5 +155,5 @@ def test_presets_size_each_family_and_a_requests_options_win():
     big = TrainConfig.from_dict({"policy_type": "act", "num_layers": 3}, preset="aggressive")
     options = big.family_options
     assert (options.d_model, options.num_layers, big.hidden_dims) == (64, 3, (512, 512, 256))
-    assert TrainConfig.from_dict({"policy_type": "gmm"}, preset="conservative").family_options.num_modes == 3
+    assert TrainConfig.from_dict({"policy_type": "gmm"}, preset="conservative").family_options.num_modes == 2
     assert TrainConfig.from_dict({}, preset="aggressive").family_options == MLPConfig()  # common sizes only
