@@ -310,6 +310,31 @@ def test_delete_keeps_files_a_queued_training_job_needs(client):
     assert client.app.state.store.exists(created["sha256"])
 
 
+def test_deleting_a_collected_dataset_removes_its_one_file(client):
+    """A collection stores its canonical arrays as the dataset's file too (one sha)."""
+    from app.services import datasets as service
+
+    demos, _ = service.parse_upload(_staged_upload(client, npz_bytes(**discrete_arrays())))
+    store = client.app.state.store
+    sha, size = service.store_arrays(store, demos)
+    with client.app.state.sessionmaker.begin() as session:
+        row = service.add_dataset(
+            session=session, demos=demos, name="collected", env_id=None, fmt="npz", goal_dims=[],
+            sha256=sha, size_bytes=size, arrays_sha256=sha, twin=None,
+        )
+    body = client.delete(f"/v1/datasets/{row.id}").json()
+    assert body["detail"] == "dataset and its files deleted" and not body["artifact_kept"]
+    assert not store.exists(sha)
+
+
+def _staged_upload(client, content: bytes):
+    from app.services import datasets as service
+
+    staged = client.app.state.store.temp_file()
+    staged.write_bytes(content)
+    return service.Upload(staged, "0" * 64, len(content), "staged", None, None)
+
+
 def test_a_twin_committed_after_its_twin_was_deleted_stores_the_files_again(client):
     """The race of an upload with the deletion of a dataset of the same content, in the
     order that lost files: the upload deduplicates onto the stored files, the deletion sees
