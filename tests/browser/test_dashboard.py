@@ -168,6 +168,28 @@ def test_collect_demonstrations_from_the_environments_page(page, service, screen
     screenshot("collected")
 
 
+def test_a_form_cannot_be_sent_before_its_script_has_bound_it(page, service):
+    """A click that comes before the page's script must not fall through to the browser's own
+    submission (a GET of the page itself with the fields in the query, which does nothing)."""
+    sign_in(page, service)
+    held = []
+    page.route("**/ui/static/envs.js", held.append)
+    page.goto(service.url + "/ui/envs", wait_until="domcontentloaded")
+    for _ in range(200):
+        if held:
+            break
+        page.wait_for_timeout(50)
+    assert held, "the page never asked for its script"
+    button = page.locator("#collect-form button[type=submit]")
+    expect(button).to_be_disabled()
+    page.fill("#collect-form input[name=name]", "too-early")
+    button.click(force=True)
+    page.wait_for_timeout(300)
+    assert page.url == service.url + "/ui/envs"
+    held[0].continue_()
+    expect(button).to_be_enabled()
+
+
 def test_bad_form_values_get_the_apis_reason(page, service, screenshot, page_errors, tmp_path):
     sign_in(page, service, path="/ui/envs")
     collect = page.locator("#collect-form")

@@ -1,6 +1,6 @@
 // Datasets: the list with upload form, and one dataset with its stats and the train form.
 import { api } from "./api.js";
-import { $, fill, formValues, h, link, num, short, showError, submitting, when } from "./dom.js";
+import { $, fill, formValues, h, link, num, onSubmit, short, showError, when } from "./dom.js";
 
 export function actionText(action) {
   if (!action) return "—";
@@ -46,14 +46,11 @@ export async function datasetsPage() {
     }
   };
   const form = $("#upload-form");
-  form.addEventListener("submit", (event) => {
-    event.preventDefault();
-    submitting(form, async () => {
-      const data = new FormData(form);
-      for (const key of ["env_id", "goal_dims"]) if (!data.get(key)) data.delete(key);
-      const dataset = await api.upload("/v1/datasets", data);
-      location.href = `/ui/datasets/${dataset.id}`;
-    });
+  onSubmit(form, async () => {
+    const data = new FormData(form);
+    for (const key of ["env_id", "goal_dims"]) if (!data.get(key)) data.delete(key);
+    const dataset = await api.upload("/v1/datasets", data);
+    location.href = `/ui/datasets/${dataset.id}`;
   });
   await load();
 }
@@ -104,23 +101,20 @@ export async function datasetPage() {
 
   const form = $("#train-form");
   form.elements.policy_name.value ||= dataset.name.replace(/[^A-Za-z0-9._-]/g, "-").replace(/^[^A-Za-z0-9]+/, "") || "policy";
-  form.addEventListener("submit", (event) => {
-    event.preventDefault();
-    submitting(form, async () => {
-      const v = formValues(form, ["epochs", "ensemble_size"]);
-      let config = {};
-      if (v.config) {
-        try {
-          config = JSON.parse(v.config);
-        } catch {
-          throw new Error("More config: not valid JSON");
-        }
+  onSubmit(form, async () => {
+    const v = formValues(form, ["epochs", "ensemble_size"]);
+    let config = {};
+    if (v.config) {
+      try {
+        config = JSON.parse(v.config);
+      } catch {
+        throw new Error("More config: not valid JSON");
       }
-      for (const key of ["epochs", "ensemble_size", "policy_type"]) if (key in v) config[key] = v[key];
-      const body = { dataset_id: id, policy_name: v.policy_name, algorithm: v.algorithm, preset: v.preset, config };
-      if (v.env_id) body.env_id = v.env_id;
-      const job = await api.post("/v1/training-jobs", body);
-      location.href = `/ui/jobs/${job.id}`;
-    }).catch(() => {});
+    }
+    for (const key of ["epochs", "ensemble_size", "policy_type"]) if (key in v) config[key] = v[key];
+    const body = { dataset_id: id, policy_name: v.policy_name, algorithm: v.algorithm, preset: v.preset, config };
+    if (v.env_id) body.env_id = v.env_id;
+    const job = await api.post("/v1/training-jobs", body);
+    location.href = `/ui/jobs/${job.id}`;
   });
 }

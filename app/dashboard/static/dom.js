@@ -98,6 +98,19 @@ export function formValues(form, numbers = []) {
   return out;
 }
 
+/**
+ * Makes `form` submit through `work` (see `submitting`) and enables its submit buttons.
+ * The templates render those buttons disabled, so that a click before this binding cannot
+ * fall through to the browser's own GET submission of the form to the page itself.
+ */
+export function onSubmit(form, work) {
+  form.addEventListener("submit", (event) => {
+    event.preventDefault();
+    submitting(form, work);
+  });
+  form.querySelectorAll("button[type=submit]").forEach((b) => (b.disabled = false));
+}
+
 /** Disables the form's buttons while `work` runs; shows its error in the form's error box. */
 export async function submitting(form, work) {
   const box = form.querySelector(".form-error");

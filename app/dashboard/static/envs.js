@@ -1,6 +1,6 @@
 // Environments: the supported list, and the "collect demos" and "evaluate" forms.
 import { api } from "./api.js";
-import { $, fill, formValues, h, submitting } from "./dom.js";
+import { $, fill, formValues, h, onSubmit } from "./dom.js";
 import { actionText } from "./datasets.js";
 
 function space(s) {
@@ -8,6 +8,22 @@ function space(s) {
 }
 
 export async function envsPage() {
+  const collect = $("#collect-form");
+  onSubmit(collect, async () => {
+    const job = await api.post("/v1/datasets/collect", formValues(collect, ["episodes", "seed"]));
+    location.href = `/ui/jobs/${job.id}`;
+  });
+
+  const evaluate = $("#evaluate-form");
+  const version = new URLSearchParams(location.search).get("version");
+  if (version) evaluate.elements.version.value = version;
+  onSubmit(evaluate, async () => {
+    const body = formValues(evaluate, ["episodes", "seed"]);
+    if (body.version && /^\d+$/.test(body.version)) body.version = Number(body.version);
+    const job = await api.post("/v1/evaluations", body);
+    location.href = `/ui/jobs/${job.id}`;
+  });
+
   const tbody = $("#envs-table tbody");
   try {
     const envs = await api.get("/v1/envs");
@@ -21,26 +37,4 @@ export async function envsPage() {
   } catch (error) {
     fill(tbody, [h("tr", {}, h("td", { colspan: 5, class: "form-error" }, error.message))], "", 5);
   }
-
-  const collect = $("#collect-form");
-  collect.addEventListener("submit", (event) => {
-    event.preventDefault();
-    submitting(collect, async () => {
-      const job = await api.post("/v1/datasets/collect", formValues(collect, ["episodes", "seed"]));
-      location.href = `/ui/jobs/${job.id}`;
-    });
-  });
-
-  const evaluate = $("#evaluate-form");
-  const version = new URLSearchParams(location.search).get("version");
-  if (version) evaluate.elements.version.value = version;
-  evaluate.addEventListener("submit", (event) => {
-    event.preventDefault();
-    submitting(evaluate, async () => {
-      const body = formValues(evaluate, ["episodes", "seed"]);
-      if (body.version && /^\d+$/.test(body.version)) body.version = Number(body.version);
-      const job = await api.post("/v1/evaluations", body);
-      location.href = `/ui/jobs/${job.id}`;
-    });
-  });
 }

@@ -1,6 +1,6 @@
 // Policies: the list, and one policy with versions, aliases, history and evaluations.
 import { api } from "./api.js";
-import { $, clearError, fill, h, link, num, short, showError, submitting, when } from "./dom.js";
+import { $, clearError, fill, h, link, num, onSubmit, short, showError, submitting, when } from "./dom.js";
 import { evaluationSummary } from "./jobs.js";
 
 const PRODUCTION = "production";
@@ -165,9 +165,7 @@ export function policyPage() {
   };
 
   const aliasForm = $("#alias-form");
-  aliasForm.addEventListener("submit", (event) => {
-    event.preventDefault();
-    moveAlias(aliasForm.elements.alias.value.trim(), Number(aliasForm.elements.version.value), $("#alias-error"));
-  });
+  onSubmit(aliasForm, () =>
+    moveAlias(aliasForm.elements.alias.value.trim(), Number(aliasForm.elements.version.value), $("#alias-error")));
   load();
 }
