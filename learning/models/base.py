@@ -23,8 +23,10 @@ them all from it: a seed must give the same model, or resume is not bit-identica
 - ``history`` / ``chunk_size`` (ints, set in ``__init__`` from its options): past observations
   it conditions on (0 = the current one only) and actions it predicts per step (1 = one).
   Preparation reads them and hands sequence windows instead of rows (see :class:`Batch`);
-- ``loss(batch) -> (loss, metrics)``: the scalar to backpropagate, and detached scalar
-  tensors averaged per epoch by the loop - ``"loss"`` (required: the un-regularised loss
+- ``loss(batch) -> (loss, metrics)``: the scalar to backpropagate, and detached tensors
+  that the loop averages once per epoch over their elements and the epoch's steps (each
+  name keeps one shape across steps, so a family may hand per-row values such as hits
+  and skip a reduction per step) - ``"loss"`` (required: the un-regularised loss
   reported as train/val loss), ``"accuracy"`` for discrete actions, on validation batches
   optionally ``"selection"`` (what the kept best-validation weights minimise, when that is
   not the loss itself), anything else the family wants to show;

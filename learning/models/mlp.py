@@ -200,11 +200,12 @@ class Operands(NamedTuple):
 class MLPLoss(torch.autograd.Function):
     """The MLP family's training loss as one autograd node with a hand-written backward.
 
-    ``MLPLoss.apply(model, x, y, dropout_masks, *parameters)`` -> (loss, mean loss[, accuracy]):
+    ``MLPLoss.apply(model, x, y, dropout_masks, *parameters)`` -> (loss, fit[, hits]):
     ``loss`` is the members' summed mean losses (so each member gets its own mean's
-    gradient) plus ``action_reg_coef`` * mean(prediction^2) per member; ``mean loss`` is the
-    un-regularised loss averaged over members (MSE on standardised actions, or cross-entropy
-    in nats), ``accuracy`` the fraction of ids predicted (discrete only).
+    gradient) plus ``action_reg_coef`` * mean(prediction^2) per member; ``fit`` is the
+    same sum without the regulariser (MSE on standardised actions, or cross-entropy in
+    nats; ``loss`` itself when there is none); ``hits`` (E, B, 1) bool marks the ids
+    predicted (discrete only), left for the loop's per-epoch mean to reduce.
     x (E, B, in), y (E, B, A) standardised actions or (E, B, 1) int64 ids.
     """
 
@@ -214,41 +215,33 @@ class MLPLoss(torch.autograd.Function):
     ) -> tuple[Tensor, ...]:
         # The metrics are non-differentiable: no zero gradients are made for them in backward.
         ctx.set_materialize_grads(False)
-        mlp, ops = model.mlp, model.mlp.cached_operands()
+        ctx.model, ctx.masks = model, masks
         cache: tuple[list[Tensor], list[Tensor]] = ([], [])
-        z = mlp.forward(x, dropout_masks=masks, cache=cache, operands=ops)  # (E, B, out)
+        ctx.cache = cache
+        z = model.mlp.forward(x, dropout_masks=masks, cache=cache, operands=model.mlp.cached_operands())
         members, batch, width = z.shape
         reg = model.train_config.action_reg_coef if model.train_config else 0.0
-        rows, all_rows, scale, all_rows_default = model.loss_constants(members, batch, width, z.dtype)
+        weights, scale = model.loss_constants(members, batch, width, z.dtype)
         if model.discrete:
             logp = torch.log_softmax(z, dim=-1)  # (E, B, K)
-            log_likelihood = logp.gather(-1, y).sum()  # -nll; divided by -B and -E*B below
+            fit = torch.dot(logp.gather(-1, y).view(-1), weights)  # sum of the members' mean nll
             hits = z.argmax(dim=-1, keepdim=True) == y
-            accuracy = torch.mean(hits, dtype=all_rows_default.dtype)
             grad = logp.exp_().scatter_add_(-1, y, model.minus_ones(y, z.dtype))  # softmax - onehot
-            loss = log_likelihood / rows
             if reg:
-                loss = loss + torch.dot(z.view(-1), z.view(-1)) * (reg / (width * batch))
                 grad.add_(z, alpha=2 * reg / width)
+                penalty = torch.dot(z.view(-1), z.view(-1)) * (reg / (width * batch))
             ctx.grad = grad.mul_(scale)
-            mean = log_likelihood / all_rows
-            ctx.mark_non_differentiable(mean, accuracy)
-            ctx.model, ctx.cache, ctx.masks = model, cache, masks
-            return loss, mean, accuracy
-        else:
-            s, ds_dz = model.normalizer.standardized(z)
-            err = s - y  # (E, B, A)
-            sse = torch.dot(err.view(-1), err.view(-1))
-            loss = sse / rows
-            if reg:
-                loss = loss + torch.dot(s.reshape(-1), s.reshape(-1)) * (reg / (batch * width))
-                err.add_(s, alpha=reg)
-            grad = err.mul_(scale)
-            ctx.grad = grad if ds_dz is None else grad.mul_(ds_dz)
-            mean = sse / all_rows
-        ctx.mark_non_differentiable(mean)
-        ctx.model, ctx.cache, ctx.masks = model, cache, masks
-        return loss, mean
+            ctx.mark_non_differentiable(hits)
+            return (fit + penalty, fit, hits) if reg else (fit, hits)
+        s, ds_dz = model.normalizer.standardized(z)
+        err = s - y  # (E, B, A)
+        fit = torch.dot(err.view(-1), err.view(-1)) / weights  # sum of the members' MSE
+        if reg:
+            penalty = torch.dot(s.reshape(-1), s.reshape(-1)) * (reg / (batch * width))
+            err.add_(s, alpha=reg)
+        grad = err.mul_(scale)
+        ctx.grad = grad if ds_dz is None else grad.mul_(ds_dz)
+        return (fit + penalty, fit) if reg else (fit,)
 
     @staticmethod
     def backward(ctx: Any, grad_loss: Tensor | None, *_: Tensor | None) -> tuple[Tensor | None, ...]:  # type: ignore[override]
@@ -306,14 +299,19 @@ class MLPPolicy(PolicyModel):
         )
         self._params = [*self.mlp.weights, *self.mlp.biases]
         self._minus_ones: Tensor | None = None
-        self._constants: tuple[tuple[int, int, int, torch.dtype], tuple[Tensor, ...]] | None = None
+        self._constants: tuple[tuple[int, int, int, torch.dtype], tuple[Tensor, Tensor]] | None = None
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         if not batch.training:
             return self._validation_loss(batch.observations, batch.actions)
         masks = self._dropout_masks(batch)
         out = apply(MLPLoss, self, batch.observations, batch.actions, masks, *self._params)
-        return out[0], ({"loss": out[1], "accuracy": out[2]} if self.discrete else {"loss": out[1]})
+        loss, fit = out[0], (out[1] if len(out) - self.discrete > 1 else out[0].detach())
+        members = batch.observations.shape[0]
+        metrics = {"loss": fit if members == 1 else fit / members}  # the members' mean
+        if self.discrete:
+            metrics["accuracy"] = out[-1]
+        return loss, metrics
 
     def _validation_loss(self, x: Tensor, y: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         z = self.mlp(x)  # (E, b, out)
@@ -345,24 +343,23 @@ class MLPPolicy(PolicyModel):
 
     def loss_constants(
         self, members: int, batch: int, width: int, dtype: torch.dtype
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """The loss's divisors and gradient scale as cached 0-dim tensors, built once per shape.
+    ) -> tuple[Tensor, Tensor]:
+        """The loss's row weights and gradient scale, built once per shape.
 
-        (rows, all rows, gradient scale, all rows in the default dtype): B*A, E*B*A, 2/(B*A)
-        for MSE; -B, -E*B, 1/B for cross-entropy (the divisors of the summed log-likelihood,
-        which give the nll's means exactly). An op with a Python number makes a tensor of it
-        and converts it every call; with these the results are bit for bit the same.
+        Cross-entropy: (-1/B per row (E*B,), 1/B), so that one ``dot`` with the targets'
+        log-likelihoods is the members' summed mean nll. MSE: (B*A as a 0-dim divisor of the
+        squared error, 2/(B*A)). An op with a Python number makes a tensor of it every call.
         """
         key = (members, batch, width, dtype)
         if self._constants is None or self._constants[0] != key:
-            n = batch if self.discrete else batch * width
-            grad_scale = 1.0 / n if self.discrete else 2.0 / n
-            divisors = (-n, -members * n) if self.discrete else (n, members * n)
-            values = [torch.tensor(float(v), dtype=dtype) for v in (*divisors, grad_scale)]
-            values.append(torch.tensor(float(members * batch)))
-            self._constants = (key, tuple(values))
-        rows, all_rows, scale, all_rows_default = self._constants[1]
-        return rows, all_rows, scale, all_rows_default
+            if self.discrete:
+                weights = torch.full((members * batch,), -1.0 / batch, dtype=dtype)
+                scale = torch.tensor(1.0 / batch, dtype=dtype)
+            else:
+                weights = torch.tensor(float(batch * width), dtype=dtype)
+                scale = torch.tensor(2.0 / (batch * width), dtype=dtype)
+            self._constants = (key, (weights, scale))
+        return self._constants[1]
 
     def head(self, z: Tensor) -> Tensor:
         """Raw MLP output (E, B, out) -> actions in env units (continuous) or logits (discrete)."""

@@ -150,7 +150,7 @@ class TestMLPLossKernel:
         if kind == "discrete":
             z = model.mlp(x, dropout_masks=masks)
             hits = (z.argmax(-1, keepdim=True) == y).double().mean()
-            torch.testing.assert_close(metrics["accuracy"].double(), hits)
+            torch.testing.assert_close(metrics["accuracy"].double().mean(), hits)  # per row, or reduced
 
     @pytest.mark.parametrize("kind", ["discrete", "continuous"])
     def test_validation_loss_is_the_training_loss_without_dropout(self, kind):
