@@ -3,11 +3,12 @@
 kombu creates its tables, and a queue's row on first use, behind a lock that holds only within
 one process: an API and a worker that first use a queue at the same moment (a fresh
 ``broker.db``) both insert it, and the loser's ``IntegrityError`` killed the worker at start.
-Here the loser reads the winner's row (or tables) instead.
+Here the loser reads the winner's row, or tries again to create the tables that are left.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from kombu.transport import TRANSPORT_ALIASES
@@ -15,13 +16,19 @@ from kombu.transport.sqlalchemy import Channel as SQLAlchemyChannel
 from kombu.transport.sqlalchemy import Transport as SQLAlchemyTransport
 from sqlalchemy.exc import IntegrityError, OperationalError
 
+OPEN_ATTEMPTS = 5
+"""Tries at creating the tables: each process may lose the race once per table (two), and
+SQLite may answer "database is locked" while another process holds its DDL lock."""
+
 
 class Channel(SQLAlchemyChannel):
     def _open(self) -> Any:
-        try:
-            return super()._open()
-        except OperationalError:  # e.g. "table kombu_queue already exists": another process won
-            return super()._open()  # the tables exist now; any other cause raises again
+        for attempt in range(1, OPEN_ATTEMPTS):
+            try:
+                return super()._open()
+            except OperationalError:  # e.g. "table kombu_message already exists": another process won
+                time.sleep(0.05 * attempt)  # create_all skips the tables that exist by now
+        return super()._open()  # the last try raises what is not a race
 
     def _get_or_create(self, queue: str) -> Any:
         try:
