@@ -14,6 +14,9 @@ small (obs 4, 2 discrete actions, [64, 64]) and standard (obs 17, 6 continuous a
   the new loop (``train_bc``); ratios to the naive loop and new/previous;
 - one AdamW step on the network's parameters: ``learning.train.optim.FusedAdamW`` (the
   fused kernel called directly) against ``torch.optim.AdamW(fused=True)`` (step + zero_grad);
+- what autograd itself costs a step (``autograd_machinery_us``: the loop's apply, backward
+  and grad reset around an empty kernel of the same parameters), next to the time that
+  "within 10% of the previous engine" leaves over the previous engine's step;
 - the share of this CPU's fp32 matmul throughput (a large square matmul, measured here with
   the same thread count) that a training step reaches, counting 3x the forward FLOPs.
 Every figure is the best of ``--repeats`` interleaved runs: the machine may be shared.
@@ -59,6 +62,7 @@ from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import get_expert
 from learning.envs.rollout import collect
+from learning.private_torch import apply, backward
 from learning.runtime import configure_torch
 from learning.train.config import TrainConfig
 from learning.train.optim import FusedAdamW
@@ -211,6 +215,56 @@ def optimizer_step_us(case: Case, members: int, fused_direct: bool, reps: int = 
     return best * 1e6
 
 
+class _EmptyKernel(torch.autograd.Function):
+    """An autograd node of the MLP kernel's shape with no work in it: forward sums x,
+    backward hands back fresh (uninitialised) gradients for every parameter."""
+
+    @staticmethod
+    def forward(ctx, x, *params):  # type: ignore[no-untyped-def, override]
+        ctx.set_materialize_grads(False)
+        ctx.shapes = [p.shape for p in params]
+        return x.sum()
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[no-untyped-def, override]
+        return (None, *(torch.empty(shape) for shape in ctx.shapes))
+
+
+def autograd_machinery_us(case: Case, members: int, reps: int = 500) -> float:
+    """Microseconds a step that autograd itself costs, whatever the kernel does.
+
+    ``private_torch.apply`` + ``private_torch.backward`` + the grad reset on the case's
+    parameters with an empty kernel, minus the same tensor work done without autograd:
+    the least any autograd loop pays per step over a loop with no autograd (the previous
+    engine).
+    """
+    dims = [case.obs_dim, *case.hidden, case.act_dim]
+    params = [torch.zeros(members, i, o, requires_grad=True) for i, o in pairwise(dims)]
+    params += [torch.zeros(members, 1, o, requires_grad=True) for o in dims[1:]]
+    x, seed = torch.zeros(members, BATCH, case.obs_dim), torch.ones(())
+
+    def with_autograd() -> None:
+        backward(apply(_EmptyKernel, x, *params), seed)
+        for p in params:
+            p.grad = None
+
+    def without() -> None:
+        x.sum()
+        for p in params:
+            torch.empty(p.shape)
+
+    def per_step(fn) -> float:  # type: ignore[no-untyped-def]
+        best = math.inf
+        for _ in range(5):
+            started = clock()
+            for _ in range(reps):
+                fn()
+            best = min(best, (clock() - started) / reps)
+        return best
+
+    return (per_step(with_autograd) - per_step(without)) * 1e6
+
+
 def matmul_gflops(size: int = 2048, reps: int = 3) -> float:
     a, b = torch.randn(size, size), torch.randn(size, size)
     a @ b
@@ -271,14 +325,15 @@ def synthetic(args: argparse.Namespace) -> None:
                 found.append(engine_run(loop, case, demos, args.epochs, members))
             peaks.append(matmul_gflops())
         adam = {m: (optimizer_step_us(case, m, True), optimizer_step_us(case, m, False)) for m in (1, 5)}
-        results.append((case, max(naive), runs, adam))
+        machinery = {m: autograd_machinery_us(case, m) for m in (1, 5)}
+        results.append((case, max(naive), runs, adam, machinery))
     peak = max(peaks)
     print(f"fp32 matmul 2048^3: {peak:.1f} GFLOP/s (best of {len(peaks)} measurements)")
     for result in results:
         report(*result, peak)
 
 
-def report(case: Case, naive: float, runs: dict, adam: dict, peak: float) -> None:
+def report(case: Case, naive: float, runs: dict, adam: dict, machinery: dict, peak: float) -> None:
     kind = "discrete" if case.discrete else "continuous"
     print(f"\n[{case.name}] obs {case.obs_dim}, {case.act_dim} {kind} actions, hidden {list(case.hidden)}")
     print(f"  naive reference (1 member)  : {naive:12,.0f} samples/s")
@@ -297,6 +352,12 @@ def report(case: Case, naive: float, runs: dict, adam: dict, peak: float) -> Non
         print(
             f"  AdamW step, {members} member(s): FusedAdamW {direct:.0f} us, "
             f"torch.optim.AdamW(fused=True) {torch_adamw:.0f} us"
+        )
+    for members, autograd_us in machinery.items():
+        previous_step = BATCH * members / max(r[2] for r in runs["previous engine", members]) * 1e6
+        print(
+            f"  autograd machinery, {members} member(s): {autograd_us:.0f} us a step (empty kernel);"
+            f" 10% of the previous engine's {previous_step:.0f} us step allows {previous_step / 9:.0f} us"
         )
     step_rate = max(r[2] for r in runs["new loop", 1])  # samples/s of the gradient steps alone
     achieved = step_flops(case) * step_rate / BATCH / 1e9
