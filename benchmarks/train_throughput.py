@@ -354,7 +354,7 @@ def report(case: Case, naive: float, runs: dict, adam: dict, machinery: dict, pe
             f"torch.optim.AdamW(fused=True) {torch_adamw:.0f} us"
         )
     for members, autograd_us in machinery.items():
-        previous_step = BATCH * members / max(r[2] for r in runs["previous engine", members]) * 1e6
+        previous_step = BATCH / max(r[2] for r in runs["previous engine", members]) * 1e6  # per member
         print(
             f"  autograd machinery, {members} member(s): {autograd_us:.0f} us a step (empty kernel);"
             f" 10% of the previous engine's {previous_step:.0f} us step allows {previous_step / 9:.0f} us"
