@@ -65,9 +65,11 @@ FAMILIES: dict[str, dict[str, Any]] = {
     "mlp": {},
     "gmm": {"policy_type": "gmm", "max_steps": 2000},
     "act": {"policy_type": "act", "max_steps": 1500},
-    "diffusion": {"policy_type": "diffusion", "max_steps": 5000},
+    "diffusion": {"policy_type": "diffusion", "max_steps": 10000},
 }
-"""Config overrides per family: default options, a budget of gradient steps."""
+"""Config overrides per family: default options, a budget of gradient steps. diffusion's
+10000: at 5000, bimodal success over training seeds 0/1/2 was 0.70/0.70/0.80, at 10000
+0.85/0.80/0.80 (unimodal sets >= 0.979 both ways)."""
 ALSO_EXECUTED: dict[str, Execution] = {
     "act": Execution(temporal_ensemble=0.01),
     "diffusion": Execution(execute_steps=4),

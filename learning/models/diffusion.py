@@ -150,9 +150,13 @@ class DiffusionModel(PolicyModel):
         """DDPM denoising MSE on the padded standardised chunk (1, B, C, A) given (1, B, H+1, in).
 
         Validation batches draw their steps and noise from a fixed seed (the loss compares
-        across epochs) and also report ``"selection"``: the MSE of the DDIM-sampled first
-        action, what rollouts execute; the denoising loss at random noise levels is a poor
-        guide to which epoch samples best.
+        across epochs) and also report ``"selection"``: over ``num_samples`` DDIM-sampled
+        chunks, the squared error of the first action closest to the demonstrated one (what
+        rollouts execute; the denoising loss at random noise levels is a poor guide to which
+        epoch samples best). The closest of several, not one sample's error: one sample from
+        the demonstrator's other mode is a right answer, and scoring it as an error kept the
+        epochs that average the modes (bimodal Reacher, training seed 2: epoch 26 of 143,
+        success 0.35).
         """
         window, actions, _ = window_batch(batch)  # padded chunks: every step is learnt
         b = actions.shape[0]
@@ -164,8 +168,11 @@ class DiffusionModel(PolicyModel):
         mse = (self.denoise(noisy, t, window.flatten(1)) - actions).square().mean()
         if batch.training:
             return mse, {"loss": mse.detach()}
-        sampled = self.sample(window.flatten(1), g)  # (B, C, A)
-        return mse, {"loss": mse, "selection": (sampled[:, 0] - actions[:, 0]).square().mean()}
+        n = self.num_samples
+        sampled = self.sample(window.flatten(1).repeat_interleave(n, dim=0), g)  # (B*S, C, A)
+        first = sampled[:, 0].view(b, n, -1)  # (B, S, A)
+        closest = (first - actions[:, None, 0]).square().mean(dim=2).amin(dim=1)  # (B,)
+        return mse, {"loss": mse, "selection": closest.mean()}
 
     def sample(self, condition: Tensor, generator: torch.Generator | None) -> Tensor:
         """DDIM from (N, cond) flat normalised windows -> (N, C, A) standardised chunks."""

@@ -131,6 +131,23 @@ class TestDiffusion:
         assert torch.all(a["std"] > 0)
 
 
+    def test_validation_selects_on_the_closest_of_its_samples(self):
+        """Half the demonstrations go one way, half the other, from the same windows: a model
+        that samples both modes is right, and one sample from the other mode is no error."""
+        gen = torch.Generator().manual_seed(0)
+        one = DiffusionModel(spec("diffusion", {"horizon": 2, "num_samples": 1}), generator=gen)
+        window = torch.randn(1, 1, 2, OBS, generator=gen).expand(1, 64, 2, OBS)
+        side = torch.where(torch.arange(64) % 2 == 0, 0.6, -0.6)  # (B,)
+        chunk = side[None, :, None, None].expand(1, 64, 2, ACT).contiguous()
+        fit(one, Batch(window, chunk, generator=gen), steps=400)
+        eight = DiffusionModel(spec("diffusion", {"horizon": 2, "num_samples": 8}))
+        eight.load_state_dict(one.state_dict())
+        with torch.no_grad():
+            _, single = one.loss(Batch(window, chunk, training=False))
+            _, closest = eight.loss(Batch(window, chunk, training=False))
+        assert closest["selection"] < 0.25 * single["selection"], (closest, single)
+
+
 @pytest.mark.parametrize(
     ("make", "field"),
     [
