@@ -235,7 +235,7 @@ class MLPLoss(torch.autograd.Function):
             return (fit + penalty, fit, hits) if reg else (fit, hits)
         s, ds_dz = model.normalizer.standardized(z)
         err = s - y  # (E, B, A)
-        fit = torch.dot(err.view(-1), err.view(-1)) / weights  # sum of the members' MSE
+        fit = torch.dot(err.view(-1), err.view(-1)) * weights  # sum of the members' MSE
         if reg:
             penalty = torch.dot(s.reshape(-1), s.reshape(-1)) * (reg / (batch * width))
             err.add_(s, alpha=reg)
@@ -306,7 +306,8 @@ class MLPPolicy(PolicyModel):
             return self._validation_loss(batch.observations, batch.actions)
         masks = self._dropout_masks(batch)
         out = apply(MLPLoss, self, batch.observations, batch.actions, masks, *self._params)
-        loss, fit = out[0], (out[1] if len(out) - self.discrete > 1 else out[0].detach())
+        regularised = bool(self.train_config and self.train_config.action_reg_coef)
+        loss, fit = out[0], (out[1] if regularised else out[0].detach())
         members = batch.observations.shape[0]
         metrics = {"loss": fit if members == 1 else fit / members}  # the members' mean
         if self.discrete:
@@ -347,8 +348,9 @@ class MLPPolicy(PolicyModel):
         """The loss's row weights and gradient scale, built once per shape.
 
         Cross-entropy: (-1/B per row (E*B,), 1/B), so that one ``dot`` with the targets'
-        log-likelihoods is the members' summed mean nll. MSE: (B*A as a 0-dim divisor of the
-        squared error, 2/(B*A)). An op with a Python number makes a tensor of it every call.
+        log-likelihoods is the members' summed mean nll. MSE: (1/(B*A), 2/(B*A)) as 0-dim
+        tensors, the squared error's weight and the gradient's. An op with a Python number
+        makes a tensor of it every call.
         """
         key = (members, batch, width, dtype)
         if self._constants is None or self._constants[0] != key:
@@ -356,7 +358,7 @@ class MLPPolicy(PolicyModel):
                 weights = torch.full((members * batch,), -1.0 / batch, dtype=dtype)
                 scale = torch.tensor(1.0 / batch, dtype=dtype)
             else:
-                weights = torch.tensor(float(batch * width), dtype=dtype)
+                weights = torch.tensor(1.0 / (batch * width), dtype=dtype)
                 scale = torch.tensor(2.0 / (batch * width), dtype=dtype)
             self._constants = (key, (weights, scale))
         return self._constants[1]
