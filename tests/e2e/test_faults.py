@@ -168,19 +168,22 @@ class TestTwoWorkers:
         dataset = collect(cluster, "CartPole-v1", episodes=10, seed=20)
         job_id = submit_training(cluster, dataset.id, "handed-over", TRAINING)
         with cluster.client() as client:
-            wait_for(lambda: running_at_epoch(client, job_id, 30), what="most of the epochs")
+            # Epoch 15 of 40: the kill must land before the last checkpoint. With two CPU hogs
+            # beside the suite, a kill seen at epoch 30 came after training had ended, and the
+            # other worker resumed from the finished checkpoint with no epoch left to run.
+            wait_for(lambda: running_at_epoch(client, job_id, 15), what="a third of the epochs")
         victim = worker_of(job_rows(cluster)[job_id])
         (proc,) = [w for w in cluster.workers if w.pid == victim]
         cluster.kill_worker(proc)
         killed = time.monotonic()
         final = cluster.wait_job(job_id, timeout=120)
         took = time.monotonic() - killed
-        print(f"\nworker SIGKILLed at epoch >= 30 of 40; the other finished the job {took:.0f}s later "
+        print(f"\nworker SIGKILLed at epoch >= 15 of 40; the other finished the job {took:.0f}s later "
               f"(reaper defaults: {DEFAULTS})")
         assert final.status == "succeeded", (final, cluster.logs())
         assert took < 60
         assert final.attempts == 2
-        assert 1 < final.metrics["resumed_at_epoch"][0] < 40
+        assert 1 < final.metrics.get("resumed_at_epoch", [0])[0] < 40, final.metrics.get("epoch")
         assert worker_of(job_rows(cluster)[job_id]) != victim
         assert versions_of(cluster, "handed-over") == [job_id]
 
@@ -200,7 +203,7 @@ class TestEmbeddedBrokerFaults:
         final = service.wait_job(job_id, timeout=180)
         assert final.status == "succeeded", (final, service.logs())
         assert final.attempts == 2
-        assert 1 < final.metrics["resumed_at_epoch"][0] < 40
+        assert 1 < final.metrics.get("resumed_at_epoch", [0])[0] < 40, final.metrics.get("epoch")
         assert versions_of(service, "embedded-phoenix") == [job_id]
 
 
