@@ -188,11 +188,16 @@ def engine_run(
     return wall, steps * BATCH * members, max(rates)
 
 
-def optimizer_step_us(case: Case, members: int, fused_direct: bool, reps: int = 200) -> float:
-    """Microseconds per AdamW step (and grad reset) on the case's network parameters."""
+def case_parameters(case: Case, members: int) -> list[torch.Tensor]:
+    """Zero tensors shaped like the case's ``EnsembleMLP`` weights and biases, requiring grad."""
     dims = [case.obs_dim, *case.hidden, case.act_dim]
     params = [torch.zeros(members, i, o, requires_grad=True) for i, o in pairwise(dims)]
-    params += [torch.zeros(members, 1, o, requires_grad=True) for o in dims[1:]]
+    return params + [torch.zeros(members, 1, o, requires_grad=True) for o in dims[1:]]
+
+
+def optimizer_step_us(case: Case, members: int, fused_direct: bool, reps: int = 200) -> float:
+    """Microseconds per AdamW step (and grad reset) on the case's network parameters."""
+    params = case_parameters(case, members)
     grads = [torch.randn_like(p) for p in params]
     if fused_direct:
         optimizer = FusedAdamW(params, lr=1e-3, weight_decay=0.0)
@@ -238,9 +243,7 @@ def autograd_machinery_us(case: Case, members: int, reps: int = 500) -> float:
     the least any autograd loop pays per step over a loop with no autograd (the previous
     engine).
     """
-    dims = [case.obs_dim, *case.hidden, case.act_dim]
-    params = [torch.zeros(members, i, o, requires_grad=True) for i, o in pairwise(dims)]
-    params += [torch.zeros(members, 1, o, requires_grad=True) for o in dims[1:]]
+    params = case_parameters(case, members)
     x, seed = torch.zeros(members, BATCH, case.obs_dim), torch.ones(())
 
     def with_autograd() -> None:
