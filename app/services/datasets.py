@@ -197,8 +197,10 @@ def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -
     else:
         # Each file is set aside, then asked for again: a twin may commit meanwhile.
         # A collected dataset's file is its canonical arrays: one sha for both.
-        files = () if shared else {dataset.sha256, dataset.arrays_sha256}
-        kept = not all([remove_unreferenced(session, store, sha) for sha in files]) or bool(shared)
+        # Every file is tried (a list, not a short-circuiting generator).
+        kept = bool(shared) or not all(
+            [remove_unreferenced(session, store, sha) for sha in {dataset.sha256, dataset.arrays_sha256}]
+        )
         detail = (
             "dataset deleted; its files are kept because another dataset has the same content"
             if kept else "dataset and its files deleted"
