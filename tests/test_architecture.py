@@ -94,3 +94,24 @@ def test_worker_builds_rows_only_through_app_services():
             ):
                 offenders.append(f"{f.relative_to(ROOT)}:{node.lineno}: {ast.unparse(func)}(...)")
     assert offenders == []
+
+
+LEARNING_LAYERS = ("spec", "models", "train", "serving")
+"""Inside ``learning``, each of these imports only the ones before it (and data, checks, ...):
+the shared spec sits below the families, the families below training and serving."""
+
+
+def test_learning_imports_run_one_way():
+    """No module imports its own importer, not even under TYPE_CHECKING (the ten-file circle
+    that models -> serving.policy / train.config -> models once was)."""
+    offenders = {}
+    for rank, layer in enumerate(LEARNING_LAYERS):
+        path = ROOT / "learning" / layer
+        files = sorted(path.rglob("*.py")) if path.is_dir() else [path.with_suffix(".py")]
+        above = {f"learning.{name}" for name in LEARNING_LAYERS[rank + 1 :]}
+        for f in files:
+            used = imported_modules(f)
+            bad = sorted(m for m in used if any(m == a or m.startswith(a + ".") for a in above))
+            if bad:
+                offenders[str(f.relative_to(ROOT))] = bad
+    assert offenders == {}

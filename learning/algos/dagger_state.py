@@ -20,7 +20,8 @@ from safetensors import SafetensorError
 
 from learning.algos.bc import TrainResult
 from learning.data.demonstrations import ActionSpec, Demonstrations
-from learning.serving.policy import Policy, safetensors_metadata
+from learning.serving.policy import Policy
+from learning.tensor_files import safetensors_metadata
 from learning.train.config import TrainConfig
 
 FORMAT = "bcserve-dagger-checkpoint"

@@ -35,8 +35,7 @@ from learning.models.normalizer import Normalizer
 from learning.models.windows import window_batch, window_inputs
 
 if TYPE_CHECKING:
-    from learning.serving.policy import PolicySpec
-    from learning.train.config import TrainConfig
+    from learning.spec import PolicySpec, TrainingTerms
 
 MAX_CHUNK = 100
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
@@ -117,7 +116,11 @@ class ACTModel(PolicyModel):
     exports_onnx = True
 
     def __init__(
-        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
+        self,
+        spec: PolicySpec,
+        *,
+        train: TrainingTerms | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(spec, train=train, generator=generator)
         o = ACTConfig.from_stored(spec.options)

@@ -12,9 +12,10 @@ training config next to the common ones (``TrainConfig.options``) and in the art
 (``PolicySpec.options``), as ``to_dict()``.
 
 **Model** - a subclass of :class:`PolicyModel` (an ``nn.Module``), built as
-``Model(spec, train=config, generator=g)``: ``spec`` is the ``PolicySpec`` (sizes, action,
-goal dims, mask, ``options``), ``train`` the ``TrainConfig`` while training (``dropout``,
-``action_reg_coef``...; None when served), ``generator`` draws the initial weights (draw
+``Model(spec, train=config, generator=g)``: ``spec`` is the ``learning.spec.PolicySpec``
+(sizes, action, goal dims, mask, ``options``, cameras), ``train`` the ``TrainConfig`` while
+training, read as ``learning.spec.TrainingTerms`` (``dropout``, ``action_reg_coef``...; None
+when served), ``generator`` draws the initial weights (draw
 them all from it: a seed must give the same model, or resume is not bit-identical). It has
 
 - ``normalizer``: the shared :class:`~learning.models.normalizer.Normalizer`; data
@@ -48,8 +49,7 @@ from torch import Tensor, nn
 
 if TYPE_CHECKING:
     from learning.models.normalizer import Normalizer
-    from learning.serving.policy import PolicySpec
-    from learning.train.config import TrainConfig
+    from learning.spec import PolicySpec, TrainingTerms
 
 
 LOSS_GRAD = torch.ones(())
@@ -155,7 +155,11 @@ class PolicyModel(nn.Module):
     """Whether ``serve`` samples even without a generator (rollouts then seed one)."""
 
     def __init__(
-        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
+        self,
+        spec: PolicySpec,
+        *,
+        train: TrainingTerms | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         self.spec = spec

@@ -32,8 +32,7 @@ from learning.models.normalizer import Normalizer
 from learning.models.windows import window_batch, window_inputs
 
 if TYPE_CHECKING:
-    from learning.serving.policy import PolicySpec
-    from learning.train.config import TrainConfig
+    from learning.spec import PolicySpec, TrainingTerms
 
 MAX_HORIZON = 64
 MAX_HISTORY = 32
@@ -108,7 +107,11 @@ class DiffusionModel(PolicyModel):
     stochastic = True  # DDIM starts from noise
 
     def __init__(
-        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
+        self,
+        spec: PolicySpec,
+        *,
+        train: TrainingTerms | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(spec, train=train, generator=generator)
         o = DiffusionConfig.from_dict(spec.options)

@@ -25,8 +25,7 @@ from learning.models.mlp import EnsembleMLP
 from learning.models.normalizer import Normalizer
 
 if TYPE_CHECKING:
-    from learning.serving.policy import PolicySpec
-    from learning.train.config import TrainConfig
+    from learning.spec import PolicySpec, TrainingTerms
 
 MAX_MODES = 32
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 0.0
@@ -65,7 +64,11 @@ class GMMModel(PolicyModel):
     exports_onnx = True
 
     def __init__(
-        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
+        self,
+        spec: PolicySpec,
+        *,
+        train: TrainingTerms | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(spec, train=train, generator=generator)
         options = GMMConfig.from_dict(spec.options)

@@ -25,13 +25,11 @@ from torch import Tensor, nn
 from learning.models.base import LOSS_GRAD, Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
 from learning.private_torch import apply
+from learning.spec import ACTIVATIONS
 
 if TYPE_CHECKING:
-    from learning.serving.policy import PolicySpec
-    from learning.train.config import TrainConfig
+    from learning.spec import PolicySpec, TrainingTerms
 
-ACTIVATIONS: tuple[str, ...] = ("relu", "tanh", "elu")
-"""Hidden-layer non-linearities."""
 
 _aten = torch.ops.aten
 
@@ -279,7 +277,11 @@ class MLPPolicy(PolicyModel):
     exports_onnx = True
 
     def __init__(
-        self, spec: PolicySpec, *, train: TrainConfig | None = None, generator: torch.Generator | None = None
+        self,
+        spec: PolicySpec,
+        *,
+        train: TrainingTerms | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(spec, train=train, generator=generator)
         self.normalizer = Normalizer(

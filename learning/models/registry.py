@@ -7,13 +7,17 @@ subclass and a ``PolicyModel`` subclass; see :mod:`learning.models.base`) and on
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
+
+import torch
 
 from learning.models.act import ACTConfig, ACTModel
 from learning.models.base import FamilyConfig, PolicyModel
 from learning.models.diffusion import DiffusionConfig, DiffusionModel
 from learning.models.gmm import GMMConfig, GMMModel
 from learning.models.mlp import MLPConfig, MLPPolicy
+from learning.spec import PolicySpec, TrainingTerms
 
 
 @dataclass(frozen=True)
@@ -56,7 +60,6 @@ FAMILIES: dict[str, Family] = {
     "diffusion": Family(DiffusionConfig, DiffusionModel),
 }
 POLICY_TYPES: tuple[str, ...] = tuple(FAMILIES)
-DEFAULT_POLICY_TYPE = "mlp"
 
 
 def get_family(policy_type: object) -> Family:
@@ -64,3 +67,18 @@ def get_family(policy_type: object) -> Family:
     if not isinstance(policy_type, str) or policy_type not in FAMILIES:
         raise ValueError(f"policy_type: must be {' | '.join(FAMILIES)}, got {policy_type!r}")
     return FAMILIES[policy_type]
+
+
+def spec_from_dict(d: Any) -> PolicySpec:
+    """A stored config dict -> its ``PolicySpec``, the family's options checked and completed
+    (an option stored before it existed takes its ``STORED_DEFAULTS`` value)."""
+    spec = PolicySpec.from_dict(d)
+    options = get_family(spec.policy_type).config.from_stored(spec.options).to_dict()
+    return replace(spec, options=options)
+
+
+def build_model(
+    spec: PolicySpec, *, train: TrainingTerms | None = None, generator: torch.Generator | None = None
+) -> PolicyModel:
+    """A fresh model of ``spec``'s family (``generator`` draws the initial weights)."""
+    return get_family(spec.policy_type).model(spec, train=train, generator=generator)

@@ -18,7 +18,7 @@ import safetensors.torch
 from torch import Tensor
 
 from learning.data.demonstrations import Demonstrations
-from learning.serving.policy import load_safetensors, safetensors_metadata
+from learning.tensor_files import load_safetensors, safetensors_metadata
 from learning.train.config import TrainConfig
 
 CHECKPOINT_FORMAT = "bcserve-train-checkpoint"

@@ -11,11 +11,10 @@ from learning.checks import check_real as _check_real
 from learning.checks import fail as _fail
 from learning.checks import int_tuple as _int_tuple
 from learning.models.base import FamilyConfig
-from learning.models.mlp import ACTIVATIONS
-from learning.models.registry import DEFAULT_POLICY_TYPE, get_family
+from learning.models.registry import get_family
+from learning.spec import ACTIVATIONS, DEFAULT_POLICY_TYPE, MAX_ENSEMBLE_SIZE
 
 Activation = Literal["relu", "tanh", "elu"]
-MAX_ENSEMBLE_SIZE = 64
 MAX_LAYER_WIDTH = 8192
 MAX_LAYERS = 16
 

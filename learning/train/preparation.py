@@ -18,8 +18,8 @@ from torch import Tensor
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.models.base import PolicyModel
-from learning.models.registry import get_family
-from learning.serving.policy import PolicySpec
+from learning.models.registry import build_model, get_family
+from learning.spec import PolicySpec
 from learning.train.config import TrainConfig
 
 
@@ -179,7 +179,7 @@ def prepare(
         policy_type=config.policy_type,
         options=config.family_options.to_dict(),
     )
-    model = spec.build_model(train=config, generator=generator)
+    model = build_model(spec, train=config, generator=generator)
     network = model.normalizer
     obs = torch.from_numpy(np.ascontiguousarray(demos.observations, dtype=np.float32))
     goals = torch.from_numpy(_final_step_goals(demos, goal_dims).astype(np.float32))

@@ -9,6 +9,7 @@ import torch
 
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.models.registry import build_model
 from learning.train import preparation
 from learning.train.config import PRESETS, TrainConfig
 from learning.train.loop import EpochMetrics, Trainer, TrainState
@@ -62,7 +63,7 @@ class TestLearning:
         config = TrainConfig(hidden_dims=(16, 16), max_steps=1, ensemble_size=members)
         result = train_bc(config, make_demos(kind, episodes=3, steps=100))
         assert result.steps == 1
-        initial = result.policy.spec.build_model(generator=torch.Generator().manual_seed(config.seed))
+        initial = build_model(result.policy.spec, generator=torch.Generator().manual_seed(config.seed))
         for before, after in zip(
             initial.mlp.parameters(), result.policy.model.mlp.parameters(), strict=True
         ):

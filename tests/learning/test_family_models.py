@@ -9,7 +9,7 @@ from learning.models.base import Batch
 from learning.models.diffusion import DiffusionConfig, DiffusionModel
 from learning.models.gmm import GMMConfig, GMMModel
 from learning.models.mlp import MLPConfig
-from learning.serving.policy import PolicySpec
+from learning.spec import PolicySpec
 from learning.train.config import TrainConfig
 
 OBS, ACT, B = 5, 2, 16

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from learning.models.registry import FAMILIES, POLICY_TYPES, get_family
-from learning.serving.policy import FORMAT_VERSION, Policy, PolicySpec
+from learning.models.registry import FAMILIES, POLICY_TYPES, get_family, spec_from_dict
+from learning.serving.policy import Policy
+from learning.spec import FORMAT_VERSION, PolicySpec
 from learning.train.config import TrainConfig
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -71,26 +72,26 @@ class TestVersionOneArtifacts:
                     assert getattr(torch_path, field) is None and getattr(served, field) is None
 
     @pytest.mark.parametrize("name", V1_CASES)
-    def test_saved_again_they_are_version_2(self, name):
+    def test_saved_again_they_are_the_current_version(self, name):
         policy = load_v1(name)
         weights, config = policy.to_files()
         again = Policy.from_files(weights, config)
-        assert again.spec.to_dict()["format_version"] == FORMAT_VERSION == 2
+        assert again.spec.to_dict()["format_version"] == FORMAT_VERSION == 3
         assert again.spec == policy.spec
 
     def test_unknown_version_is_refused(self):
         d = PolicySpec.from_dict(
             __import__("json").loads((FIXTURES / "policy_v1_discrete_ensemble.json").read_text())
         ).to_dict()
-        d["format_version"] = 3
-        with pytest.raises(ValueError, match="format_version 3 is not supported"):
+        d["format_version"] = 4
+        with pytest.raises(ValueError, match="format_version 4 is not supported"):
             PolicySpec.from_dict(d)
 
     def test_version_2_options_are_validated(self):
         d = load_v1("discrete_ensemble").spec.to_dict()
         d["options"] = {"num_modes": 3}
         with pytest.raises(ValueError, match="num_modes: unknown option"):
-            PolicySpec.from_dict(d)
+            spec_from_dict(d)
         d["options"], d["policy_type"] = {}, "nope"
         with pytest.raises(ValueError, match="policy_type"):
-            PolicySpec.from_dict(d)
+            spec_from_dict(d)

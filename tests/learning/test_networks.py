@@ -6,7 +6,7 @@ import torch
 from learning.data.demonstrations import ActionSpec
 from learning.models.base import Batch
 from learning.models.mlp import EnsembleMLP, MLPPolicy, reduce_ensemble
-from learning.serving.policy import PolicySpec
+from learning.spec import PolicySpec
 from learning.train.config import TrainConfig
 
 

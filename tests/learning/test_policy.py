@@ -147,7 +147,8 @@ class TestFiles:
         assert d["action"]["type"] == "discrete" and d["action"]["num_actions"] == 3
         assert d["goal_dims"] == [1] and d["observation_mask"] == [3]
         assert d["hidden_dims"] == [16] and d["activation"] == "relu"
-        assert d["bound_actions"] is False and d["format_version"] == 2
+        assert d["bound_actions"] is False and d["format_version"] == 3
+        assert d["images"] == {} and d["image_encoder"] == "conv"
         assert d["policy_type"] == "mlp" and d["options"] == {}
 
     def test_weights_are_plain_safetensors(self):
