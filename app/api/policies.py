@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.auth import key_name
 from app.db.models import Policy, PolicyAlias, PolicyVersion
-from app.deps import SessionDep
+from app.deps import SessionDep, StoreDep
 from app.errors import InvalidInput
 from app.openapi import binary
 from app.schemas.policies import (
@@ -50,22 +50,23 @@ def get_policy_route(name: str, session: SessionDep) -> PolicyPublic:
 
 
 @router.get("/{name}/versions", response_model=list[PolicyVersionPublic])
-def list_versions(name: str, session: SessionDep) -> list[dict]:
+def list_versions(name: str, session: SessionDep, store: StoreDep) -> list[dict]:
     get_policy(session, name)
     rows = session.scalars(
         select(PolicyVersion).where(PolicyVersion.policy_name == name).order_by(PolicyVersion.version)
     )
-    return [version_public(session, v) for v in rows]
+    return [version_public(session, v, store) for v in rows]
 
 
 @router.get("/{name}/versions/{version}", response_model=PolicyVersionPublic)
-def get_version_route(name: str, version: str, session: SessionDep) -> dict:
+def get_version_route(name: str, version: str, session: SessionDep, store: StoreDep) -> dict:
     """``version`` is a number or an alias."""
-    return version_public(session, get_version(session, name, version))
+    return version_public(session, get_version(session, name, version), store)
 
 
 @router.patch("/{name}/versions/{version}", response_model=PolicyVersionPublic)
-def update_version(name: str, version: str, body: VersionUpdate, session: SessionDep) -> dict:
+def update_version(name: str, version: str, body: VersionUpdate, session: SessionDep,
+                   store: StoreDep) -> dict:
     """Set a version's description and/or tags (the weights and config never change)."""
     row = get_version(session, name, version)
     if "description" in body.model_fields_set:
@@ -73,7 +74,7 @@ def update_version(name: str, version: str, body: VersionUpdate, session: Sessio
     if "tags" in body.model_fields_set:
         row.tags = body.tags or {}
     session.flush()
-    return version_public(session, row)
+    return version_public(session, row, store)
 
 
 @router.get("/{name}/aliases/history", response_model=list[AliasChangePublic])

@@ -3,7 +3,9 @@
 The hot path: ``PredictShortcut`` hands ``POST /v1/predict`` to ``predict`` before
 FastAPI's routing and dependency resolution (40 % of a single-observation call), the body is
 validated by pydantic-core straight from bytes, the version is resolved in one query, and
-small batches are answered on the event loop (larger ones in one threadpool hop).
+small batches are answered on the event loop (larger ones in one threadpool hop). Camera
+frames (``images``, ``image_history``) are decoded by ``app.services.frames``; a body without
+them takes the state-only path unchanged.
 """
 
 from __future__ import annotations
@@ -24,13 +26,20 @@ from app.docs import body_schema
 from app.errors import InvalidInput
 from app.openapi import problems
 from app.schemas.policies import PREDICT_EXAMPLES, PredictRequest, PredictResponse
+from app.services.frames import decode_images, image_rows
 from app.services.serving import check_batch, run_predict, served_policy
 from learning.models.base import Prediction
+from learning.serving.policy import Policy
 
 router = APIRouter(tags=["predict"])
 DUMPS = orjson.OPT_SERIALIZE_NUMPY
 INLINE_ROWS = 64
 """Requests with at most this many observations are answered on the event loop."""
+INLINE_FRAMES = 8
+"""... and with at most this many camera frames (a PNG decode costs about a thread hop)."""
+FRAMES_MARK = b'"image'
+"""Bodies holding it may carry frames: parsed by orjson, which builds their nested lists in half
+pydantic's time; the others (state only) are validated straight from bytes, as before."""
 
 
 def _as_batch(single, batch, field: str) -> tuple[np.ndarray | None, bool]:  # type: ignore[no-untyped-def]
@@ -73,22 +82,53 @@ def _history(body: PredictRequest, single: bool) -> np.ndarray | None:
 
 def _parse(raw: bytes) -> PredictRequest:
     try:
+        if FRAMES_MARK in raw:
+            return PredictRequest.model_validate(orjson.loads(raw))
         return PredictRequest.model_validate_json(raw)
+    except orjson.JSONDecodeError as exc:
+        raise InvalidInput(f"the body is not valid JSON: {exc}") from None
     except ValidationError as exc:
         errors = [{"loc": ["body", *e["loc"]], "msg": e["msg"]} for e in exc.errors()[:20]]
         where = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors[:3])
         raise InvalidInput(where, errors=errors) from None
 
 
+def _frames(body: PredictRequest, policy: Policy, observations: np.ndarray | None,
+            rows: int) -> tuple[np.ndarray, dict[str, np.ndarray] | None, dict[str, np.ndarray] | None]:
+    """(observations, images, image_history) of a request that sends frames, checked against
+    the policy's cameras; a policy without state may be sent no observations."""
+    expected = policy.spec.images
+    images = decode_images(body.images, expected, rows)
+    past = decode_images(body.image_history, expected, rows, history=True) if body.image_history else None
+    if observations is None:
+        if policy.spec.observation_dim:
+            raise InvalidInput(f"observations: this policy takes a state of {policy.spec.observation_dim} "
+                               "numbers per row besides its cameras")
+        observations = np.zeros((rows, 0), dtype=np.float32)
+    return observations, images or None, past or None
+
+
 def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
     state = request.app.state
     observations, single = _as_batch(body.observation, body.observations, "observation")
-    if observations is None:
-        raise InvalidInput("send 'observation' (one) or 'observations' (a batch)")
-    check_batch(state, len(observations))
     goals, _ = _as_batch(body.goal, body.goals, "goal")
-    number, policy = served_policy(state, body.policy, body.version)
-    prediction = run_predict(policy, observations, goals, history=_history(body, single), seed=body.seed)
+    images = past = None
+    if body.images is None and body.image_history is None:  # state only
+        if observations is None:
+            raise InvalidInput("send 'observation' (one) or 'observations' (a batch)")
+        check_batch(state, len(observations))
+        number, policy = served_policy(state, body.policy, body.version)
+        if policy.spec.images:
+            decode_images(None, policy.spec.images, len(observations))  # names the missing camera
+    else:
+        rows = len(observations) if observations is not None else image_rows(body.images)
+        if rows is None:
+            raise InvalidInput("send 'observations' and/or 'images' (one frame per row for each camera)")
+        check_batch(state, rows)
+        number, policy = served_policy(state, body.policy, body.version)
+        observations, images, past = _frames(body, policy, observations, rows)
+    prediction = run_predict(policy, observations, goals, history=_history(body, single), seed=body.seed,
+                             images=images, image_history=past)
     out: dict = {"policy": body.policy, "version": number}
     out["action" if single else "actions"] = prediction.actions[0] if single else prediction.actions
     if prediction.action_chunks is not None:
@@ -100,6 +140,16 @@ def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
     answer = orjson.dumps(out, option=DUMPS)
     state.predict_metrics.record(body.policy, number, len(observations), time.perf_counter() - start)
     return answer
+
+
+def _inline(body: PredictRequest) -> bool:
+    """Small enough to answer on the event loop: few observations, few frames to decode."""
+    rows = len(body.observations) if body.observations is not None else 1
+    if body.images is None and body.image_history is None:
+        return rows <= INLINE_ROWS
+    frames = sum(map(len, (body.images or {}).values()))
+    frames += sum(len(past) for camera in (body.image_history or {}).values() for past in camera)
+    return rows <= INLINE_ROWS and frames <= INLINE_FRAMES
 
 
 PREDICT_RESPONSES: dict = {
@@ -123,8 +173,7 @@ async def predict(request: Request) -> Response:
     """Ensembles answer from one batched forward pass over all members."""
     start = time.perf_counter()
     body = _parse(await request.body())
-    rows = len(body.observations) if body.observations is not None else 1
-    if rows <= INLINE_ROWS:  # a thread hop costs more than answering a few rows here
+    if _inline(body):  # a thread hop costs more than answering a few rows here
         return Response(_answer(request, body, start), media_type="application/json")
     return Response(await run_in_threadpool(_answer, request, body, start), media_type="application/json")
 

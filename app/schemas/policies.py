@@ -30,7 +30,11 @@ class PolicyVersionPublic(BaseModel):
     algorithm: str
     policy_type: str = Field(description="The policy family: mlp, gmm, act or diffusion.")
     config: dict[str, Any]
-    observation_dim: int
+    observation_dim: int = Field(description="Length of the state part of an observation (0: cameras only).")
+    images: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description="Cameras the policy expects in predict: ``{camera: [H, W, C]}`` ({} for state only).",
+    )
     action: dict[str, Any]
     goal_dims: list[int]
     ensemble_size: int
@@ -94,7 +98,19 @@ PREDICT_EXAMPLES: dict[str, Any] = {
             "return_uncertainty": True,
         },
     },
+    "camera frames": {
+        "summary": "A camera policy: state plus one 64x64 frame per row from camera 'top' (base64 PNG, "
+                   "or an H x W x C list of 0..255)",
+        "value": {
+            "policy": "reacher-pixels",
+            "observations": [[1.0, 1.0, 0.0, 0.0, 0.1, -0.2]],
+            "images": {"top": ["iVBORw0KGgoAAAANSUhEUgAAAEAAAABA..."]},
+        },
+    },
 }
+
+Frame = str | list[Any]
+"""A base64 PNG/JPEG string (optionally a data: URL) or an H x W x C (H x W for C = 1) list of 0..255."""
 
 
 class PredictRequest(BaseModel):
@@ -116,6 +132,18 @@ class PredictRequest(BaseModel):
         default=None,
         description="Past observations, oldest first, for policies that take a history: "
         "(B, history, obs_dim), or (history, obs_dim) with a single 'observation'.",
+    )
+    images: dict[str, list[Frame]] | None = Field(
+        default=None,
+        description="Camera policies: one frame per row for each camera the policy expects, "
+        "``{camera: [frame, ...]}``; a frame is a base64 PNG or JPEG (optionally a data: URL) or an "
+        "H x W x C list of integers 0..255 (H x W when C = 1). ``observations`` may be left out for a "
+        "policy without state.",
+    )
+    image_history: dict[str, list[list[Frame]]] | None = Field(
+        default=None,
+        description="Past frames, oldest first, for camera policies that take a history: "
+        "``{camera: [[frame x history] per row]}``; without it the current frame is repeated.",
     )
     seed: int | None = Field(
         default=None, ge=0, le=2**63 - 1, description="Seeds stochastic sampling (gmm samples)."

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -145,7 +146,29 @@ def evaluations_of(session: Session, version: PolicyVersion) -> list[dict]:
     ]
 
 
-def version_public(session: Session, version: PolicyVersion) -> dict:
+_CAMERAS: dict[str, dict[str, list[int]]] = {}
+"""Cameras by config sha256: a stored config never changes."""
+
+
+def policy_cameras(store: ArtifactStore, config_sha256: str) -> dict[str, list[int]]:
+    """The cameras a version expects, ``{camera: [H, W, C]}``, from its stored spec JSON's
+    ``images`` ({} for state-only specs, those before cameras, and an unreadable config)."""
+    cameras = _CAMERAS.get(config_sha256)
+    if cameras is not None:
+        return cameras
+    try:
+        spec = json.loads(store.read_bytes(config_sha256))
+        images = spec.get("images") or {}
+        cameras = {str(cam): [int(v) for v in shape] for cam, shape in images.items()}
+    except (ArtifactNotFound, ValueError, TypeError, AttributeError):
+        return {}
+    if len(_CAMERAS) < 100_000:
+        _CAMERAS[config_sha256] = cameras
+    return cameras
+
+
+def version_public(session: Session, version: PolicyVersion, store: ArtifactStore | None = None) -> dict:
+    """A version's answer; ``images`` (the cameras it expects) is read from ``store``'s config."""
     return {
         "policy": version.policy_name,
         **{
@@ -168,6 +191,7 @@ def version_public(session: Session, version: PolicyVersion) -> dict:
         },
         "policy_type": (version.config or {}).get("policy_type", "mlp"),  # versions before families: mlp
         "tags": version.tags or {},
+        "images": {} if store is None else policy_cameras(store, version.config_sha256),
         "evaluations": evaluations_of(session, version),
     }
 
