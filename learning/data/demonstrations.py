@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+
+from learning.data.errors import DataError
+
+CAMERA_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+"""What a camera may be called (it becomes ``images_<cam>`` in files, ``images.<cam>`` in OIP)."""
 
 ActionType = Literal["continuous", "discrete", "none"]
 
@@ -50,11 +56,13 @@ class Demonstrations:
     """Transitions of one or more episodes, stored contiguously episode after episode.
 
     T is the number of transitions. Episode k occupies the rows where
-    ``episode_ids == k``; ids run 0..num_episodes-1 in order.
+    ``episode_ids == k``; ids run 0..num_episodes-1 in order. An observation is the state
+    row plus one frame per camera (``images``); the state may be empty (obs_dim 0) when
+    there are cameras.
     """
 
     observations: np.ndarray
-    """(T, obs_dim) float32."""
+    """(T, obs_dim) float32: the state part of each observation."""
     actions: np.ndarray | None
     """(T,) int64 for discrete, (T, act_dim) float32 for continuous, None for observation-only."""
     episode_ids: np.ndarray
@@ -69,6 +77,17 @@ class Demonstrations:
     """(T, obs_dim) float32 where the source gave or implied them."""
     action_spec: ActionSpec = field(default_factory=lambda: ActionSpec("none"))
     """Kind, size and bounds of the actions."""
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    """Camera name -> (T, H, W, C) uint8 frames, C 1 or 3, rows aligned with ``observations``.
+    Large frame arrays are read-only maps of a file (``learning.data.frames``), not copies."""
+
+    def __post_init__(self) -> None:
+        check_images(self.images, self.observations.shape[0])
+
+    @property
+    def image_shapes(self) -> dict[str, tuple[int, int, int]]:
+        """Camera -> (H, W, C); ``{}`` without cameras."""
+        return {cam: tuple(int(n) for n in frames.shape[1:]) for cam, frames in self.images.items()}  # type: ignore[misc]
 
     @property
     def num_transitions(self) -> int:
@@ -99,3 +118,26 @@ class Demonstrations:
 
     def episode_lengths(self) -> np.ndarray:
         return np.bincount(self.episode_ids, minlength=self.num_episodes)
+
+
+def check_images(images: dict[str, np.ndarray], rows: int) -> None:
+    """Refuse frames that are not (rows, H, W, C) uint8 with C 1 or 3, or a bad camera name."""
+    for cam, frames in images.items():
+        if not isinstance(cam, str) or not CAMERA_NAME.fullmatch(cam):
+            raise DataError(
+                f"images_{cam}", "is not a valid camera name: 1-64 letters, digits, '_' or '-', not"
+                " starting with '_' or '-'"
+            )  # fmt: skip
+        field_name = f"images_{cam}"
+        if not isinstance(frames, np.ndarray) or frames.dtype != np.uint8:
+            dtype = getattr(frames, "dtype", type(frames).__name__)
+            raise DataError(field_name, f"holds {dtype}; camera frames must be uint8 (0-255)")
+        if frames.ndim != 4 or frames.shape[3] not in (1, 3):
+            raise DataError(
+                field_name, f"has shape {frames.shape}; expected (T, H, W, C) with C 1 (grey) or 3 (RGB)"
+            )
+        if frames.shape[1] < 1 or frames.shape[2] < 1:
+            raise DataError(field_name, f"has empty frames of shape {frames.shape[1:]}")
+        if frames.shape[0] != rows:
+            detail = f"has {frames.shape[0]} frames but observations has {rows} rows; give one frame per row"
+            raise DataError(field_name, detail)

@@ -19,6 +19,7 @@ from typing import IO
 import numpy as np
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.data.errors import DataError  # re-exported: the readers' and callers' import
 
 MAX_OBSERVATION_DIM = 65_536
 """Widest accepted (flattened) observation: two 84x84x3 camera images fit."""
@@ -30,15 +31,6 @@ MAX_ARRAY_BYTES = 4 << 30
 """Largest single decoded array; refuses decompression bombs before allocating."""
 CHUNK_BYTES = 1 << 22
 """Bytes decoded or scanned at a time by the chunked readers and checks."""
-
-
-class DataError(ValueError):
-    """A dataset was rejected: ``field`` names the array, key or line at fault, ``detail`` why."""
-
-    def __init__(self, field: str, detail: str) -> None:
-        super().__init__(f"{field}: {detail}")
-        self.field = field
-        self.detail = detail
 
 
 # --- checks shared by every format -------------------------------------------------------
@@ -158,13 +150,16 @@ def build_demonstrations(
     action_low: np.ndarray | None = None,
     action_high: np.ndarray | None = None,
     num_actions: np.ndarray | None = None,
+    images: dict[str, np.ndarray] | None = None,
 ) -> Demonstrations:
     """Validate flat per-transition arrays of any numeric dtype and convert them.
 
     Episodes come from ``episode_ids``, else ``episode_starts``, else the rows where
-    ``terminals | truncations`` is set, else the whole dataset is one episode.
+    ``terminals | truncations`` is set, else the whole dataset is one episode. ``images``
+    (camera -> (T, H, W, C) uint8) are checked, not copied; with cameras the state may have
+    0 columns.
     """
-    obs = _observations("observations", observations)
+    obs = _observations("observations", observations, cameras=bool(images))
     length = len(obs)
     flags = {
         name: None if value is None else _as_flags(name, value, length)
@@ -180,10 +175,11 @@ def build_demonstrations(
         truncations=flags["truncations"],
         next_observations=_next_observations(next_observations, obs.shape),
         action_spec=_action_spec(acts, action_low, action_high, num_actions),
+        images=dict(images or {}),
     )
 
 
-def _observations(field: str, array: np.ndarray) -> np.ndarray:
+def _observations(field: str, array: np.ndarray, cameras: bool = False) -> np.ndarray:
     if array.ndim != 2:
         raise DataError(
             field,
@@ -192,8 +188,9 @@ def _observations(field: str, array: np.ndarray) -> np.ndarray:
         )
     if array.shape[0] == 0:
         raise DataError(field, "is empty: the dataset has no transitions")
-    if not 0 < array.shape[1] <= MAX_OBSERVATION_DIM:
-        raise DataError(field, f"has {array.shape[1]} features; 1 to {MAX_OBSERVATION_DIM} allowed")
+    if not (0 if cameras else 1) <= array.shape[1] <= MAX_OBSERVATION_DIM:
+        least = "0 (with cameras)" if cameras else "1 (0 only with cameras)"
+        raise DataError(field, f"has {array.shape[1]} features; {least} to {MAX_OBSERVATION_DIM} allowed")
     return _as_float32(field, array)
 
 

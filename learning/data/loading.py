@@ -21,7 +21,7 @@ from learning.data.detect import detect_format
 from learning.data.formats import DataError
 from learning.data.hdf5 import read_minari, read_robomimic
 from learning.data.jsonl import episodes_to_demonstrations, read_jsonl
-from learning.data.npz import read_npz
+from learning.data.npz import IMAGES_PREFIX, read_npz, write_npz
 
 _READERS = {"npz": read_npz, "minari": read_minari, "robomimic": read_robomimic, "jsonl": read_jsonl}
 
@@ -43,7 +43,9 @@ def demonstrations_from_episodes(episodes: list[dict]) -> Demonstrations:
 
 
 def save_canonical(demos: Demonstrations, path: str | Path) -> None:
-    """Write the canonical uncompressed .npz that ``load_demonstrations`` reads back exactly."""
+    """Write the canonical uncompressed .npz that ``load_demonstrations`` reads back exactly:
+    the same arrays always give the same bytes (so the same sha256), camera frames as
+    ``images_<cam>`` uint8 members, copied block by block."""
     arrays: dict[str, Any] = {"observations": demos.observations, "episode_ids": demos.episode_ids}
     optional = {
         "actions": demos.actions,
@@ -59,8 +61,8 @@ def save_canonical(demos: Demonstrations, path: str | Path) -> None:
     if spec.type == "continuous" and spec.low is not None and spec.high is not None:
         arrays["action_low"] = np.asarray(spec.low, dtype=np.float64)
         arrays["action_high"] = np.asarray(spec.high, dtype=np.float64)
-    with open(path, "wb") as f:  # a file object: np.savez would otherwise append ".npz"
-        np.savez(f, allow_pickle=False, **arrays)
+    arrays |= {IMAGES_PREFIX + cam: frames for cam, frames in sorted(demos.images.items())}
+    write_npz(path, arrays)
 
 
 def validate_goal_dims(goal_dims: str | Sequence[int] | None, observation_dim: int) -> list[int]:
