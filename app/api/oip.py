@@ -2,8 +2,10 @@
 
 A policy is a model; ``{version}`` is a number or an alias, resolved as in /v1/predict (no
 version: alias ``production`` if set, else the latest). Inputs ``observations`` [B, obs_dim]
-(and ``goals``, ``history`` for policies that take them); outputs ``actions`` and the
-uncertainty of the policy's kind (``std``, or ``probabilities``/``entropy``/``agreement``).
+(and ``goals``, ``history`` for policies that take them; camera policies one ``images.<cam>``
+UINT8 [B, H, W, C] per camera, ``image_history.<cam>`` [B, history, H, W, C] optionally, and no
+``observations`` when they have no state); outputs ``actions`` and the uncertainty of the
+policy's kind (``std``, or ``probabilities``/``entropy``/``agreement``).
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ from learning.serving.policy import Policy
 router = APIRouter(prefix="/v2", tags=["open inference protocol"])
 health_router = APIRouter(prefix="/v2/health", tags=["open inference protocol"])
 INPUTS = ("observations", "goals", "history")
+CAMERA_INPUTS = ("images", "image_history")
+"""Prefixes of the per-camera inputs: ``images.<cam>``, ``image_history.<cam>``."""
 INLINE_ROWS = 64
 """Requests with at most this many observations are answered on the event loop."""
 ERRORS: dict[int | str, dict[str, Any]] = {
@@ -84,9 +88,13 @@ def _versions(state: Any, name: str) -> list[str]:
 
 def _metadata(policy: Policy) -> tuple[list[TensorMetadata], list[TensorMetadata]]:
     spec = policy.spec
-    inputs = [TensorMetadata(name="observations", datatype="FP32", shape=[-1, spec.observation_dim])]
+    inputs = []
+    if spec.observation_dim or not spec.images:
+        inputs.append(TensorMetadata(name="observations", datatype="FP32", shape=[-1, spec.observation_dim]))
     if spec.goal_dims:
         inputs.append(TensorMetadata(name="goals", datatype="FP32", shape=[-1, len(spec.goal_dims)]))
+    for camera, shape in sorted(spec.images.items()):
+        inputs.append(TensorMetadata(name=f"images.{camera}", datatype="UINT8", shape=[-1, *shape]))
     if spec.action.type == "discrete":
         n = spec.action.num_actions or 0
         outputs = [("actions", "INT64", [-1]), ("probabilities", "FP32", [-1, n]),
@@ -154,36 +162,77 @@ def _answer(
     state: Any, name: str, version: str | None, decoded: Decoded, start: float
 ) -> tuple[bytes, int | None]:
     tensors = decoded.tensors
-    unknown = sorted(set(tensors) - set(INPUTS))
+    unknown = sorted(k for k in tensors if k not in INPUTS and k.partition(".")[0] not in CAMERA_INPUTS)
     if unknown:
-        raise BadTensor(f"unknown input {unknown[0]!r}; inputs are {', '.join(INPUTS)}")
-    if "observations" not in tensors:
-        raise BadTensor("input 'observations' [B, obs_dim] FP32 is required")
+        raise BadTensor(f"unknown input {unknown[0]!r}; inputs are {', '.join(INPUTS)}, images.<camera>")
     for key, array in tensors.items():
-        if array.dtype.kind != "f":
+        if key in INPUTS and array.dtype.kind != "f":
             raise BadTensor(f"input {key!r} must be FP32, not {array.dtype}")
-    observations = tensors["observations"]
-    check_batch(state, len(observations) if observations.ndim else 1)
+    observations = tensors.get("observations")
+    rows = _rows(tensors)
+    check_batch(state, rows)
     seed = decoded.request.parameters.get("seed")
     if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
         raise BadTensor("parameters.seed must be an integer")
     number, policy = served_policy(state, name, version)
+    images, past = _cameras(tensors, policy, rows)
+    if observations is None:
+        if policy.spec.observation_dim or not policy.spec.images:
+            raise BadTensor(f"input 'observations' [B, {policy.spec.observation_dim}] FP32 is required")
+        observations = np.zeros((rows, 0), dtype=np.float32)
     prediction = run_predict(policy, observations, tensors.get("goals"), history=tensors.get("history"),
-                             seed=seed)
+                             seed=seed, images=images, image_history=past)
     header: dict[str, Any] = {"model_name": name, "model_version": str(number)}
     if decoded.request.id is not None:
         header["id"] = decoded.request.id
     answer = encode(header, _select(decoded, _outputs(prediction)))
-    state.predict_metrics.record(name, number, len(observations), time.perf_counter() - start)
+    state.predict_metrics.record(name, number, rows, time.perf_counter() - start)
     return answer
+
+
+def _rows(tensors: dict[str, np.ndarray]) -> int:
+    """The batch size: the observations' rows, else the first camera's."""
+    observations = tensors.get("observations")
+    if observations is not None:
+        return observations.shape[0] if observations.ndim else 1
+    for key, array in tensors.items():
+        if key.startswith("images."):
+            return array.shape[0] if array.ndim else 1
+    raise BadTensor("input 'observations' [B, obs_dim] FP32 is required")
+
+
+def _cameras(tensors: dict[str, np.ndarray], policy: Policy,
+             rows: int) -> tuple[dict[str, np.ndarray] | None, dict[str, np.ndarray] | None]:
+    """``images.<cam>`` and ``image_history.<cam>`` inputs, checked against the policy's cameras."""
+    expected = policy.spec.images
+    cameras = ", ".join(sorted(expected)) or "none: this model takes no cameras"
+    found: dict[str, dict[str, np.ndarray]] = {"images": {}, "image_history": {}}
+    for key, array in tensors.items():
+        kind, _, camera = key.partition(".")
+        if kind not in found:
+            continue
+        if camera not in expected:
+            raise BadTensor(f"unknown input {key!r}; cameras are {cameras}")
+        shape = tuple(expected[camera])
+        steps = array.shape[1:2] if kind == "image_history" else ()
+        want = [rows, *steps, *shape]
+        if array.dtype != np.uint8:
+            raise BadTensor(f"input {key!r} must be UINT8, not {array.dtype}")
+        if list(array.shape) != want:
+            raise BadTensor(f"input {key!r} has shape {list(array.shape)}, expected {want}")
+        found[kind][camera] = array if array.flags.writeable else array.copy()
+    for camera in sorted(expected):
+        if camera not in found["images"]:
+            raise BadTensor(f"input 'images.{camera}' UINT8 [B, {', '.join(map(str, expected[camera]))}] "
+                            f"is required (cameras: {cameras})")
+    return found["images"] or None, found["image_history"] or None
 
 
 async def _infer(request: Request, name: str, version: str | None) -> Response:
     start = time.perf_counter()
     decoded = decode(await request.body(), request.headers.get(HEADER))
-    observations = decoded.tensors.get("observations")
     state = request.app.state
-    rows = observations.shape[0] if observations is not None and observations.ndim else 1
+    rows = max((a.shape[0] if a.ndim else 1 for a in decoded.tensors.values()), default=1)
     if rows <= INLINE_ROWS:  # a thread hop costs more than answering a few rows here
         body, header_length = _answer(state, name, version, decoded, start)
     else:
