@@ -61,6 +61,38 @@ function statText(value) {
   return num(value);
 }
 
+const FRAMES_PER_CAMERA = 6;
+
+/** Rows spread over the dataset, first and last included. */
+export function frameRows(count, n = FRAMES_PER_CAMERA) {
+  if (count <= n) return [...Array(count).keys()];
+  return [...Array(n).keys()].map((i) => Math.round((i * (count - 1)) / (n - 1)));
+}
+
+/** A few frames of each camera (fetched with the API key, shown from blob: URLs). */
+async function showFrames(dataset) {
+  const cameras = Object.entries(dataset.images || {});
+  if (!cameras.length) return;
+  $("#frames-card").hidden = false;
+  const rows = frameRows(dataset.num_transitions);
+  const box = $("#dataset-frames");
+  box.replaceChildren(...cameras.flatMap(([camera, [height, width, channels]]) => [
+    h("h3", {}, camera, " ", h("span", { class: "muted small" }, `${height}×${width}×${channels}`)),
+    h("div", { class: "frames-row", dataset: { camera } }, ...rows.map((row) => h("figure", {},
+      h("img", { alt: `${camera}, row ${row}`, width: String(width), height: String(height), dataset: { row } }),
+      h("figcaption", {}, `row ${row}`)))),
+  ]));
+  await Promise.all([...box.querySelectorAll("img")].map(async (img) => {
+    const camera = img.closest(".frames-row").dataset.camera;
+    const path = `/v1/datasets/${dataset.id}/frames?camera=${encodeURIComponent(camera)}&index=${img.dataset.row}`;
+    try {
+      img.src = URL.createObjectURL(await api.blob(path));
+    } catch (error) {
+      img.replaceWith(h("span", { class: "form-error small" }, error.message));
+    }
+  }));
+}
+
 function facts(dl, pairs) {
   dl.replaceChildren(...pairs.flatMap(([k, v]) => [h("dt", {}, k), h("dd", {}, v)]));
 }
@@ -85,6 +117,8 @@ export async function datasetPage() {
     ["Episodes", num(dataset.num_episodes)],
     ["Transitions", num(dataset.num_transitions)],
     ["Observation dim", dataset.observation_dim],
+    ...(Object.keys(dataset.images || {}).length ? [["Cameras", Object.entries(dataset.images)
+      .map(([camera, shape]) => `${camera} ${shape.join("×")}`).join(", ")]] : []),
     ["Action", actionText(action)],
     ...(action.low ? [["Action range", `[${action.low.map((v) => num(v)).join(", ")}] … [${action.high.map((v) => num(v)).join(", ")}]`]] : []),
     ["Goal dims", dataset.goal_dims.length ? dataset.goal_dims.join(", ") : "—"],
@@ -98,6 +132,7 @@ export async function datasetPage() {
   const warnings = $("#dataset-warnings");
   warnings.replaceChildren(...dataset.warnings.map((w) => h("li", {}, w)));
   $("#download").addEventListener("click", () => download(dataset).catch((e) => showError($("#dataset-error"), e)));
+  showFrames(dataset);
 
   const form = $("#train-form");
   form.elements.policy_name.value ||= dataset.name.replace(/[^A-Za-z0-9._-]/g, "-").replace(/^[^A-Za-z0-9]+/, "") || "policy";

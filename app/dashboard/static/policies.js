@@ -31,6 +31,18 @@ function evaluationText(e) {
   return h("span", { title: `job ${e.job_id}` }, `${num(e.mean_return)} ± ${num(e.std_return)}${success}`);
 }
 
+/** What a version takes in predict: its state's size and the cameras it expects (H×W×C). */
+export function inputsOf(version) {
+  const cameras = Object.entries(version.images || {});
+  const parts = [];
+  if (version.observation_dim || !cameras.length) parts.push(h("span", { class: "small" }, `state ${version.observation_dim}`));
+  for (const [camera, [height, width, channels]] of cameras) {
+    parts.push(h("span", { class: "badge camera", title: `camera ${camera}: ${height}×${width}, ${channels} channel${channels > 1 ? "s" : ""}` },
+      `${camera} ${height}×${width}×${channels}`));
+  }
+  return parts;
+}
+
 function tagList(tags) {
   return Object.entries(tags || {}).map(([k, v]) => h("span", { class: "badge tag" }, v ? `${k}=${v}` : k));
 }
@@ -93,6 +105,7 @@ export function policyPage() {
       h("td", {}, v.dataset_id ? link(`/ui/datasets/${v.dataset_id}`, h("code", {}, short(v.dataset_id))) : "—"),
       h("td", {}, v.algorithm + (v.ensemble_size > 1 ? ` ×${v.ensemble_size}` : "")),
       h("td", {}, v.policy_type),
+      h("td", { class: "inputs" }, ...inputsOf(v)),
       h("td", { class: "num" }, num((v.metrics || {}).best_val_loss, 4)),
       h("td", {}, evaluationText(bestEvaluation(v))),
       h("td", { class: "notes" }, v.description ? h("div", {}, v.description) : h("span", { class: "muted" }, "—"), ...tagList(v.tags)),
@@ -104,7 +117,7 @@ export function policyPage() {
         h("button", { type: "button", class: "ghost small", onclick: () => editNotes(v) }, "Edit"),
         h("a", { class: "button ghost small", href: `/ui/envs?policy=${encodeURIComponent(name)}&version=${v.version}` }, "Evaluate")),
     ));
-    fill($("#versions-table tbody"), rows, "No version.", 11);
+    fill($("#versions-table tbody"), rows, "No version.", 12);
   };
 
   const rollbackTarget = (alias) => {
