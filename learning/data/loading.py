@@ -16,20 +16,29 @@ from typing import Any
 
 import numpy as np
 
+from learning.data.archive import ArchiveLimits
 from learning.data.demonstrations import Demonstrations
 from learning.data.detect import detect_format
 from learning.data.formats import DataError
 from learning.data.hdf5 import read_minari, read_robomimic
 from learning.data.jsonl import episodes_to_demonstrations, read_jsonl
+from learning.data.lerobot import read_lerobot
 from learning.data.npz import IMAGES_PREFIX, read_npz, write_npz
 
 _READERS = {"npz": read_npz, "minari": read_minari, "robomimic": read_robomimic, "jsonl": read_jsonl}
 
 
-def load_demonstrations(path: str | Path) -> tuple[Demonstrations, str]:
-    """Parse a file of any accepted format; returns the demonstrations and the format name."""
+def load_demonstrations(
+    path: str | Path, archive_limits: ArchiveLimits | None = None
+) -> tuple[Demonstrations, str]:
+    """Parse a file of any accepted format; returns the demonstrations and the format name.
+
+    Camera frames are staged next to ``path`` and come back mapped read-only (nothing is
+    left there); ``archive_limits`` bound what a LeRobotDataset archive may unpack to."""
     fmt = detect_format(path)
     try:
+        if fmt == "lerobot":
+            return read_lerobot(path, archive_limits), fmt
         return _READERS[fmt](path), fmt
     except MemoryError:
         raise DataError("file", "is too large to load into memory") from None
