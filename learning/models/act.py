@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from learning.checks import check_bool, check_choice, check_int, check_real, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
-from learning.models.windows import window_batch, window_inputs
+from learning.models.windows import window_batch
 
 if TYPE_CHECKING:
     from learning.spec import PolicySpec, TrainingTerms
@@ -126,13 +126,8 @@ class ACTModel(PolicyModel):
         o = ACTConfig.from_stored(spec.options)
         self.chunk_size, self.history, self.cvae = o.chunk_size, o.history, o.cvae
         self.latent_dim, self.kl_weight, self.loss_type = o.latent_dim, o.kl_weight, o.loss
-        self.normalizer = Normalizer(
-            observation_dim=spec.observation_dim,
-            action=spec.action,
-            goal_dims=spec.goal_dims,
-            observation_mask=spec.observation_mask,
-        )
-        width, act_dim = self.normalizer.input_dim, self.normalizer.action_dim
+        self.normalizer = Normalizer.of(spec)
+        width, act_dim = self.input_dim, self.normalizer.action_dim
         dropout = train.dropout if train is not None else 0.0
         with torch.random.fork_rng():
             if generator is not None:  # nn's initialisers draw from the global RNG
@@ -203,11 +198,13 @@ class ACTModel(PolicyModel):
         goals: Tensor | None = None,
         history: Tensor | None = None,
         generator: torch.Generator | None = None,
+        images: dict[str, Tensor] | None = None,
+        image_history: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """Raw (B, obs_dim) [+ goals, (B, H, obs_dim) history] -> ``action_chunks`` (B, C, A),
         ``actions`` (B, A), the chunk's first, and ``std`` (B, A): zeros, one deterministic
         member (as for a single ``mlp``)."""
-        window = window_inputs(self.normalizer, observations, goals, history, self.history)
+        window = self.window_inputs(observations, goals, history, images, image_history)
         latent = torch.zeros(window.shape[0], self.latent_dim) if self.cvae else None
         chunk = self.normalizer.to_env(self.decode(window, latent))  # (B, C, A)
         return {"actions": chunk[:, 0], "action_chunks": chunk, "std": torch.zeros_like(chunk[:, 0])}

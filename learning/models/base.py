@@ -40,12 +40,15 @@ The one training loop (:mod:`learning.train.loop`) knows only ``loss`` and ``par
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+
+from learning.models.vision import CameraEncoders
+from learning.models.windows import frame_window, observation_window
 
 if TYPE_CHECKING:
     from learning.models.normalizer import Normalizer
@@ -109,7 +112,8 @@ class Batch:
     (steps before the episode start repeat its first observation); ``actions``
     (E, B, chunk, act | 1) from the current step on, and ``mask`` (E, B, chunk) bool, False
     where the chunk runs past the episode's end (those targets repeat the last action).
-    ``in`` = kept observation features, then the goal columns (goal-conditioned policies).
+    ``in`` = kept observation features, then the goal columns (goal-conditioned policies),
+    then, once encoded, the camera features (``PolicyModel.encode``).
     """
 
     observations: Tensor
@@ -119,6 +123,9 @@ class Batch:
     """The training random stream (dropout, sampling noise); None when evaluating."""
     training: bool = True
     """False for validation batches (no dropout or noise; metrics only)."""
+    images: dict[str, Tensor] | None = None
+    """Camera frames (E, B[, history + 1], H, W, C) uint8 aligned with ``observations``;
+    ``PolicyModel.encode`` turns them into feature columns before ``loss`` sees the batch."""
 
 
 @dataclass(frozen=True)
@@ -164,10 +171,55 @@ class PolicyModel(nn.Module):
         super().__init__()
         self.spec = spec
         self.train_config = train
+        self.cameras = CameraEncoders(spec.images, spec.image_encoder, generator) if spec.images else None
+        """The per-camera image encoders; None for a state-only policy."""
 
     @property
     def discrete(self) -> bool:
         return self.spec.action.type == "discrete"
+
+    @property
+    def input_dim(self) -> int:
+        """Width of the network's input: normalised state [+ goal] columns, camera features."""
+        return self.normalizer.input_dim + (self.cameras.output_dim if self.cameras is not None else 0)
+
+    def encode(self, batch: Batch) -> Batch:
+        """The batch with its camera frames encoded and appended to the observation columns."""
+        if self.cameras is None or batch.images is None:
+            return batch
+        features = self.cameras(batch.images)  # (E or 1, B[, H+1], F)
+        features = features.expand(*batch.observations.shape[:-1], -1)  # frames shared by every member
+        return replace(batch, observations=torch.cat([batch.observations, features], dim=-1), images=None)
+
+    def inputs(
+        self, observations: Tensor, goals: Tensor | None = None, images: dict[str, Tensor] | None = None
+    ) -> Tensor:
+        """Raw (..., obs_dim) state [+ goals, {cam: (..., H, W, C)} frames] -> (..., input_dim)."""
+        x = self.normalizer.inputs(observations, goals)
+        if self.cameras is None:
+            return x
+        if images is None:
+            raise ValueError(f"images: this policy needs frames of cameras {self.cameras.names}")
+        return torch.cat([x, self.cameras(images)], dim=-1)
+
+    def window_inputs(
+        self,
+        observations: Tensor,
+        goals: Tensor | None,
+        history: Tensor | None,
+        images: dict[str, Tensor] | None = None,
+        image_history: dict[str, Tensor] | None = None,
+    ) -> Tensor:
+        """Raw current inputs and their ``history`` -> (B, history + 1, input_dim), oldest first
+        (see ``learning.models.windows``; frames are windowed the same way)."""
+        window = observation_window(observations, history, self.history)  # (B, L+1, obs_dim)
+        if goals is not None:
+            goals = goals[:, None, :].expand(-1, self.history + 1, -1)  # (B, L+1, goal_dim)
+        frames = None
+        if images is not None:
+            past = image_history or {}
+            frames = {cam: frame_window(f, past.get(cam), self.history) for cam, f in images.items()}
+        return self.inputs(window, goals, frames)
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         raise NotImplementedError
@@ -178,6 +230,8 @@ class PolicyModel(nn.Module):
         goals: Tensor | None = None,
         history: Tensor | None = None,
         generator: torch.Generator | None = None,
+        images: dict[str, Tensor] | None = None,
+        image_history: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         raise NotImplementedError
 
@@ -187,10 +241,12 @@ class PolicyModel(nn.Module):
         goals: Tensor | None = None,
         history: Tensor | None = None,
         generator: torch.Generator | None = None,
+        images: dict[str, Tensor] | None = None,
+        image_history: dict[str, Tensor] | None = None,
     ) -> Prediction:
         """``serve`` without autograd, as numpy arrays."""
         with torch.inference_mode():
-            out = self.serve(observations, goals, history, generator)
+            out = self.serve(observations, goals, history, generator, images, image_history)
         return Prediction(**{k: v.contiguous().numpy() for k, v in out.items()})
 
     def load_v1_state(self, tensors: dict[str, Tensor]) -> dict[str, Tensor]:

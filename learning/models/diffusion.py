@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from learning.checks import check_int, check_real, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
-from learning.models.windows import window_batch, window_inputs
+from learning.models.windows import window_batch
 
 if TYPE_CHECKING:
     from learning.spec import PolicySpec, TrainingTerms
@@ -121,12 +121,7 @@ class DiffusionModel(PolicyModel):
             o.sampling_steps,
             o.num_samples,
         )
-        self.normalizer = Normalizer(
-            observation_dim=spec.observation_dim,
-            action=spec.action,
-            goal_dims=spec.goal_dims,
-            observation_mask=spec.observation_mask,
-        )
+        self.normalizer = Normalizer.of(spec)
         self.action_dim = self.normalizer.action_dim
         low, high = spec.action.low, spec.action.high
         bounded = low is not None and high is not None and all(map(math.isfinite, [*low, *high]))
@@ -134,7 +129,7 @@ class DiffusionModel(PolicyModel):
         """The action box (act_dim,) x 2 in env units, or None."""
         self.register_buffer("alphas_cumprod", squared_cosine_alphas_cumprod(o.diffusion_steps))
         width = o.horizon * self.action_dim
-        dims = [width + (o.history + 1) * self.normalizer.input_dim + TIME_FEATURES, *spec.hidden_dims]
+        dims = [width + (o.history + 1) * self.input_dim + TIME_FEATURES, *spec.hidden_dims]
         layers: list[nn.Module] = []
         with torch.random.fork_rng():
             if generator is not None:  # nn's initialisers draw from the global RNG
@@ -202,10 +197,12 @@ class DiffusionModel(PolicyModel):
         goals: Tensor | None = None,
         history: Tensor | None = None,
         generator: torch.Generator | None = None,
+        images: dict[str, Tensor] | None = None,
+        image_history: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """Raw (B, obs_dim) [+ goals, (B, H, obs_dim) history] -> ``action_chunks`` (B, C, A),
         ``actions`` (B, A) and ``std`` (B, A), the spread of the first action over ``num_samples``."""
-        window = window_inputs(self.normalizer, observations, goals, history, self.history)
+        window = self.window_inputs(observations, goals, history, images, image_history)
         b, s = window.shape[0], self.num_samples
         condition = window.flatten(1).repeat_interleave(s, dim=0)  # (B*S, cond), a row's samples together
         chunks = self.normalizer.to_env(self.sample(condition, generator)).view(b, s, self.chunk_size, -1)

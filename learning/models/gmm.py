@@ -73,17 +73,12 @@ class GMMModel(PolicyModel):
         super().__init__(spec, train=train, generator=generator)
         options = GMMConfig.from_dict(spec.options)
         self.num_modes, self.nll_beta = options.num_modes, options.nll_beta
-        self.normalizer = Normalizer(
-            observation_dim=spec.observation_dim,
-            action=spec.action,
-            goal_dims=spec.goal_dims,
-            observation_mask=spec.observation_mask,
-        )
+        self.normalizer = Normalizer.of(spec)
         self.action_dim = self.normalizer.action_dim
         self.dropout = train.dropout if train is not None else 0.0
         self.mlp = EnsembleMLP(
             ensemble_size=spec.ensemble_size,
-            input_dim=self.normalizer.input_dim,
+            input_dim=self.input_dim,
             output_dim=self.num_modes * (1 + 2 * self.action_dim),
             hidden_dims=spec.hidden_dims,
             activation=spec.activation,
@@ -144,10 +139,12 @@ class GMMModel(PolicyModel):
         goals: Tensor | None = None,
         history: Tensor | None = None,
         generator: torch.Generator | None = None,
+        images: dict[str, Tensor] | None = None,
+        image_history: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """Raw (B, obs_dim) [+ (B, goal_dim)] -> ``actions`` (B, A), ``std`` (B, A),
         ``mode_weights`` (B, E*K). No generator: the most likely component's mean; else a sample."""
-        log_w, means, log_std = self.mixture(self.normalizer.inputs(observations, goals))
+        log_w, means, log_std = self.mixture(self.inputs(observations, goals, images))
         e, b, k, a = means.shape
         weights = (log_w.exp() / e).permute(1, 0, 2).reshape(b, e * k)  # (B, E*K) pooled
         means = means.permute(1, 0, 2, 3).reshape(b, e * k, a)  # (B, E*K, A)

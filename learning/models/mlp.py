@@ -284,16 +284,10 @@ class MLPPolicy(PolicyModel):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(spec, train=train, generator=generator)
-        self.normalizer = Normalizer(
-            observation_dim=spec.observation_dim,
-            action=spec.action,
-            goal_dims=spec.goal_dims,
-            observation_mask=spec.observation_mask,
-            bound_actions=spec.bound_actions,
-        )
+        self.normalizer = Normalizer.of(spec, bound_actions=spec.bound_actions)
         self.mlp = EnsembleMLP(
             ensemble_size=spec.ensemble_size,
-            input_dim=self.normalizer.input_dim,
+            input_dim=self.input_dim,
             output_dim=self.normalizer.output_dim,
             hidden_dims=spec.hidden_dims,
             activation=spec.activation,
@@ -369,9 +363,12 @@ class MLPPolicy(PolicyModel):
         """Raw MLP output (E, B, out) -> actions in env units (continuous) or logits (discrete)."""
         return z if self.discrete else self.normalizer.to_env(z)
 
-    def forward(self, observations: Tensor, goals: Tensor | None = None) -> Tensor:
-        """(B, obs_dim) [+ (B, goal_dim)] -> (E, B, act_dim) actions or (E, B, num_actions) logits."""
-        return self.head(self.mlp(self.normalizer.inputs(observations, goals)))
+    def forward(
+        self, observations: Tensor, goals: Tensor | None = None, images: dict[str, Tensor] | None = None
+    ) -> Tensor:
+        """(B, obs_dim) [+ (B, goal_dim), {cam: (B, H, W, C)}] -> (E, B, act_dim) actions or
+        (E, B, num_actions) logits."""
+        return self.head(self.mlp(self.inputs(observations, goals, images)))
 
     def serve(
         self,
@@ -379,8 +376,10 @@ class MLPPolicy(PolicyModel):
         goals: Tensor | None = None,
         history: Tensor | None = None,
         generator: torch.Generator | None = None,
+        images: dict[str, Tensor] | None = None,
+        image_history: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
-        return reduce_ensemble(self(observations, goals), self.discrete)
+        return reduce_ensemble(self(observations, goals, images), self.discrete)
 
     def load_v1_state(self, tensors: dict[str, Tensor]) -> dict[str, Tensor]:
         """Version 1 kept the normaliser's buffers at the top level, next to ``mlp.*``."""

@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from learning.data.demonstrations import ActionSpec
+from learning.spec import PolicySpec
 
 
 class Normalizer(nn.Module):
@@ -34,6 +35,7 @@ class Normalizer(nn.Module):
         goal_dims: tuple[int, ...] = (),
         observation_mask: tuple[int, ...] = (),
         bound_actions: bool = False,
+        cameras: bool = False,
     ) -> None:
         super().__init__()
         if action.type not in ("continuous", "discrete"):
@@ -49,7 +51,7 @@ class Normalizer(nn.Module):
         self.input_dim = len(kept) + self.goal_dim
         self.action_dim = 1 if self.discrete else action.dim
         self.output_dim = int(action.num_actions or 0) if self.discrete else action.dim
-        if self.input_dim < 1 or self.output_dim < 1:
+        if (self.input_dim < 1 and not cameras) or self.output_dim < 1:
             raise ValueError("observation_mask: no input features left, or no action outputs")
         self.register_buffer("input_mean", torch.zeros(self.input_dim))
         self.register_buffer("input_std", torch.ones(self.input_dim))
@@ -59,6 +61,18 @@ class Normalizer(nn.Module):
         if self.bounded:
             self.register_buffer("action_low", torch.tensor(action.low, dtype=torch.float32))
             self.register_buffer("action_high", torch.tensor(action.high, dtype=torch.float32))
+
+    @classmethod
+    def of(cls, spec: PolicySpec, *, bound_actions: bool = False) -> Normalizer:
+        """The normaliser of a policy spec (with cameras, the state may be empty)."""
+        return cls(
+            observation_dim=spec.observation_dim,
+            action=spec.action,
+            goal_dims=spec.goal_dims,
+            observation_mask=spec.observation_mask,
+            bound_actions=bound_actions,
+            cameras=bool(spec.images),
+        )
 
     @property
     def goal_conditioned(self) -> bool:

@@ -7,11 +7,13 @@ same way by data preparation, the first observation repeated before an episode's
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor
 
-from learning.models.base import Batch
-from learning.models.normalizer import Normalizer
+if TYPE_CHECKING:
+    from learning.models.base import Batch
 
 
 def observation_window(observations: Tensor, history: Tensor | None, length: int) -> Tensor:
@@ -32,14 +34,16 @@ def observation_window(observations: Tensor, history: Tensor | None, length: int
     return torch.cat([history, current], dim=1)
 
 
-def window_inputs(
-    normalizer: Normalizer, observations: Tensor, goals: Tensor | None, history: Tensor | None, length: int
-) -> Tensor:
-    """Raw observations [+ goals, history] -> (B, length + 1, in) normalised inputs (goal on every step)."""
-    window = observation_window(observations, history, length)  # (B, length + 1, obs_dim)
-    if goals is not None:
-        goals = goals[:, None, :].expand(-1, length + 1, -1)  # (B, length + 1, goal_dim)
-    return normalizer.inputs(window, goals)
+def frame_window(frames: Tensor, history: Tensor | None, length: int) -> Tensor:
+    """(B, H, W, C) current and (B, length, H, W, C) past frames -> (B, length + 1, H, W, C),
+    as ``observation_window`` does for states (the current frame repeated without history)."""
+    current = frames[:, None]  # (B, 1, H, W, C)
+    if length == 0 or history is None:
+        return current.expand(-1, length + 1, *frames.shape[1:])
+    if history.shape != (frames.shape[0], length, *frames.shape[1:]):
+        expected = (frames.shape[0], length, *frames.shape[1:])
+        raise ValueError(f"image_history: expected shape {expected}, got {tuple(history.shape)}")
+    return torch.cat([history, current], dim=1)
 
 
 def window_batch(batch: Batch) -> tuple[Tensor, Tensor, Tensor]:

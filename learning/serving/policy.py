@@ -31,14 +31,23 @@ class Policy:
 
     def predict(
         self,
-        observations: np.ndarray,
+        observations: np.ndarray | None,
         goals: np.ndarray | None = None,
         history: np.ndarray | None = None,
         seed: int | None = None,
+        images: dict[str, np.ndarray] | None = None,
+        image_history: dict[str, np.ndarray] | None = None,
     ) -> Prediction:
         """Actions and uncertainty for (B, obs_dim) observations [and (B, goal_dim) goals,
         (B, history, obs_dim) past observations (oldest first) for a model that takes a
-        history, and a ``seed`` for a stochastic family's sampling]."""
+        history, and a ``seed`` for a stochastic family's sampling]. A policy with cameras
+        also takes ``images`` {cam: (B, H, W, C) uint8} and, with a history,
+        ``image_history`` {cam: (B, history, H, W, C) uint8}; ``observations`` may be None
+        when it has no state."""
+        if observations is None and self.spec.observation_dim == 0 and images:
+            observations = np.zeros((len(next(iter(images.values()))), 0), dtype=np.float32)
+        if observations is None:
+            raise ValueError(f"observations: required ({self.spec.observation_dim} state values a row)")
         obs = _checked(observations, "observations", self.spec.observation_dim)
         goal_t = None
         if self.goal_conditioned:
@@ -53,12 +62,43 @@ class Policy:
         elif goals is not None:
             raise ValueError("goals: this policy is not goal-conditioned")
         history_t = self._history(history, obs.shape[0])
+        frames = self._frames(images, obs.shape[0])
+        past_frames = self._image_history(image_history, obs.shape[0])
         if self._small is not None and self._small.fits(obs.shape[0]):
             return self._small.predict(obs, goal_t)
         generator = None if seed is None else torch.Generator().manual_seed(seed)
         return self.model.predict(
-            torch.from_numpy(obs), None if goal_t is None else torch.from_numpy(goal_t), history_t, generator
+            torch.from_numpy(obs),
+            None if goal_t is None else torch.from_numpy(goal_t),
+            history_t,
+            generator,
+            frames,
+            past_frames,
         )
+
+    def _frames(self, images: Any, batch: int) -> dict[str, torch.Tensor] | None:
+        """{cam: (B, H, W, C) uint8} checked against the policy's cameras, as tensors."""
+        expected = self.spec.images
+        if not expected:
+            if images:
+                raise ValueError("images: this policy takes no camera frames")
+            return None
+        _check_cameras("images", images if isinstance(images, dict) else {}, expected)
+        return {cam: _frames(f"images.{cam}", images[cam], (batch, *expected[cam])) for cam in expected}
+
+    def _image_history(self, image_history: Any, batch: int) -> dict[str, torch.Tensor] | None:
+        steps, expected = self.model.history, self.spec.images
+        if steps == 0 or not expected:
+            if image_history:
+                raise ValueError("image_history: this policy takes no frame history")
+            return None
+        if not isinstance(image_history, dict):
+            raise ValueError(f"image_history: this policy needs the last {steps} frames of each camera")
+        _check_cameras("image_history", image_history, expected)
+        return {
+            cam: _frames(f"image_history.{cam}", image_history[cam], (batch, steps, *expected[cam]))
+            for cam in expected
+        }
 
     def _history(self, history: Any, batch: int) -> torch.Tensor | None:
         steps = self.model.history
@@ -66,6 +106,8 @@ class Policy:
             if history is not None:
                 raise ValueError(f"history: this {self.spec.policy_type} policy takes no observation history")
             return None
+        if history is None and self.spec.observation_dim == 0:
+            return torch.zeros(batch, steps, 0)  # no state: the frames carry the history
         if history is None:
             raise ValueError(f"history: this policy needs the last {steps} observations of each episode")
         try:
@@ -100,6 +142,31 @@ class Policy:
             tensors = model.load_v1_state(tensors)
         load_state(model, tensors, "policy weights")
         return cls(spec, model)
+
+
+def _check_cameras(name: str, given: dict, expected: dict[str, tuple[int, int, int]]) -> None:
+    missing = sorted(set(expected) - set(given))
+    if missing:
+        raise ValueError(f"{name}: missing camera {missing[0]!r} (expected: {', '.join(expected)})")
+    unknown = sorted(set(given) - set(expected))
+    if unknown:
+        raise ValueError(f"{name}: unknown camera {unknown[0]!r} (expected: {', '.join(expected)})")
+
+
+def _frames(name: str, values: Any, shape: tuple[int, ...]) -> torch.Tensor:
+    """A uint8 array of exactly ``shape``, as a tensor; ValueError naming ``name`` otherwise."""
+    try:
+        arr = np.asarray(values)
+    except ValueError:  # ragged nested lists
+        raise ValueError(f"{name}: frames of different sizes; expected {shape}") from None
+    if arr.dtype != np.uint8:
+        in_range = arr.size == 0 or (arr.min() >= 0 and arr.max() <= 255)
+        if not np.issubdtype(arr.dtype, np.integer) or not in_range:
+            raise ValueError(f"{name}: frames must be uint8 (0..255), got {arr.dtype}")
+        arr = arr.astype(np.uint8)
+    if arr.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape} (rows, [history,] H, W, C), got {arr.shape}")
+    return torch.from_numpy(np.ascontiguousarray(arr))
 
 
 def _checked(values: Any, name: str, width: int) -> np.ndarray:

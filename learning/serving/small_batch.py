@@ -47,7 +47,7 @@ class SmallBatchMLP:
     @classmethod
     def of(cls, model: object) -> SmallBatchMLP | None:
         """The numpy path of an ``mlp`` model (exactly that class: a subclass may serve otherwise)."""
-        return cls(model) if type(model) is MLPPolicy else None
+        return cls(model) if type(model) is MLPPolicy and model.cameras is None else None
 
     def fits(self, rows: int) -> bool:
         return rows * self.layer_work <= MAX_LAYER_WORK

@@ -26,10 +26,13 @@ CHECKPOINT_VERSION = 1
 
 
 def training_fingerprint(config: TrainConfig, demos: Demonstrations, goal_dims: Sequence[int]) -> str:
-    """SHA-256 of the config, the goal dims and the demonstrations' arrays."""
+    """SHA-256 of the config, the goal dims and the demonstrations' arrays (frames included)."""
     h = hashlib.sha256(json.dumps([config.to_dict(), list(goal_dims)], sort_keys=True).encode())
     for arr in (demos.observations, demos.actions, demos.episode_ids):
         h.update(np.ascontiguousarray(arr).tobytes())
+    for cam in sorted(demos.images):
+        h.update(cam.encode())
+        h.update(memoryview(np.ascontiguousarray(demos.images[cam])).cast("B"))
     return h.hexdigest()
 
 

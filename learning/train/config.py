@@ -12,9 +12,10 @@ from learning.checks import fail as _fail
 from learning.checks import int_tuple as _int_tuple
 from learning.models.base import FamilyConfig
 from learning.models.registry import get_family
-from learning.spec import ACTIVATIONS, DEFAULT_POLICY_TYPE, MAX_ENSEMBLE_SIZE
+from learning.spec import ACTIVATIONS, DEFAULT_POLICY_TYPE, IMAGE_ENCODERS, MAX_ENSEMBLE_SIZE
 
 Activation = Literal["relu", "tanh", "elu"]
+ImageEncoder = Literal["conv", "resnet18"]
 MAX_LAYER_WIDTH = 8192
 MAX_LAYERS = 16
 
@@ -87,6 +88,12 @@ class TrainConfig:
     """Stop after this many epochs without a better validation loss; None trains all epochs."""
     seed: int = 0
     """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout."""
+    image_encoder: ImageEncoder = "conv"
+    """Per-camera image encoder for datasets with cameras: conv (small conv net + spatial
+    softmax) or resnet18 (torchvision's, trained from scratch); ignored without cameras."""
+    random_shift: int = 4
+    """Camera frames are shifted by up to this many pixels each way per training sample
+    (DrQ's random shift, border replicated); 0 turns it off; ignored without cameras."""
     policy_type: str = DEFAULT_POLICY_TYPE
     """The policy family (``learning.models.registry``): mlp, ..."""
     options: Any = None
@@ -137,6 +144,9 @@ class TrainConfig:
                     self.early_stopping_patience,
                 )
         _check_int("seed", self.seed, 0, 2**63 - 1)
+        if self.image_encoder not in IMAGE_ENCODERS:
+            _fail("image_encoder", " | ".join(IMAGE_ENCODERS), self.image_encoder)
+        _check_int("random_shift", self.random_shift, 0, 32)
         get_family(self.policy_type).check_common(
             self.policy_type,
             ensemble_size=self.ensemble_size,

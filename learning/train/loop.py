@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from learning.models.base import LOSS_GRAD, Batch, PolicyModel
+from learning.models.vision import random_shift
 from learning.private_torch import backward
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
@@ -31,6 +32,8 @@ GATHER_BLOCK_FLOATS = 1 << 23
 """Training rows are gathered in blocks of at most this many floats (32 MiB) per member set."""
 EVAL_CHUNK = 8192
 """Validation rows per forward pass."""
+EVAL_CHUNK_FRAMES = 256
+"""Validation rows per forward pass of a model with cameras (its encoders' activations)."""
 
 
 @dataclass(frozen=True)
@@ -155,7 +158,7 @@ class Trainer:
         self.model.eval()
 
     def _train_step(self, batch: Batch) -> dict[str, Tensor]:
-        loss, metrics = self.model.loss(batch)
+        loss, metrics = self.model.loss(self.model.encode(batch))
         # loss.backward() without its Python wrapper; no ones_like per step
         backward(loss, LOSS_GRAD if loss.dtype == LOSS_GRAD.dtype else torch.ones_like(loss))
         self.optimizer.step()
@@ -172,7 +175,8 @@ class Trainer:
         """Training batches: contiguous slices of gathered blocks of sampled rows.
 
         One member: a permutation (each transition once per epoch). Several: every member
-        draws its own bootstrap resample; both are one gather per block of steps.
+        draws its own bootstrap resample; both are one gather per block of steps. Camera
+        frames are gathered per batch (uint8) and randomly shifted.
         """
         n, batch, members = self.data.train_x.shape[0], self.batch, self.members
         if members == 1:
@@ -180,36 +184,57 @@ class Trainer:
         else:
             index = torch.randint(n, (members, steps * batch), generator=self.generator)
         width = self.data.train_x.shape[1] * (self.model.history + 1)
-        rows = max(batch, GATHER_BLOCK_FLOATS // (members * width) // batch * batch)
+        rows = max(batch, GATHER_BLOCK_FLOATS // (members * max(width, 1)) // batch * batch)
+        data = self.data
         for start in range(0, steps * batch, rows):
             block = index[:, start : start + rows]  # (E, rows)
-            xs, ys, mask = self._gather(self.data.train_x, self.train_targets, self.data.train_windows, block)
+            xs, ys, mask, frames = self._gather(
+                data.train_x, self.train_targets, data.train_windows, data.train_frames, block
+            )
             for s in range(0, block.shape[1], batch):
                 x = self._inject_noise(xs[:, s : s + batch])
                 m = None if mask is None else mask[:, s : s + batch]
-                yield Batch(x, ys[:, s : s + batch], m, self.generator)
+                images = None if frames is None else self._images(frames[:, s : s + batch], shift=True)
+                yield Batch(x, ys[:, s : s + batch], m, self.generator, images=images)
 
     def _gather(
-        self, x: Tensor, y: Tensor, windows: Windows | None, index: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """Rows ``index`` (E, R) of x/y as (E, R, ...) tensors; windows when the model takes them."""
+        self, x: Tensor, y: Tensor, windows: Windows | None, frames: Tensor | None, index: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """Rows ``index`` (E, R) of x/y as (E, R, ...) tensors; windows when the model takes them;
+        the dataset rows (E, R[, h+1]) whose camera frames they have (None without cameras)."""
         flat, shape = index.reshape(-1), index.shape
         if windows is None:
             return (
                 x.index_select(0, flat).view(*shape, *x.shape[1:]),  # (E, R, in)
                 y.index_select(0, flat).view(*shape, *y.shape[1:]),  # (E, R, ...)
                 None,
+                None if frames is None else frames.index_select(0, flat).view(shape),
             )
         past = windows.history.index_select(0, flat)  # (E*R, h+1)
         xs = x.index_select(0, past.view(-1)).view(*shape, past.shape[1], x.shape[1])  # (E, R, h+1, in)
+        frame_rows = None if frames is None else frames.index_select(0, past.view(-1)).view(*shape, -1)
         if self.model.history == 0:
             xs = xs.squeeze(2)  # (E, R, in)
+            frame_rows = None if frame_rows is None else frame_rows.squeeze(2)
         ahead = windows.chunk.index_select(0, flat)  # (E*R, c)
         ys = y.index_select(0, ahead.view(-1)).view(*shape, ahead.shape[1], *y.shape[1:])  # (E, R, c, ...)
         mask = windows.mask.index_select(0, flat).view(*shape, ahead.shape[1])  # (E, R, c)
         if self.model.chunk_size == 1:
-            return xs, ys.squeeze(2), None
-        return xs, ys, mask
+            return xs, ys.squeeze(2), None, frame_rows
+        return xs, ys, mask, frame_rows
+
+    def _images(self, rows: Tensor, *, shift: bool) -> dict[str, Tensor]:
+        """Dataset rows (E, B[, h+1]) -> {cam: (E, B[, h+1], H, W, C) uint8} frames; ``shift``:
+        random-shifted from the training stream (training batches only)."""
+        assert self.data.frames is not None
+        flat = rows.reshape(-1)
+        out = {}
+        for cam, frames in self.data.frames.items():
+            picked = frames.index_select(0, flat)  # (N, H, W, C)
+            if shift:
+                picked = random_shift(picked, self.config.random_shift, self.generator)
+            out[cam] = picked.view(*rows.shape, *frames.shape[1:])
+        return out
 
     def _inject_noise(self, x: Tensor) -> Tensor:
         """Gaussian noise on the normalised observation columns (not the goal columns)."""
@@ -230,14 +255,17 @@ class Trainer:
         assert x is not None and y is not None
         y = y[:, None] if self.model.discrete else y
         sums: dict[str, Tensor] = {}
+        chunk = EVAL_CHUNK if self.data.frames is None else EVAL_CHUNK_FRAMES
         with torch.no_grad():
-            for start in range(0, x.shape[0], EVAL_CHUNK):
-                index = torch.arange(start, min(start + EVAL_CHUNK, x.shape[0]))[None]  # (1, b)
-                xs, ys, mask = self._gather(x, y, self.data.val_windows, index)
+            for start in range(0, x.shape[0], chunk):
+                index = torch.arange(start, min(start + chunk, x.shape[0]))[None]  # (1, b)
+                xs, ys, mask, rows = self._gather(x, y, self.data.val_windows, self.data.val_frames, index)
                 xs = xs.expand(self.members, *xs.shape[1:])  # (E, b, ...): every member
                 ys = ys.expand(self.members, *ys.shape[1:])
                 mask = None if mask is None else mask.expand(self.members, *mask.shape[1:])
-                _, metrics = self.model.loss(Batch(xs, ys, mask, None, training=False))
+                images = None if rows is None else self._images(rows, shift=False)  # (1, b, ...): shared
+                batch = Batch(xs, ys, mask, None, training=False, images=images)
+                _, metrics = self.model.loss(self.model.encode(batch))
                 for name, value in metrics.items():
                     weighted = value.double() * index.shape[1]
                     sums[name] = sums[name] + weighted if name in sums else weighted

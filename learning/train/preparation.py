@@ -9,6 +9,7 @@ The loop in ``learning.train.loop`` only ever sees the resulting ``TrainingData`
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -44,6 +45,9 @@ class TrainingData:
     notes: tuple[str, ...]
     train_windows: Windows | None = None  # None: the model takes rows
     val_windows: Windows | None = None
+    frames: dict[str, Tensor] | None = None  # camera -> (T, H, W, C) uint8, the dataset's own
+    train_frames: Tensor | None = None  # (N,) int64: the dataset row of each training row
+    val_frames: Tensor | None = None  # (V,) int64
 
 
 def windows(episode_ids: np.ndarray, history: int, chunk: int) -> Windows:
@@ -80,7 +84,7 @@ def check_inputs(config: TrainConfig, demos: Demonstrations, goal_dims: Sequence
             f"observation_mask: indices must be < observation_dim {obs_dim}, "
             f"got {list(config.observation_mask)}"
         )
-    if len(config.observation_mask) == obs_dim:
+    if len(config.observation_mask) == obs_dim and not demos.images:
         raise ValueError("observation_mask: masks every observation feature")
     get_family(config.policy_type).check_actions(config.policy_type, spec.type)
     return tuple(int(i) for i in dims)
@@ -178,6 +182,8 @@ def prepare(
         bound_actions=config.bound_actions and action.type == "continuous",
         policy_type=config.policy_type,
         options=config.family_options.to_dict(),
+        images=demos.image_shapes,
+        image_encoder=config.image_encoder,
     )
     model = build_model(spec, train=config, generator=generator)
     network = model.normalizer
@@ -221,8 +227,22 @@ def prepare(
         notes=tuple(notes),
         train_windows=train_windows,
         val_windows=val_windows,
+        **_frames(demos, train_rows, val_rows, config.augmentation.copies),
     )
     return spec, model, data
+
+
+def _frames(demos: Demonstrations, train_rows: np.ndarray, val_rows: np.ndarray, copies: int) -> dict:
+    """The camera frames as uint8 tensors over the dataset's own arrays (no copy, no floats),
+    and per training / validation row the dataset row whose frames it has."""
+    if not demos.images:
+        return {}
+    with warnings.catch_warnings():  # stored frames are mapped read-only; nothing writes to them
+        warnings.simplefilter("ignore", UserWarning)
+        frames = {cam: torch.from_numpy(f) for cam, f in demos.images.items()}
+    train = torch.from_numpy(np.tile(train_rows.astype(np.int64), copies + 1))
+    val = torch.from_numpy(val_rows.astype(np.int64)) if len(val_rows) else None
+    return {"frames": frames, "train_frames": train, "val_frames": val}
 
 
 def _copied(w: Windows, rows: int, copies: int) -> Windows:

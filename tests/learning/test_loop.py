@@ -151,7 +151,7 @@ class WindowModel(PolicyModel):
         err = ((pred - batch.actions).abs().mean(-1) * batch.mask).sum() / batch.mask.sum()
         return err * e, {"loss": err.detach()}
 
-    def serve(self, observations, goals=None, history=None, generator=None):
+    def serve(self, observations, goals=None, history=None, generator=None, images=None, image_history=None):
         window = torch.cat([history, observations[:, None]], 1)
         x = self.normalizer.inputs(window).reshape(len(observations), -1)
         chunks = self.linear(x).view(len(observations), self.chunk_size, -1)

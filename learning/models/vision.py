@@ -1,0 +1,136 @@
+"""Camera frames -> features, inside every family's model: one encoder per camera.
+
+Frames stay uint8 until a batch reaches the encoder, which scales them to [-1, 1] (as
+robomimic's ``ObsUtils`` does per batch; no float copy of a dataset). Each camera has its own
+encoder (Diffusion Policy's ``MultiImageObsEncoder``): a conv trunk with GroupNorm (no
+running statistics, so ensembles, checkpoints and served policies need no batch state) and a
+spatial softmax that turns each of ``KEYPOINTS`` feature maps into the expected (x, y) of its
+activation - the keypoint read-out robomimic and Diffusion Policy use for manipulation.
+
+- ``conv`` (default): three small conv layers; about 10 MFLOP a 64x64 frame, so a CPU
+  trains on thousands of frames in minutes.
+- ``resnet18``: torchvision's ResNet-18 up to ``layer3`` (stride 16), BatchNorm replaced by
+  GroupNorm, trained from scratch (no pretrained weights can be fetched here).
+
+``random_shift`` is DrQ's augmentation (pad by replicating the border, crop back at a random
+offset), applied by the training loop to uint8 batches.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+KEYPOINTS = 32
+"""Spatial-softmax keypoints per camera; each gives an (x, y): 64 features a camera."""
+
+
+class SpatialSoftmax(nn.Module):
+    """(N, C, H, W) feature maps -> (N, 2K): per keypoint map, the softmax-weighted mean (x, y)
+    in [-1, 1], with a learned temperature."""
+
+    pos_x: Tensor
+    pos_y: Tensor
+
+    def __init__(self, channels: int, height: int, width: int, keypoints: int = KEYPOINTS) -> None:
+        super().__init__()
+        self.keypoints = nn.Conv2d(channels, keypoints, kernel_size=1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
+        self.register_buffer("pos_x", xs.reshape(-1), persistent=False)  # (H*W,)
+        self.register_buffer("pos_y", ys.reshape(-1), persistent=False)
+
+    def forward(self, maps: Tensor) -> Tensor:
+        logits = self.keypoints(maps).flatten(2) / self.log_temperature.exp()  # (N, K, H*W)
+        attention = torch.softmax(logits, dim=-1)
+        x = attention @ self.pos_x  # (N, K)
+        y = attention @ self.pos_y
+        return torch.cat([x, y], dim=-1)  # (N, 2K)
+
+
+def _group_norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(8, channels // 4) or 1, channels)
+
+
+def _conv_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
+    """(module, output channels, stride)."""
+    layers = nn.Sequential(
+        nn.Conv2d(in_channels, 32, kernel_size=5, stride=2, padding=2),
+        _group_norm(32),
+        nn.ReLU(),
+        nn.Conv2d(32, 32, kernel_size=3, stride=1, padding=1),
+        _group_norm(32),
+        nn.ReLU(),
+        nn.Conv2d(32, 64, kernel_size=3, stride=2, padding=1),
+        _group_norm(64),
+        nn.ReLU(),
+    )
+    return layers, 64, 4
+
+
+def _resnet18_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
+    from torchvision.models import resnet18  # only for this encoder: torchvision is heavy to import
+
+    net = resnet18(weights=None, norm_layer=_group_norm)
+    if in_channels != 3:
+        net.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+    trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3)
+    return trunk, 256, 16
+
+
+TRUNKS = {"conv": _conv_trunk, "resnet18": _resnet18_trunk}
+
+
+class ImageEncoder(nn.Module):
+    """One camera: (N, H, W, C) uint8 -> (N, 2 * KEYPOINTS) float features."""
+
+    def __init__(self, shape: tuple[int, int, int], kind: str) -> None:
+        super().__init__()
+        height, width, channels = shape
+        self.trunk, out_channels, stride = TRUNKS[kind](channels)
+        side = (-(-height // stride), -(-width // stride))  # ceil: every trunk pads its convs
+        self.pool = SpatialSoftmax(out_channels, *side)
+        self.output_dim = 2 * KEYPOINTS
+
+    def forward(self, frames: Tensor) -> Tensor:
+        x = frames.permute(0, 3, 1, 2).float().mul_(2 / 255).sub_(1)  # (N, C, H, W) in [-1, 1]
+        return self.pool(self.trunk(x))
+
+
+class CameraEncoders(nn.Module):
+    """Every camera of a policy: {cam: (..., H, W, C) uint8} -> (..., cameras * 2K), cameras in
+    sorted order. ``generator`` draws the initial weights (nn's initialisers use the global
+    RNG, so they run under a fork of it seeded from the generator)."""
+
+    def __init__(
+        self, images: dict[str, tuple[int, int, int]], kind: str, generator: torch.Generator | None = None
+    ) -> None:
+        super().__init__()
+        self.names = sorted(images)
+        self.shapes = {cam: tuple(images[cam]) for cam in self.names}
+        with torch.random.fork_rng():
+            if generator is not None:
+                torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
+            self.encoders = nn.ModuleDict({cam: ImageEncoder(self.shapes[cam], kind) for cam in self.names})
+        self.output_dim = sum(e.output_dim for e in self.encoders.values())
+
+    def forward(self, images: dict[str, Tensor]) -> Tensor:
+        features = []
+        for cam in self.names:
+            frames = images[cam]  # (..., H, W, C)
+            lead = frames.shape[:-3]
+            out = self.encoders[cam](frames.reshape(-1, *frames.shape[-3:]))  # (N, 2K)
+            features.append(out.reshape(*lead, out.shape[-1]))
+        return torch.cat(features, dim=-1)
+
+
+def random_shift(frames: Tensor, pad: int, generator: torch.Generator) -> Tensor:
+    """(N, H, W, C) uint8 -> the same frames shifted by up to ``pad`` pixels each way, one
+    random offset per frame, the border replicated (DrQ's pad-and-crop without the copy)."""
+    if pad == 0:
+        return frames
+    n, h, w, _ = frames.shape
+    dy, dx = torch.randint(-pad, pad + 1, (2, n, 1), generator=generator)  # (N, 1) each
+    rows = (torch.arange(h) + dy).clamp_(0, h - 1)  # (N, H)
+    cols = (torch.arange(w) + dx).clamp_(0, w - 1)  # (N, W)
+    return frames[torch.arange(n)[:, None, None], rows[:, :, None], cols[:, None, :]]  # (N, H, W, C)
