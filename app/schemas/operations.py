@@ -32,3 +32,5 @@ class EnvPublic(BaseModel):
     max_episode_steps: int | None
     has_expert: bool
     success_rule: str | None
+    images: dict[str, list[int]] = {}
+    """Camera -> frame shape [H, W, C] of a pixel env (``observation`` is then its state)."""

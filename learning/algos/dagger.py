@@ -4,7 +4,9 @@ Iteration 0 clones the demonstrations. Iteration i ≥ 1 rolls out a mixture of 
 expert and the policy of iteration i - 1: at every step, for every env independently,
 the expert acts with probability beta**i, else the learner. Every visited state is
 labelled with the expert's action, the episodes are appended to the dataset, and a
-policy is trained on the whole aggregate.
+policy is trained on the whole aggregate. In a pixel env the learner sees the state and
+frames, while the expert acts on, and labels from, the privileged full observation; the
+rollouts' frames are aggregated with them.
 
 Each iteration trains from scratch rather than warm-starting: that is the algorithm
 Ross et al. analyse (the best policy on all data so far, follow-the-leader), the
@@ -28,8 +30,9 @@ from learning.algos.options import DaggerOptions
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
 from learning.envs.interactive import aggregate, check_demonstrations
-from learning.envs.registry import check_env_id
-from learning.envs.rollout import collect, episode_policy
+from learning.envs.observed import Observed
+from learning.envs.registry import action_spec, check_env_id
+from learning.envs.rollout import collect_episodes, demonstrations, episode_policy
 from learning.serving.actor import policy_actor
 from learning.serving.policy import Policy
 from learning.train.config import TrainConfig
@@ -95,8 +98,12 @@ def train_dagger(
     for i in range(first, iterations):
         mixture = MixturePolicy(expert, result.policy, beta**i, np.random.default_rng([seed, i]))
         start = seed + ROLLOUT_SEED_OFFSET + (i - 1) * episodes_per_iteration
-        rollouts = collect(mixture, env_id, episodes=episodes_per_iteration, seed=start, num_envs=NUM_ENVS)
-        dataset = aggregate(dataset, relabel(rollouts, expert))
+        episodes = collect_episodes(
+            mixture, env_id, episodes=episodes_per_iteration, seed=start, num_envs=NUM_ENVS
+        )
+        rollouts = demonstrations(episodes, action_spec(env_id))
+        full = np.concatenate([e.full_observations for e in episodes])  # (T, P) what the expert reads
+        dataset = aggregate(dataset, relabel(rollouts, expert, full))
         result = train_bc(config, dataset, on_epoch=on_epoch)
         episode_returns = rollouts.episode_returns()
         assert episode_returns is not None  # collect records rewards
@@ -117,6 +124,7 @@ class MixturePolicy:
     The learner acts through ``policy_actor``, so a chunked or history-conditioned family
     executes its chunks and keeps its per-episode history as in an evaluation; it is asked
     on every row (its episode state advances) and the expert's rows are then overwritten.
+    The expert acts on the env's full observation (``Observed.full``).
     """
 
     def __init__(self, expert: Expert, learner: Policy, p_expert: float, rng: np.random.Generator) -> None:
@@ -126,10 +134,15 @@ class MixturePolicy:
         self.expert_steps = 0
 
     def act_episodes(self, observations: np.ndarray, episode_ids: np.ndarray) -> np.ndarray:
+        """A state env's step: the observations are the full observations."""
+        return self.act_observed(Observed(observations, episode_ids))
+
+    def act_observed(self, observed: Observed) -> np.ndarray:
+        observations = observed.observations
         use_expert = self.rng.random(len(observations)) < self.p_expert  # (B,) bool
-        actions = np.array(self._learner_act(observations, episode_ids))  # (B,) or (B, act_dim), a copy
+        actions = np.array(self._learner_act(observed))  # (B,) or (B, act_dim), a copy
         if use_expert.any():
-            actions[use_expert] = self.expert.act(observations[use_expert])
+            actions[use_expert] = self.expert.act(observed.full[use_expert])
         self.steps += len(observations)
         self.expert_steps += int(use_expert.sum())
         return actions
@@ -140,9 +153,13 @@ class MixturePolicy:
         return self.expert_steps / self.steps if self.steps else 0.0
 
 
-def relabel(rollouts: Demonstrations, expert: Expert) -> Demonstrations:
-    """The rollouts with every visited state's action replaced by the expert's."""
-    return replace(rollouts, actions=expert.act(rollouts.observations))
+def relabel(
+    rollouts: Demonstrations, expert: Expert, full_observations: np.ndarray | None = None
+) -> Demonstrations:
+    """The rollouts with every visited state's action replaced by the expert's, acting on
+    ``full_observations`` (T, P) (a pixel env's privileged ones; None: the observations)."""
+    seen = rollouts.observations if full_observations is None else full_observations
+    return replace(rollouts, actions=expert.act(seen))
 
 
 def _check_inputs(demos: Demonstrations, env_id: str) -> ActionSpec:

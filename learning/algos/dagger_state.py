@@ -1,10 +1,10 @@
 """DAgger's checkpoint: where a run stands after a finished iteration, so it resumes there.
 
 One safetensors file (no pickle): the aggregated dataset that iteration trained on, as
-arrays; the iteration's policy (its own safetensors bytes, as a uint8 array, with its JSON
-config in the metadata); the loop's plain state (iteration, rollout returns, the kept
-result's figures) as JSON metadata; and a fingerprint of the run's inputs, so a checkpoint
-only resumes the same run.
+arrays (camera frames as ``data.images.<cam>`` uint8); the iteration's policy (its own
+safetensors bytes, as a uint8 array, with its JSON config in the metadata); the loop's
+plain state (iteration, rollout returns, the kept result's figures) as JSON metadata; and
+a fingerprint of the run's inputs, so a checkpoint only resumes the same run.
 """
 
 from __future__ import annotations
@@ -50,6 +50,9 @@ def fingerprint(config: TrainConfig, demos: Demonstrations, env_id: str, options
     h = hashlib.sha256(json.dumps([config.to_dict(), env_id, options], sort_keys=True).encode())
     for arr in (demos.observations, demos.actions, demos.episode_ids):
         h.update(np.ascontiguousarray(arr).tobytes())
+    for cam in sorted(demos.images):
+        h.update(cam.encode())
+        h.update(np.ascontiguousarray(demos.images[cam]).data)
     return h.hexdigest()
 
 
@@ -59,6 +62,7 @@ def encode(state: DaggerState, fingerprint: str) -> bytes:
         for name in ARRAYS
         if getattr(state.dataset, name) is not None
     }
+    arrays.update({f"data.images.{cam}": np.ascontiguousarray(f) for cam, f in state.dataset.images.items()})
     weights, policy_config = state.result.policy.to_files()
     arrays["policy.weights"] = np.frombuffer(weights, dtype=np.uint8)
     result = state.result
@@ -89,7 +93,13 @@ def decode(data: bytes, fingerprint: str) -> DaggerState:
     except (KeyError, ValueError, SafetensorError) as e:
         raise ValueError(f"resume: the DAgger checkpoint is unreadable ({e})") from None
     columns = {name: arrays.get(f"data.{name}") for name in ARRAYS}
-    dataset = Demonstrations(**columns, action_spec=ActionSpec.from_dict(plain["action_spec"]))  # type: ignore[arg-type]
+    prefix = "data.images."
+    images = {key.removeprefix(prefix): a for key, a in arrays.items() if key.startswith(prefix)}
+    dataset = Demonstrations(
+        **columns,  # type: ignore[arg-type]
+        action_spec=ActionSpec.from_dict(plain["action_spec"]),
+        images=images,
+    )
     policy = Policy.from_files(arrays["policy.weights"].tobytes(), plain["policy_config"])
     result = TrainResult(
         policy=policy,

@@ -10,10 +10,10 @@ can execute them two ways, the ways the papers do:
   for the oldest chunk (so a larger weight favours older predictions, as in ACT).
 
 ``ChunkExecutor`` keeps that state per episode, and the observation history the policy
-conditions on (the previous ``history`` observations, the first one repeated before an
-episode's start, as in training). It has ``act_episodes``, the episodic interface of
-``learning.envs.rollout``, and asks the policy once per vector step for every env that needs
-a new chunk.
+conditions on (the previous ``history`` observations, and camera frames, the first one
+repeated before an episode's start, as in training). It has ``act_observed`` and
+``act_episodes``, the episodic interfaces of ``learning.envs.rollout``, and asks the policy
+once per vector step for every env that needs a new chunk.
 """
 
 from __future__ import annotations
@@ -24,8 +24,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-ChunkFn = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
-"""(observations (n, obs_dim), history (n, H, obs_dim) or None) -> chunks (n, C, act_dim)."""
+from learning.envs.observed import Observed
+
+ChunkFn = Callable[..., np.ndarray]
+"""(observations (n, obs_dim), history (n, H, obs_dim) or None) -> chunks (n, C, act_dim);
+with cameras also keywords ``images`` {cam: (n, h, w, c) uint8} and ``image_history``
+{cam: (n, H, h, w, c) uint8} or None (H = 0)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,8 @@ class Execution:
 class _EpisodeState:
     history: deque[np.ndarray]
     """The last H observations (obs_dim,), oldest first."""
+    frames: dict[str, deque[np.ndarray]]
+    """Camera -> its last H frames (h, w, c), oldest first."""
     queue: deque[np.ndarray] = field(default_factory=deque)
     """Receding horizon: the actions still to execute."""
     chunks: deque[tuple[int, np.ndarray]] = field(default_factory=deque)
@@ -75,14 +81,30 @@ class ChunkExecutor:
 
     def act_episodes(self, observations: np.ndarray, episode_ids: np.ndarray) -> np.ndarray:
         """(n, obs_dim) current observations of episodes ``episode_ids`` (n,) -> (n, A) actions."""
-        states = [self._state(int(i), obs) for i, obs in zip(episode_ids, observations, strict=True)]
+        return self.act_observed(Observed(observations, episode_ids))
+
+    def act_observed(self, observed: Observed) -> np.ndarray:
+        """The actions (n, A) for one vector step's states and frames (``Observed``)."""
+        observations, images = observed.observations, observed.images
+        states = [
+            self._state(int(i), observations[k], {cam: f[k] for cam, f in images.items()})
+            for k, i in enumerate(observed.episode_ids)
+        ]
         ensembling = self.execution.temporal_ensemble is not None
         due = [k for k, s in enumerate(states) if ensembling or not s.queue]
         if due:
             history = None
             if self.history:
                 history = np.stack([np.stack(states[k].history) for k in due])  # (d, H, obs_dim)
-            chunks = np.asarray(self.predict_chunks(observations[due], history), dtype=np.float32)
+            frames = {}
+            if images:
+                frames["images"] = {cam: f[due] for cam, f in images.items()}  # (d, h, w, c)
+                frames["image_history"] = None
+                if self.history:  # (d, H, h, w, c)
+                    frames["image_history"] = {
+                        cam: np.stack([np.stack(states[k].frames[cam]) for k in due]) for cam in images
+                    }
+            chunks = np.asarray(self.predict_chunks(observations[due], history, **frames), dtype=np.float32)
             self.policy_calls += 1
             for k, chunk in zip(due, chunks, strict=True):  # chunk: (C, A)
                 if ensembling:
@@ -90,16 +112,22 @@ class ChunkExecutor:
                 else:
                     states[k].queue.extend(chunk[: self.execution.execute_steps])
         actions = np.stack([self._next_action(s) for s in states])  # (n, A)
-        for s, obs in zip(states, observations, strict=True):
+        for k, s in enumerate(states):
             if self.history:
-                s.history.append(obs.copy())
+                s.history.append(observations[k].copy())
+                for cam, f in images.items():
+                    s.frames[cam].append(f[k].copy())
             s.step += 1
         return actions
 
-    def _state(self, episode: int, first_obs: np.ndarray) -> _EpisodeState:
+    def _state(self, episode: int, first_obs: np.ndarray, frames: dict[str, np.ndarray]) -> _EpisodeState:
         state = self._episodes.get(episode)
-        if state is None:  # before the start, the history repeats the first observation
-            state = _EpisodeState(deque([first_obs.copy()] * self.history, maxlen=self.history))
+        if state is None:  # before the start, the history repeats the first observation and frames
+            h = self.history
+            state = _EpisodeState(
+                deque([first_obs.copy()] * h, maxlen=h),
+                {cam: deque([f.copy()] * h, maxlen=h) for cam, f in frames.items()},
+            )
             self._episodes[episode] = state
         return state
 

@@ -16,10 +16,17 @@ from learning.data.formats import DataError
 from learning.envs.registry import UnknownEnvError, describe_env
 
 
-def check_fit(env_id: object, *, observation_dim: int, action: ActionSpec | None) -> ActionSpec:
-    """The env's action spec once ``observation_dim`` and ``action`` (None or type "none":
-    observation-only) fit ``env_id``. Continuous bounds: the env's, or the data's where the
-    env's box is unbounded. Discrete ``action.num_actions`` is the number of ids used."""
+def check_fit(
+    env_id: object,
+    *,
+    observation_dim: int,
+    action: ActionSpec | None,
+    images: dict[str, tuple[int, ...]] | None = None,
+) -> ActionSpec:
+    """The env's action spec once ``observation_dim`` (the state's size), ``action`` (None or
+    type "none": observation-only) and ``images`` (camera -> (H, W, C); None: not checked)
+    fit ``env_id``. Continuous bounds: the env's, or the data's where the env's box is
+    unbounded. Discrete ``action.num_actions`` is the number of ids used."""
     if not isinstance(env_id, str):
         raise DataError("env_id", f"{env_id!r} is not a Gymnasium environment id like CartPole-v1")
     try:
@@ -31,6 +38,8 @@ def check_fit(env_id: object, *, observation_dim: int, action: ActionSpec | None
     if observation_dim != env_dim:
         detail = f"have {observation_dim} dims but {env_id} observations have {env_dim}"
         raise DataError("observations", detail)
+    if images is not None:
+        _check_cameras(env_id, images, {cam: tuple(shape) for cam, shape in env["images"].items()})
     if action is None or action.type == "none":
         return want
     if want.type == "discrete":
@@ -54,16 +63,31 @@ def check_fit(env_id: object, *, observation_dim: int, action: ActionSpec | None
 
 def fit_demonstrations(demos: Demonstrations, env_id: object) -> ActionSpec:
     """``check_fit`` for demonstrations, judged by the action ids and sizes they hold."""
-    spec = demos.action_spec
+    spec, cameras = demos.action_spec, demos.image_shapes
     if demos.actions is None or spec.type == "none":
-        return check_fit(env_id, observation_dim=demos.observation_dim, action=None)
+        return check_fit(env_id, observation_dim=demos.observation_dim, action=None, images=cameras)
     if spec.type == "discrete":
         used = int(demos.actions.max()) + 1 if len(demos.actions) else 0
         held = ActionSpec("discrete", 1, used)
     else:
         dim = demos.actions.reshape(len(demos.actions), -1).shape[1]
         held = ActionSpec("continuous", dim, None, spec.low, spec.high)
-    return check_fit(env_id, observation_dim=demos.observation_dim, action=held)
+    return check_fit(env_id, observation_dim=demos.observation_dim, action=held, images=cameras)
+
+
+def _check_cameras(env_id: str, have: dict[str, tuple[int, ...]], want: dict[str, tuple[int, ...]]) -> None:
+    """DataError naming the camera that the data has and the env lacks, or the reverse, or
+    whose frame shape differs."""
+    if not want and have:
+        raise DataError(f"images_{next(iter(have))}", f"{env_id} has no cameras (a state env)")
+    for cam, shape in have.items():
+        if cam not in want:
+            raise DataError(f"images_{cam}", f"{env_id} has no camera {cam!r} (cameras: {', '.join(want)})")
+        if tuple(shape) != want[cam]:
+            raise DataError(f"images_{cam}", f"frames are {tuple(shape)} but {env_id}'s are {want[cam]}")
+    missing = [cam for cam in want if cam not in have]
+    if missing:
+        raise DataError("images", f"{env_id} observes camera {missing[0]!r}, which the data does not have")
 
 
 def _finite(env: list[float] | None, data: list[float] | None) -> list[float] | None:

@@ -1,13 +1,16 @@
 """Built-in experts: controllers derived from each environment's own model, no weights.
 
 Every expert is batched: ``act`` maps observations (B, obs_dim) to actions, (B,) int64
-for discrete envs or (B, act_dim) float32 clipped to the action box. Array code sticks
+for discrete envs or (B, act_dim) float32 clipped to the action box. A pixel env's expert
+(``learning.envs.pixels``) is its underlying env's, acting on the privileged full
+observation: ``act`` takes that, and ``act_observed`` picks it out of a rollout step. Array code sticks
 to element-wise products and row sums so a row's action does not depend on the batch
 it came in (BLAS kernels may round differently for different batch sizes).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -18,6 +21,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from learning.envs.observed import Observed
+from learning.envs.pixels import PIXEL_TASKS
 from learning.envs.registry import make_env
 
 
@@ -40,6 +45,10 @@ class Expert(ABC):
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         return self.act(observations)
+
+    def act_observed(self, observed: Observed) -> np.ndarray:
+        """``act`` on the env's full observation (a pixel env's privileged one)."""
+        return self.act(observed.full)
 
 
 def dlqr(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -357,6 +366,22 @@ _BUILDERS: dict[str, Callable[[], Expert]] = {
     ),
     "Reacher-v5": _reacher,
 }
+
+
+
+
+def _pixel_expert(env_id: str) -> Expert:
+    """A pixel env's expert: its underlying env's, acting on the privileged observation."""
+    return dataclasses.replace(get_expert(PIXEL_TASKS[env_id].base_id), env_id=env_id)  # type: ignore[type-var]
+
+
+_BUILDERS.update(
+    {
+        env_id: functools.partial(_pixel_expert, env_id)
+        for env_id, task in PIXEL_TASKS.items()
+        if task.base_id in _BUILDERS
+    }
+)
 
 
 def has_expert(env_id: str) -> bool:

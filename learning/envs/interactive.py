@@ -24,12 +24,15 @@ def aggregate(dataset: Demonstrations, new: Demonstrations) -> Demonstrations:
     """``new``'s episodes appended after ``dataset``'s, their ids continuing its numbering.
 
     Optional arrays (rewards, end flags, next observations) survive only where both have them.
+    Camera frames are joined camera by camera; both must have the same cameras (ValueError).
     """
 
     def joined(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
         return None if a is None or b is None else np.concatenate([a, b])
 
     assert dataset.actions is not None and new.actions is not None
+    if dataset.image_shapes != new.image_shapes:
+        raise ValueError(f"images: cannot join cameras {dataset.image_shapes} and {new.image_shapes}")
     return Demonstrations(
         observations=np.concatenate([dataset.observations, new.observations]),  # (T + N, obs_dim)
         actions=np.concatenate([dataset.actions, new.actions.astype(dataset.actions.dtype)]),
@@ -39,4 +42,5 @@ def aggregate(dataset: Demonstrations, new: Demonstrations) -> Demonstrations:
         truncations=joined(dataset.truncations, new.truncations),
         next_observations=joined(dataset.next_observations, new.next_observations),
         action_spec=dataset.action_spec,
+        images={cam: np.concatenate([frames, new.images[cam]]) for cam, frames in dataset.images.items()},
     )

@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 
 from learning.data.demonstrations import ActionSpec
+from learning.envs.pixels import PIXEL_TASKS
 
 _log = logging.getLogger(__name__)
 
@@ -35,8 +36,10 @@ CANDIDATE_ENV_IDS: tuple[str, ...] = (
     "Walker2d-v5",
     "Ant-v5",
     "Humanoid-v5",
+    *PIXEL_TASKS,
 )
-"""Ids bcserve knows; only those that construct in this installation are supported."""
+"""Ids bcserve knows; only those that construct in this installation are supported (a pixel
+env also needs its headless renderer to work: it renders at construction)."""
 
 
 class UnknownEnvError(ValueError):
@@ -54,7 +57,8 @@ class SuccessRule:
     text: str
     """Human-readable statement of the rule (shown by ``GET /v1/envs``)."""
     decide: Callable[[np.ndarray, bool, bool], bool]
-    """(next_observations (L, obs_dim), terminated, truncated) -> success."""
+    """(next_observations (L, obs_dim), terminated, truncated) -> success. For a pixel env
+    they are the underlying env's full observations (``learning.envs.pixels.PRIVILEGED``)."""
 
 
 def _survived(next_obs: np.ndarray, terminated: bool, truncated: bool) -> bool:
@@ -99,6 +103,11 @@ SUCCESS_RULES: dict[str, SuccessRule] = {
         f"final fingertip-target distance < {REACHER_TOLERANCE} (from the observation)",
         _reacher_on_target,
     ),
+    "bcserve/ReacherPixels-v0": SuccessRule(
+        f"final fingertip-target distance < {REACHER_TOLERANCE} (from Reacher-v5's full observation)",
+        _reacher_on_target,
+    ),
+    "bcserve/InvertedPendulumPixels-v0": _SURVIVE,
 }
 """Rules used when the env's final info has no ``is_success``; other envs have none."""
 
@@ -179,7 +188,10 @@ def _description(env_id: str) -> dict:
 
     env = make_env(env_id)
     try:
-        obs_space = env.observation_space
+        obs_space, images = env.observation_space, {}
+        if isinstance(obs_space, gym.spaces.Dict):  # a pixel env (learning.envs.pixels)
+            images = {cam: list(box.shape) for cam, box in obs_space["images"].items()}
+            obs_space = obs_space["state"]
         assert isinstance(obs_space, gym.spaces.Box)
         rule = SUCCESS_RULES.get(env_id)
         return {
@@ -189,6 +201,7 @@ def _description(env_id: str) -> dict:
                 "low": _bounds(obs_space.low),
                 "high": _bounds(obs_space.high),
             },
+            "images": images,
             "action": _space_action_spec(env.action_space).to_dict(),
             "max_episode_steps": env.spec.max_episode_steps if env.spec else None,
             "has_expert": has_expert(env_id),
@@ -201,8 +214,10 @@ def _description(env_id: str) -> dict:
 def describe_env(env_id: str) -> dict:
     """Spaces, time limit, expert availability and success rule of one supported env.
 
-    ``observation.low``/``high`` list per-dimension bounds (None for an infinite entry),
-    or are None when every entry is infinite. ``action`` has ``ActionSpec.to_dict()`` keys.
+    ``observation`` is the state vector's: ``dim`` (0 for a pixel env without state) and
+    ``low``/``high``, per-dimension bounds (None for an infinite entry), or None when every
+    entry is infinite. ``images`` maps each camera to its frame shape [H, W, C] (``{}``
+    for a state env). ``action`` has ``ActionSpec.to_dict()`` keys.
     """
     check_env_id(env_id)
     return copy.deepcopy(_description(env_id))  # callers may mutate it

@@ -11,6 +11,12 @@ cores a worker gets costs more than these envs' physics.
 Episode ``i`` always resets with seed ``seed + i``; results are stored by episode index,
 so the same seed gives the same result whatever ``num_envs`` is (for a policy whose
 rows do not depend on the rest of the batch).
+
+A pixel env (``learning.envs.pixels``) is rolled out the same way: each vector step shows
+the policy an ``Observed`` (``learning.envs.observed``) with the state rows, every camera's
+frames and the privileged full observation, which experts act on and success rules read.
+A plain act function gets the state rows only. ``collect`` keeps the frames
+(``Demonstrations.images``); an evaluation keeps only each env's current one.
 """
 
 from __future__ import annotations
@@ -25,23 +31,29 @@ import numpy as np
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert
+from learning.envs.observed import Observed
+from learning.envs.pixels import PRIVILEGED
 from learning.envs.registry import SUCCESS_RULES, action_spec, check_env_id, make_env
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 """Batched policy: observations (B, obs_dim) float32 -> (B,) int or (B, act_dim) float."""
 ProgressFn = Callable[[float], None]
 """Called with the fraction of episodes finished, after each episode."""
-_EpisodePolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""(observations (n, obs_dim), episode indices (n,)) -> actions."""
+StepPolicy = Callable[[Observed], np.ndarray]
+"""What the rollout loop calls: one vector step's ``Observed`` -> actions."""
 
 
-def episode_policy(act: Any) -> _EpisodePolicy:
-    """``act.act_episodes`` for a policy that keeps per-episode state (a demonstrator, a
-    chunk executor), else ``act`` called with the observations only."""
+def episode_policy(act: Any) -> StepPolicy:
+    """``act.act_observed`` where it has one (an expert, an actor that takes frames), else
+    ``act.act_episodes(observations, episode_ids)`` for a policy that keeps per-episode
+    state (a demonstrator, a chunk executor), else ``act`` called with the states only."""
+    act_observed = getattr(act, "act_observed", None)
+    if act_observed is not None:
+        return act_observed  # type: ignore[no-any-return]
     act_episodes = getattr(act, "act_episodes", None)
     if act_episodes is not None:
-        return act_episodes  # type: ignore[no-any-return]
-    return lambda obs, _ids: act(obs)
+        return lambda observed: act_episodes(observed.observations, observed.episode_ids)
+    return lambda observed: act(observed.observations)
 
 
 @dataclass(frozen=True)
@@ -50,7 +62,7 @@ class Episode:
 
     index: int
     observations: np.ndarray
-    """(L, obs_dim) float32."""
+    """(L, obs_dim) float32: the states (a pixel env's state part)."""
     actions: np.ndarray
     """(L,) int64 or (L, act_dim) float32: what the env was given (clipped to the box)."""
     rewards: np.ndarray
@@ -61,6 +73,23 @@ class Episode:
     truncated: bool
     info: dict
     """The last step's info."""
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    """Camera -> (L, H, W, C) uint8 frames of the ``observations`` rows (kept by ``collect``)."""
+    privileged_observations: np.ndarray | None = None
+    """(L, P) float32: a pixel env's full observations of those rows; None for a state env."""
+    privileged_next_observations: np.ndarray | None = None
+    """(L, P) float32, likewise."""
+
+    @property
+    def full_observations(self) -> np.ndarray:
+        """The env's full observations: the privileged ones of a pixel env."""
+        return self.observations if self.privileged_observations is None else self.privileged_observations
+
+    @property
+    def full_next_observations(self) -> np.ndarray:
+        if self.privileged_next_observations is None:
+            return self.next_observations
+        return self.privileged_next_observations
 
 
 @dataclass(frozen=True)
@@ -146,7 +175,8 @@ def random_baseline(
     spec = action_spec(env_id)
     generators: dict[int, np.random.Generator] = {}
 
-    def policy(obs: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    def policy(observed: Observed) -> np.ndarray:
+        ids = observed.episode_ids
         for i in ids:
             if i not in generators:
                 generators[i] = np.random.default_rng([seed, int(i)])
@@ -172,10 +202,34 @@ def collect(
     num_envs: int = 8,
     on_progress: ProgressFn | None = None,
 ) -> Demonstrations:
-    """Demonstrations of ``expert_or_act`` on the seeds ``evaluate`` uses, with rewards.
+    """Demonstrations of ``expert_or_act`` on the seeds ``evaluate`` uses, with rewards
+    (and a pixel env's frames, ``images``).
 
     An episodic demonstrator (``act_episodes``, ``learning.envs.demonstrators``) is used per episode.
     """
+    found = collect_episodes(
+        expert_or_act,
+        env_id,
+        episodes=episodes,
+        seed=seed,
+        max_steps=max_steps,
+        num_envs=num_envs,
+        on_progress=on_progress,
+    )
+    return demonstrations(found, action_spec(env_id))
+
+
+def collect_episodes(
+    act: Expert | ActFn | Any,
+    env_id: str,
+    *,
+    episodes: int,
+    seed: int = 0,
+    max_steps: int | None = None,
+    num_envs: int = 8,
+    on_progress: ProgressFn | None = None,
+) -> list[Episode]:
+    """``collect``'s episodes, in index order, frames and privileged observations included."""
     _check_positive(episodes=episodes)
     finished: list[Episode | None] = [None] * episodes
 
@@ -183,7 +237,7 @@ def collect(
         finished[episode.index] = episode
 
     run_episodes(
-        episode_policy(expert_or_act),  # an Expert is a batched act function too
+        episode_policy(act),
         env_id,
         episodes=episodes,
         seed=seed,
@@ -191,11 +245,11 @@ def collect(
         num_envs=num_envs,
         on_episode=_with_progress(keep, episodes, on_progress),
     )
-    return _demonstrations([e for e in finished if e is not None], action_spec(env_id))
+    return [e for e in finished if e is not None]
 
 
 def run_episodes(
-    policy: _EpisodePolicy,
+    policy: StepPolicy,
     env_id: str,
     *,
     episodes: int,
@@ -203,20 +257,22 @@ def run_episodes(
     max_steps: int | None,
     num_envs: int,
     on_episode: Callable[[Episode], None],
+    keep_images: bool = True,
 ) -> None:
-    """The lock-step batch loop; calls ``on_episode`` as each episode finishes."""
+    """The lock-step batch loop; calls ``on_episode`` as each episode finishes.
+
+    ``keep_images`` False keeps only each env's current frames (the episodes come without).
+    """
     _check_positive(episodes=episodes, num_envs=num_envs)
     if max_steps is not None:
         _check_positive(max_steps=max_steps)
     spec = action_spec(env_id)
     envs = [make_env(env_id, max_steps=max_steps) for _ in range(min(num_envs, episodes))]
     try:
-        running = [_Running.start(env, i, seed) for i, env in enumerate(envs)]
+        running = [_Running.start(env, i, seed, keep_images) for i, env in enumerate(envs)]
         next_index = len(running)
         while running:
-            obs = np.stack([r.states[-1] for r in running])  # (n, obs_dim) float32
-            ids = np.array([r.index for r in running], dtype=np.int64)  # (n,)
-            actions = _env_actions(policy(obs, ids), len(running), spec)
+            actions = _env_actions(policy(_observed(running)), len(running), spec)
             # Python ints pass Discrete.contains' fast path; Box actions stay (dim,) arrays
             per_env = actions.tolist() if spec.type == "discrete" else list(actions)
             still_running = []
@@ -227,12 +283,23 @@ def run_episodes(
                     continue
                 on_episode(episode)
                 if next_index < episodes:
-                    still_running.append(_Running.start(run.env, next_index, seed))
+                    still_running.append(_Running.start(run.env, next_index, seed, keep_images))
                     next_index += 1
             running = still_running
     finally:
         for env in envs:
             env.close()
+
+
+def _observed(running: list[_Running]) -> Observed:
+    """This vector step's rows of every running episode."""
+    first = running[0]
+    return Observed(
+        observations=np.stack([r.states[-1] for r in running]),  # (n, obs_dim) float32
+        episode_ids=np.array([r.index for r in running], dtype=np.int64),  # (n,)
+        images={cam: np.stack([r.frames[cam][-1] for r in running]) for cam in first.frames},  # (n, H, W, C)
+        privileged=None if first.privileged is None else np.stack([r.privileged[-1] for r in running]),  # type: ignore[index]
+    )
 
 
 @dataclass
@@ -241,26 +308,47 @@ class _Running:
 
     env: gym.Env
     index: int
-    states: list[np.ndarray]
-    """L + 1 observations (obs_dim,) float32 so far."""
+    keep_images: bool
+    states: list[np.ndarray] = field(default_factory=list)
+    """L + 1 observations (obs_dim,) float32 so far (a pixel env's states)."""
+    privileged: list[np.ndarray] | None = None
+    """A pixel env's L + 1 full observations (P,) float32; None for a state env."""
+    frames: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    """Camera -> the L + 1 frames (H, W, C) uint8 so far, or the last one only (not ``keep_images``)."""
     actions: list[Any] = field(default_factory=list)
     """Python ints (discrete) or (act_dim,) float32 arrays."""
     rewards: list[float] = field(default_factory=list)
 
     @classmethod
-    def start(cls, env: gym.Env, index: int, seed: int) -> _Running:
-        obs, _info = env.reset(seed=seed + index)
-        return cls(env, index, [np.asarray(obs, dtype=np.float32).ravel()])
+    def start(cls, env: gym.Env, index: int, seed: int, keep_images: bool) -> _Running:
+        run = cls(env, index, keep_images)
+        run._observe(*env.reset(seed=seed + index))
+        return run
+
+    def _observe(self, obs: Any, info: dict) -> None:
+        if not isinstance(obs, dict):
+            self.states.append(np.asarray(obs, dtype=np.float32).ravel())
+            return
+        self.states.append(np.asarray(obs["state"], dtype=np.float32).ravel())
+        if self.privileged is None:
+            self.privileged = []
+        self.privileged.append(np.asarray(info[PRIVILEGED], dtype=np.float32).ravel())
+        for cam, frame in obs["images"].items():
+            frames = self.frames.setdefault(cam, [])
+            if not self.keep_images:
+                frames.clear()
+            frames.append(frame)
 
     def step(self, action: int | np.ndarray) -> Episode | None:
         """Step the env; the finished ``Episode`` when this step ended it, else None."""
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self.states.append(np.asarray(obs, dtype=np.float32).ravel())
+        self._observe(obs, info)
         self.actions.append(action)
         self.rewards.append(float(reward))
         if not (terminated or truncated):
             return None
         trace = np.stack(self.states)  # (L + 1, obs_dim)
+        full = None if self.privileged is None else np.stack(self.privileged)  # (L + 1, P)
         return Episode(
             index=self.index,
             observations=trace[:-1],
@@ -270,6 +358,9 @@ class _Running:
             terminated=bool(terminated),
             truncated=bool(truncated),
             info=dict(info),
+            images={cam: np.stack(f[:-1]) for cam, f in self.frames.items()} if self.keep_images else {},
+            privileged_observations=None if full is None else full[:-1],
+            privileged_next_observations=None if full is None else full[1:],
         )
 
 
@@ -311,11 +402,11 @@ def _success(episode: Episode, env_id: str) -> bool | None:
     rule = SUCCESS_RULES.get(env_id)
     if rule is None:
         return None
-    return rule.decide(episode.next_observations, episode.terminated, episode.truncated)
+    return rule.decide(episode.full_next_observations, episode.terminated, episode.truncated)
 
 
 def _score(
-    policy: _EpisodePolicy,
+    policy: StepPolicy,
     env_id: str,
     episodes: int,
     seed: int,
@@ -341,6 +432,7 @@ def _score(
         max_steps=max_steps,
         num_envs=num_envs,
         on_episode=_with_progress(score, episodes, on_progress),
+        keep_images=False,
     )
     verdicts = [s for s in successes if s is not None]
     return EvalResult(returns, lengths, verdicts if len(verdicts) == episodes else None)
@@ -361,7 +453,8 @@ def _with_progress(
     return handle
 
 
-def _demonstrations(episodes: list[Episode], spec: ActionSpec) -> Demonstrations:
+def demonstrations(episodes: list[Episode], spec: ActionSpec) -> Demonstrations:
+    """Finished episodes (in index order) as one dataset, frames included."""
     lengths = [len(e.rewards) for e in episodes]
     ends = np.cumsum(lengths) - 1  # (E,) last row of each episode
     terminals = np.zeros(sum(lengths), dtype=bool)
@@ -369,6 +462,7 @@ def _demonstrations(episodes: list[Episode], spec: ActionSpec) -> Demonstrations
     terminals[ends] = [e.terminated for e in episodes]
     truncations[ends] = [e.truncated and not e.terminated for e in episodes]
     actions = np.concatenate([e.actions for e in episodes])
+    images = {cam: np.concatenate([e.images[cam] for e in episodes]) for cam in episodes[0].images}
     return Demonstrations(
         observations=np.concatenate([e.observations for e in episodes]),  # (T, obs_dim)
         actions=actions.astype(np.int64 if spec.type == "discrete" else np.float32),
@@ -378,6 +472,7 @@ def _demonstrations(episodes: list[Episode], spec: ActionSpec) -> Demonstrations
         truncations=truncations,
         next_observations=np.concatenate([e.next_observations for e in episodes]),
         action_spec=spec,
+        images=images,  # camera -> (T, H, W, C)
     )
 
 

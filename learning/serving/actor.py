@@ -4,8 +4,10 @@ A single-step policy without history (``mlp``, ``gmm``) is a plain batched act f
 A chunked or history-conditioned one (``act``, ``diffusion``) runs through a
 ``ChunkExecutor``: receding horizon or temporal ensembling (the evaluation's choice, else
 the policy's default stored in its spec), with the observation history kept per episode.
-Stochastic sampling draws from one generator seeded with ``seed``, so an evaluation with
-the same seed repeats exactly.
+A policy with cameras (``spec.images``) acts on every vector step's frames
+(``act_observed``), and its executor keeps the frame history too. Stochastic sampling
+draws from one generator seeded with ``seed``, so an evaluation with the same seed repeats
+exactly.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 import torch
 
 from learning.envs.chunk_execution import ChunkExecutor, Execution
+from learning.envs.observed import Observed
 
 
 def default_execution(options: dict[str, Any]) -> Execution:
@@ -38,20 +41,32 @@ def policy_actor(policy: Any, *, execution: Execution | None = None, seed: int |
     model = policy.model
     goal_dims = torch.tensor(list(policy.spec.goal_dims), dtype=torch.int64)
     generator = torch.Generator().manual_seed(seed or 0) if model.stochastic else None
+    cameras = tuple(policy.spec.images)
 
-    def predict(observations: np.ndarray, history: np.ndarray | None = None) -> Any:
+    def predict(
+        observations: np.ndarray,
+        history: np.ndarray | None = None,
+        images: dict[str, np.ndarray] | None = None,
+        image_history: dict[str, np.ndarray] | None = None,
+    ) -> Any:
         obs = torch.from_numpy(np.ascontiguousarray(observations, dtype=np.float32))
         goals = obs.index_select(1, goal_dims) if len(goal_dims) else None
         past = None if history is None else torch.from_numpy(np.ascontiguousarray(history, dtype=np.float32))
-        return model.predict(obs, goals, past, generator)
+        if not cameras:
+            return model.predict(obs, goals, past, generator)
+        frames = _frames(images or {}, cameras)
+        past_frames = None if image_history is None else _frames(image_history, cameras)
+        return model.predict(obs, goals, past, generator, images=frames, image_history=past_frames)
 
     if model.chunk_size == 1 and model.history == 0:
         if execution is not None:
             execution.check(1)
+        if cameras:
+            return _FrameActor(predict)
         return lambda observations: predict(observations).actions
 
-    def chunks(observations: np.ndarray, history: np.ndarray | None) -> np.ndarray:
-        out = predict(observations, history)
+    def chunks(observations: np.ndarray, history: np.ndarray | None, **frames: Any) -> np.ndarray:
+        out = predict(observations, history, **frames)
         return out.action_chunks if out.action_chunks is not None else out.actions[:, None]
 
     return ChunkExecutor(
@@ -60,3 +75,22 @@ def policy_actor(policy: Any, *, execution: Execution | None = None, seed: int |
         history=model.history,
         execution=execution or default_execution(policy.spec.options),
     )
+
+
+class _FrameActor:
+    """A single-step policy with cameras: acts on each vector step's states and frames."""
+
+    def __init__(self, predict: Any) -> None:
+        self._predict = predict
+
+    def act_observed(self, observed: Observed) -> np.ndarray:
+        return self._predict(observed.observations, images=observed.images).actions  # type: ignore[no-any-return]
+
+
+def _frames(frames: dict[str, np.ndarray], cameras: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """The policy's cameras' frames as uint8 tensors; ValueError naming a camera the env lacks."""
+    missing = [cam for cam in cameras if cam not in frames]
+    if missing:
+        have = ", ".join(frames) or "none"
+        raise ValueError(f"images: missing camera {missing[0]!r} (the env has: {have})")
+    return {cam: torch.from_numpy(np.ascontiguousarray(frames[cam], dtype=np.uint8)) for cam in cameras}

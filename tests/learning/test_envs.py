@@ -37,7 +37,9 @@ class TestDescribeEnv:
             "max_episode_steps",
             "has_expert",
             "success_rule",
+            "images",
         }
+        assert d["images"] == {}  # a state env has no cameras
         assert set(d["observation"]) == {"dim", "low", "high"}
         assert set(d["action"]) == set(ActionSpec("discrete").to_dict())
 

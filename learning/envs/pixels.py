@@ -1,0 +1,229 @@
+"""Pixel environments: MuJoCo tasks seen through cameras, rendered headless.
+
+Observation convention, the same for every pixel env: a ``gymnasium.spaces.Dict``
+
+    {"state": Box(-inf, inf, (state_dim,), float32),           # state_dim may be 0
+     "images": Dict({camera: Box(0, 255, (H, W, 3), uint8)})}
+
+and ``info[PRIVILEGED]``, at reset and after every step, holds the underlying env's full
+observation ((P,) float64): what the built-in experts act on and the success rules read,
+never shown to a policy. Rewards, termination and time limits are the underlying env's.
+
+- ``bcserve/ReacherPixels-v0``: Reacher-v5; state = the arm (cos q1, cos q2, sin q1, sin q2,
+  qdot1, qdot2); camera ``top``, 64 x 64 RGB from straight above with the whole arena
+  (walls at +-0.3 m) in view. The target is only in the picture, drawn larger (2 cm radius:
+  the success distance) and pure red so it spans ~12 pixels; its size is a rendering change
+  only (the target has no collision and never moves within an episode).
+- ``bcserve/InvertedPendulumPixels-v0``: InvertedPendulum-v5; no state; camera ``side``,
+  64 x 64 RGB along the y axis, the whole rail (+-1 m) and the pole in view.
+
+Frames come from ``mujoco.Renderer`` on a copy of the env's model (so visual changes leave
+the physics alone), rendered at twice the size without MSAA and averaged 2 x 2: the same
+anti-aliasing as 4x MSAA at under half its cost with Mesa's software EGL (1.3 vs 3.0 ms a
+64 x 64 frame on this machine). The envs of one thread share one renderer per task.
+``MUJOCO_GL`` defaults to ``egl``, or ``osmesa`` where no libEGL is installed; it is set
+here, before MuJoCo is first imported (``learning.envs`` imports this module first).
+"""
+
+from __future__ import annotations
+
+import copy
+import ctypes.util
+import os
+import threading
+
+if "MUJOCO_GL" not in os.environ:  # read by mujoco at import: set before anything imports it
+    os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+PRIVILEGED = "privileged_observation"
+"""``info`` key of the underlying env's full observation."""
+SUPERSAMPLE = 2
+"""Frames render at this multiple of their size and are box-averaged down (anti-aliasing)."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A fixed free camera (``mujoco.MjvCamera``): where it looks from."""
+
+    lookat: tuple[float, float, float]
+    distance: float
+    azimuth: float
+    elevation: float
+    height: int = 64
+    width: int = 64
+
+    def mjv(self) -> mujoco.MjvCamera:
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:] = self.lookat
+        cam.distance, cam.azimuth, cam.elevation = self.distance, self.azimuth, self.elevation
+        return cam
+
+
+@dataclass(frozen=True)
+class PixelTask:
+    """One pixel env: its underlying env, the state it shows and its cameras."""
+
+    env_id: str
+    base_id: str
+    state_indices: tuple[int, ...]
+    """Entries of the underlying observation that form the state (empty: no state)."""
+    cameras: dict[str, Camera]
+    restyle: Callable[[mujoco.MjModel], None] = field(default=lambda model: None)
+    """Visual-only changes to the rendering copy of the model."""
+
+
+def _bright(model: mujoco.MjModel) -> None:
+    model.vis.headlight.ambient[:] = 0.4
+    model.vis.headlight.diffuse[:] = 0.6
+    model.vis.headlight.specular[:] = 0.0
+
+
+def _reacher_style(model: mujoco.MjModel) -> None:
+    _bright(model)
+    target = model.geom("target").id
+    model.geom_size[target, 0] = 0.02
+    model.geom_rgba[target] = (1.0, 0.0, 0.0, 1.0)
+
+
+PIXEL_TASKS: dict[str, PixelTask] = {
+    task.env_id: task
+    for task in (
+        PixelTask(
+            "bcserve/ReacherPixels-v0",
+            "Reacher-v5",
+            state_indices=(0, 1, 2, 3, 6, 7),
+            cameras={"top": Camera(lookat=(0.0, 0.0, 0.0), distance=0.8, azimuth=90.0, elevation=-90.0)},
+            restyle=_reacher_style,
+        ),
+        PixelTask(
+            "bcserve/InvertedPendulumPixels-v0",
+            "InvertedPendulum-v5",
+            state_indices=(),
+            cameras={"side": Camera(lookat=(0.0, 0.0, 0.25), distance=2.8, azimuth=90.0, elevation=0.0)},
+            restyle=_bright,
+        ),
+    )
+}
+"""Every pixel env, by id."""
+
+
+def is_pixel_env(env_id: str) -> bool:
+    return env_id in PIXEL_TASKS
+
+
+class _Rig:
+    """A renderer on a restyled copy of one task's model, with its cameras and frame buffer."""
+
+    def __init__(self, task: PixelTask, model: mujoco.MjModel) -> None:
+        sizes = {(c.height, c.width) for c in task.cameras.values()}
+        if len(sizes) != 1:
+            raise ValueError(f"{task.env_id}: the cameras of one env share one frame size")
+        ((height, width),) = sizes
+        self.view = copy.copy(model)  # a deep copy: restyling it leaves the physics alone
+        task.restyle(self.view)
+        self.view.vis.quality.offsamples = 0
+        self.view.vis.global_.offheight = SUPERSAMPLE * height
+        self.view.vis.global_.offwidth = SUPERSAMPLE * width
+        self.renderer = mujoco.Renderer(self.view, SUPERSAMPLE * height, SUPERSAMPLE * width)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+            self.renderer.scene.flags[flag] = 0
+        self.cameras = {name: cam.mjv() for name, cam in task.cameras.items()}
+        self.buffer = np.empty((SUPERSAMPLE * height, SUPERSAMPLE * width, 3), dtype=np.uint8)
+
+    def frames(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """Every camera's view of ``data``, {camera: (H, W, 3) uint8} (new arrays)."""
+        frames = {}
+        for name, cam in self.cameras.items():
+            self.renderer.update_scene(data, camera=cam)
+            big = self.renderer.render(out=self.buffer)  # (S*H, S*W, 3)
+            h, w = big.shape[0] // SUPERSAMPLE, big.shape[1] // SUPERSAMPLE
+            blocks = big.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 3).sum(axis=(1, 3), dtype=np.uint16)
+            frames[name] = ((blocks + SUPERSAMPLE**2 // 2) // SUPERSAMPLE**2).astype(np.uint8)
+        return frames
+
+
+_rigs = threading.local()
+
+
+def _rig(task: PixelTask, model: mujoco.MjModel, key: str) -> _Rig:
+    """This thread's rig for envs built alike (``key``): every env of a rollout shares one GL
+    context (making one costs ~100 ms with software EGL), and a context stays in its thread."""
+    rigs = _rigs.__dict__.setdefault("by_key", {})
+    if key not in rigs:
+        rigs[key] = _Rig(task, model)
+    return rigs[key]  # type: ignore[no-any-return]
+
+
+class PixelObservation(gym.Wrapper):
+    """The underlying MuJoCo env observed as the module docstring says."""
+
+    def __init__(self, env: gym.Env, task: PixelTask, rig: _Rig) -> None:
+        super().__init__(env)
+        self.task, self._rig = task, rig
+        self._state = list(task.state_indices)
+        base = env.observation_space
+        assert isinstance(base, gym.spaces.Box)
+        self.observation_space = gym.spaces.Dict(
+            {
+                "state": gym.spaces.Box(
+                    base.low[self._state].astype(np.float32),
+                    base.high[self._state].astype(np.float32),
+                    dtype=np.float32,
+                ),
+                "images": gym.spaces.Dict(
+                    {
+                        name: gym.spaces.Box(0, 255, (cam.height, cam.width, 3), dtype=np.uint8)
+                        for name, cam in task.cameras.items()
+                    }
+                ),
+            }
+        )
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._observe(obs, info)
+
+    def step(self, action: Any) -> tuple[dict, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        observation, info = self._observe(obs, info)
+        return observation, reward, terminated, truncated, info
+
+    def render_frames(self) -> dict[str, np.ndarray]:
+        """Every camera's current frame, {camera: (H, W, 3) uint8}."""
+        return self._rig.frames(self.env.unwrapped.data)
+
+    def _observe(self, obs: np.ndarray, info: dict) -> tuple[dict, dict]:
+        state = np.asarray(obs, dtype=np.float32)[self._state]
+        return {"state": state, "images": self.render_frames()}, {**info, PRIVILEGED: obs}
+
+
+def make_pixel_env(env_id: str, **kwargs: Any) -> gym.Env:
+    """The bare pixel env (``gym.make`` adds the time limit and the usual wrappers)."""
+    task = PIXEL_TASKS[env_id]
+    base = gym.make(task.base_id, **kwargs).unwrapped
+    rig = _rig(task, base.model, f"{env_id} {sorted(kwargs.items())!r}")
+    return PixelObservation(base, task, rig)
+
+
+def register() -> None:
+    """Register every pixel env with Gymnasium (once; the entry points build them here)."""
+    for env_id, task in PIXEL_TASKS.items():
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point=f"{__name__}:make_pixel_env",
+                max_episode_steps=gym.spec(task.base_id).max_episode_steps,
+                kwargs={"env_id": env_id},
+            )
+
+
+register()
