@@ -9,13 +9,21 @@ with 32 concurrent clients, observations/s for batches of 1024 through ``/v1/pre
 (JSON) and the Open Inference Protocol (``/v2``, JSON and binary tensors), and the
 in-process forward of the same networks, so the service's overhead is a ratio.
 
-    python benchmarks/predict_latency.py [--requests 2000] [--threads 1]
+The camera section serves a policy with a 6-value state and one 64 x 64 RGB camera ``top``
+(the default conv encoder) and prints single-observation p50 for the frame sent as a base64
+PNG and as a nested list through ``/v1/predict``, through ``bcserve_client`` (PNG), and as
+binary UINT8 through OIP, next to the state-only policy's p50 of the same run (target: one
+64 x 64 frame over HTTP <= 3 ms). ``--section images`` runs only that and the state-only p50.
+
+    python benchmarks/predict_latency.py [--requests 2000] [--threads 1] [--section all|images]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import base64
+import io
 import json
 import os
 import socket
@@ -29,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
 
 from app.db.migrate import upgrade  # noqa: E402
 from app.db.registry import add_policy_version  # noqa: E402
@@ -60,12 +69,38 @@ FAMILIES = {"act": {"policy_type": "act"}, "diffusion": {"policy_type": "diffusi
 """Chunked families at their default options (predict p50 targets: act < 5 ms, diffusion < 20 ms)."""
 
 
+CAMERA_STATE, FRAME = 6, (64, 64, 3)
+"""The camera policy: ReacherPixels-v0's sizes (arm state, camera ``top``)."""
+
+
+def rendered_frames(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 64, 64, 3) uint8 frames like a rendered arena: a shaded floor and a red disc."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[: FRAME[0], : FRAME[1]]
+    floor = np.stack([90 + xx, 110 + yy // 2, 130 + (xx + yy) // 4], axis=-1).astype(np.uint8)
+    frames = np.repeat(floor[None], n, axis=0)
+    for frame, (cy, cx) in zip(frames, rng.integers(8, 56, size=(n, 2)), strict=True):
+        frame[(yy - cy) ** 2 + (xx - cx) ** 2 <= 9] = (255, 0, 0)
+    return frames
+
+
+def camera_policy():
+    """A state + one-camera mlp policy (default conv encoder) trained a few steps."""
+    rng = np.random.default_rng(0)
+    frames = rendered_frames(400)
+    obs = rng.normal(size=(400, CAMERA_STATE)).astype(np.float32)
+    actions = np.tanh(obs[:, :2]).astype(np.float32)
+    demos = Demonstrations(obs, actions, np.repeat(np.arange(4), 100), images={"top": frames},
+                           action_spec=ActionSpec("continuous", 2, None, [-1, -1], [1, 1]))
+    return train_bc(TrainConfig.from_dict({"hidden_dims": [256, 256], "max_steps": 20}), demos).policy
+
+
 def register(database_url: str, store: LocalArtifactStore, name: str, policy) -> None:
     weights, config_json = policy.to_files()
     engine = make_engine(database_url)
     with make_sessionmaker(engine).begin() as session:
         add_policy_version(
-            session, policy_name=name, algorithm="bc", config={}, observation_dim=OBS_DIM,
+            session, policy_name=name, algorithm="bc", config={}, observation_dim=policy.spec.observation_dim,
             action=policy.spec.action.to_dict(), goal_dims=[],
             ensemble_size=policy.spec.ensemble_size, metrics={},
             weights_sha256=store.put_bytes(weights),
@@ -192,41 +227,115 @@ def oip_bodies(batch: np.ndarray) -> tuple[bytes, bytes, str]:
     return as_json, head + batch.tobytes(), headers
 
 
-def in_process_seconds(policy, batch: np.ndarray, repeats: int) -> float:
+def in_process_seconds(policy, batch: np.ndarray, repeats: int, **inputs: object) -> float:
     history = history_of(policy, batch)
     for _ in range(20):
-        policy.predict(batch, history=history)
+        policy.predict(batch, history=history, **inputs)
     start = time.perf_counter()
     for _ in range(repeats):
-        policy.predict(batch, history=history)
+        policy.predict(batch, history=history, **inputs)
     return (time.perf_counter() - start) / repeats
+
+
+def png_base64(frame: np.ndarray) -> str:
+    buffer = io.BytesIO()
+    Image.fromarray(frame).save(buffer, format="PNG")
+    return base64.b64encode(buffer.getvalue()).decode()
+
+
+def camera_oip_body(state: np.ndarray, frame: np.ndarray) -> tuple[bytes, str]:
+    """An OIP request with the state and one frame as binary tensors (+ its headers)."""
+    head = json.dumps({
+        "inputs": [
+            {"name": "observations", "shape": list(state.shape), "datatype": "FP32",
+             "parameters": {"binary_data_size": state.nbytes}},
+            {"name": "images.top", "shape": [1, *frame.shape], "datatype": "UINT8",
+             "parameters": {"binary_data_size": frame.nbytes}},
+        ],
+        "outputs": [{"name": "actions", "parameters": {"binary_data": True}}],
+    }).encode()
+    headers = f"Content-Type: application/octet-stream\r\nInference-Header-Content-Length: {len(head)}\r\n"
+    return head + state.tobytes() + frame.tobytes(), headers
+
+
+async def oip_latencies(port: int, body: bytes, headers: str, n: int) -> np.ndarray:
+    out = np.empty(n)
+    async with RawClient(port) as client:
+        for _ in range(100):
+            await client.post("/v2/models/camera/infer", body, headers)
+        for i in range(n):
+            start = time.perf_counter()
+            await client.post("/v2/models/camera/infer", body, headers)
+            out[i] = time.perf_counter() - start
+    return out
+
+
+def run_images(port: int, policy, requests: int, state_p50: float) -> None:
+    """One 64 x 64 frame (+ 6 state values) a request, each way it can be sent."""
+    rng = np.random.default_rng(2)
+    state = rng.normal(size=(1, CAMERA_STATE)).astype(np.float32)
+    frame = rendered_frames(1, seed=3)[0]
+    forward = in_process_seconds(policy, state, 500, images={"top": frame[None]})
+    print(f"camera policy: state {CAMERA_STATE} + top {FRAME[0]}x{FRAME[1]}x{FRAME[2]} "
+          f"({policy.spec.image_encoder} encoder) -> 2 actions; in-process forward {forward * 1e3:.3f} ms")
+    print(f"  state-only single obs p50 (this run): {state_p50 * 1e3:6.3f} ms")
+    ways = {
+        "/v1/predict JSON, base64 PNG": {"top": [png_base64(frame)]},
+        "/v1/predict JSON, nested list": {"top": [frame.tolist()]},
+    }
+    for name, images in ways.items():
+        body = json.dumps({"policy": "camera", "observation": state[0].tolist(), "images": images}).encode()
+        lat = asyncio.run(latencies(port, body, requests))
+        print(f"  {name:<31} p50 {np.percentile(lat, 50) * 1e3:6.3f} ms  p99 "
+              f"{np.percentile(lat, 99) * 1e3:6.3f} ms  ({len(body):,} bytes)")
+    body, headers = camera_oip_body(state, frame)
+    lat = asyncio.run(oip_latencies(port, body, headers, requests))
+    print(f"  {'/v2 OIP binary UINT8':<31} p50 {np.percentile(lat, 50) * 1e3:6.3f} ms  p99 "
+          f"{np.percentile(lat, 99) * 1e3:6.3f} ms  ({len(body):,} bytes)")
+    with Client(f"http://127.0.0.1:{port}") as client:
+        ask = lambda: client.policies.predict("camera", state[0], images={"top": frame})  # noqa: E731
+        for _ in range(100):
+            ask()
+        lat = np.empty(requests)
+        for i in range(requests):
+            start = time.perf_counter()
+            ask()
+            lat[i] = time.perf_counter() - start
+    print(f"  {'bcserve_client (PNG, httpx)':<31} p50 {np.percentile(lat, 50) * 1e3:6.3f} ms  p99 "
+          f"{np.percentile(lat, 99) * 1e3:6.3f} ms")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--section", choices=("all", "images"), default="all")
     args = parser.parse_args()
     configure_torch(args.threads)
     print(f"predict latency: obs {OBS_DIM} -> {ACT_DIM} actions, [256, 256], torch threads {args.threads}")
-    policies = {"single": trained_policy(1), "ensemble5": trained_policy(5)}
-    policies |= {name: trained_policy(**family) for name, family in FAMILIES.items()}
+    policies = {"single": trained_policy(1)}
+    if args.section == "all":
+        policies |= {"ensemble5": trained_policy(5)}
+        policies |= {name: trained_policy(**family) for name, family in FAMILIES.items()}
+    camera = camera_policy()
     with tempfile.TemporaryDirectory() as tmp:
         directory = Path(tmp)
         database_url = f"sqlite:///{directory / 'bench.db'}"
         upgrade(database_url)
         store = LocalArtifactStore(directory / "artifacts")
-        for name, policy in policies.items():
+        for name, policy in {**policies, "camera": camera}.items():
             register(database_url, store, name, policy)
         api, port = start_api(directory, database_url, args.threads)
         try:
-            run(port, policies, args.requests)
+            state_p50 = run(port, policies, args.requests, args.section == "all")
+            run_images(port, camera, args.requests, state_p50)
         finally:
             api.terminate()
             api.wait(10)
 
 
-def run(port: int, policies: dict, requests: int) -> None:
+def run(port: int, policies: dict, requests: int, everything: bool = True) -> float:
+    """Prints the state-only figures; returns the single policy's single-observation p50."""
     rng = np.random.default_rng(1)
     one = rng.normal(size=(1, OBS_DIM)).astype(np.float32)
     batch = rng.normal(size=(1024, OBS_DIM)).astype(np.float32)
@@ -242,6 +351,8 @@ def run(port: int, policies: dict, requests: int) -> None:
         print(f"  {name:<9} single obs: p50 {p50[name] * 1e3:6.3f} ms  p99 "
               f"{np.percentile(lat, 99) * 1e3:6.3f} ms   in-process forward "
               f"{forward * 1e3:6.3f} ms   service/in-process {p50[name] / forward:5.1f}x")
+    if not everything:
+        return p50["single"]
     print(f"  ensemble5 p50 / single p50: {p50['ensemble5'] / p50['single']:.2f}x")
     for name in FAMILIES:
         model, options = policies[name].model, policies[name].spec.options
@@ -267,6 +378,7 @@ def run(port: int, policies: dict, requests: int) -> None:
     ]:
         served = asyncio.run(batch_throughput(port, path, payload, len(batch), 50, headers))
         print(f"    {name:<17} {served:10,.0f} obs/s   service/in-process {served / forward:.2f}x")
+    return p50["single"]
 
 
 if __name__ == "__main__":

@@ -122,7 +122,7 @@ def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
             decode_images(None, policy.spec.images, len(observations))  # names the missing camera
     else:
         rows = len(observations) if observations is not None else image_rows(body.images)
-        if rows is None:
+        if not rows:
             raise InvalidInput("send 'observations' and/or 'images' (one frame per row for each camera)")
         check_batch(state, rows)
         number, policy = served_policy(state, body.policy, body.version)

@@ -13,6 +13,9 @@ from PIL import Image
 
 from app.errors import InvalidInput
 from app.services.frames import decode_frame, decode_images
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.train.config import TrainConfig
+from tests.helpers import assert_problem, register_version
 
 RNG = np.random.default_rng(0)
 TOP = (8, 6, 3)
@@ -147,3 +150,125 @@ class TestDecodeImages:
         Image.fromarray(rgba).save(buffer, format="PNG")
         decoded = decode_frame(base64.b64encode(buffer.getvalue()).decode(), TOP, "x")
         np.testing.assert_array_equal(decoded, rgba[..., :3])
+
+
+# --- end to end: small camera policies trained in-process, served by the app ---------------------------
+
+CAMERAS = {"top": (16, 16, 3), "wrist": (8, 8, 1)}
+STATE = 3
+
+
+def camera_demos(cameras=CAMERAS, state: int = STATE, n: int = 120) -> Demonstrations:
+    rng = np.random.default_rng(1)
+    images = {cam: rng.integers(0, 256, size=(n, *shape), dtype=np.uint8) for cam, shape in cameras.items()}
+    obs = rng.normal(size=(n, state)).astype(np.float32)
+    actions = np.tanh(rng.normal(size=(n, 2))).astype(np.float32)
+    return Demonstrations(obs, actions, np.repeat(np.arange(4), n // 4), images=images,
+                          action_spec=ActionSpec("continuous", 2, None, [-1.0, -1.0], [1.0, 1.0]))
+
+
+def camera_config(**options) -> TrainConfig:  # type: ignore[no-untyped-def]
+    return TrainConfig.from_dict({"hidden_dims": [16], "max_steps": 20, "seed": 0, **options})
+
+
+BLACK_TOP, BLACK_WRIST = np.zeros((16, 16, 3), int).tolist(), np.zeros((8, 8), int).tolist()
+ACT_HISTORY = {"policy_type": "act", "chunk_size": 2, "history": 1, "d_model": 16, "feedforward_dim": 32}
+
+
+@pytest.fixture
+def served(client):
+    """``cam`` (state 3 + top 16x16x3 + wrist 8x8x1), ``pixels`` (side 16x16x3, no state),
+    ``arm`` (state only) registered in ``client``'s app; their loaded policies by name."""
+    app = client.app
+    made = {
+        "cam": register_version(app, name="cam", demos=camera_demos(), config=camera_config())[0],
+        "pixels": register_version(app, name="pixels", demos=camera_demos({"side": (16, 16, 3)}, state=0),
+                                   config=camera_config())[0],
+        "arm": register_version(app, name="arm", demos=camera_demos({}), config=camera_config())[0],
+    }
+    return made
+
+
+def ask(client, **body):  # type: ignore[no-untyped-def]
+    return client.post("/v1/predict", json={"policy": "cam", **body})
+
+
+def close(got, expected) -> None:  # type: ignore[no-untyped-def]
+    np.testing.assert_allclose(np.asarray(got, np.float32), expected, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+class TestPredictWithFrames:
+    def test_every_frame_form_gives_policy_predicts_actions(self, client, served):
+        obs = RNG.normal(size=(3, STATE)).astype(np.float32)
+        top, wrist = frames(CAMERAS["top"], 3), frames(CAMERAS["wrist"], 3)
+        expected = served["cam"].predict(obs, images={"top": top, "wrist": wrist}).actions
+        images = {"top": [png(top[0]), png(top[1], data_url=True), top[2].tolist()],
+                  "wrist": [wrist[0].tolist(), wrist[1][..., 0].tolist(), png(wrist[2])]}
+        answer = ask(client, observations=obs.tolist(), images=images)
+        assert answer.status_code == 200, answer.text
+        close(answer.json()["actions"], expected)
+        row = obs[0].tolist()
+        one = ask(client, observation=row, images={"top": [png(top[0])], "wrist": [png(wrist[0])]})
+        close(one.json()["action"], expected[0])
+        other = ask(client, observation=row, images={"top": [png(top[1])], "wrist": [png(wrist[0])]})
+        assert not np.array_equal(other.json()["action"], one.json()["action"])  # the frame is used
+
+    def test_a_policy_without_state_needs_no_observations(self, client, served):
+        side = frames((16, 16, 3), 2)
+        answer = client.post("/v1/predict", json={"policy": "pixels",
+                                                  "images": {"side": [png(f) for f in side]}})
+        assert answer.status_code == 200, answer.text
+        close(answer.json()["actions"], served["pixels"].predict(None, images={"side": side}).actions)
+        assert_problem(client.post("/v1/predict", json={"policy": "pixels", "images": {"side": []}}), 422)
+
+    def test_versions_list_the_cameras_they_expect(self, client, served):
+        assert client.get("/v1/policies/cam/versions/1").json()["images"] == {"top": [16, 16, 3],
+                                                                             "wrist": [8, 8, 1]}
+        pixels = client.get("/v1/policies/pixels/versions").json()[0]
+        assert pixels["images"] == {"side": [16, 16, 3]} and pixels["observation_dim"] == 0
+        assert client.get("/v1/policies/arm/versions/1").json()["images"] == {}
+
+    @pytest.mark.parametrize(("images", "fragments"), [
+        (None, ["images: missing camera 'top'"]),
+        ({"top": [BLACK_TOP] * 2}, ["images: missing camera 'wrist'"]),
+        ({"top": [], "wrist": [], "side": []}, ["unknown camera 'side'", "expected: top, wrist"]),
+        ({"top": [BLACK_TOP], "wrist": [BLACK_WRIST] * 2},
+         ["images.top: 1 rows, but observations has 2"]),
+        ({"top": [BLACK_TOP, np.zeros((8, 16, 3), int).tolist()],
+          "wrist": [BLACK_WRIST] * 2}, ["images.top: row 1 is (8, 16, 3), expected (16, 16, 3)"]),
+        ({"top": [BLACK_TOP] * 2, "wrist": [BLACK_WRIST, "QUJD"]},
+         ["images.wrist: row 1 is not a PNG or JPEG"]),
+        ({"top": [np.full((16, 16, 3), 300).tolist()] * 2, "wrist": [BLACK_WRIST] * 2},
+         ["images.top: row 0 has values outside 0..255"]),
+        ({"top": [huge_png_header(40000, 40000)] * 2, "wrist": [BLACK_WRIST] * 2},
+         ["images.top: row 0 declares an image far larger"]),
+    ])
+    def test_bad_frames_are_422_naming_camera_and_row(self, client, served, images, fragments):
+        body = {"observations": [[0.0] * STATE] * 2, **({"images": images} if images is not None else {})}
+        assert_problem(ask(client, **body), 422, *fragments)
+
+    def test_frames_for_a_state_only_policy_and_state_for_a_camera_policy(self, client, served):
+        top = {"top": [BLACK_TOP]}
+        body = {"policy": "arm", "observation": [0, 0, 0], "images": top}
+        assert_problem(client.post("/v1/predict", json=body), 422, "unknown camera 'top'",
+                       "this policy takes no cameras")
+        both = {"top": top["top"], "wrist": [BLACK_WRIST]}
+        assert_problem(ask(client, images=both), 422, "observations: this policy takes a state of 3")
+        assert_problem(ask(client, observation=[0, 0, 0], images=both, image_history={"top": [[]]}), 422,
+                       "image_history")
+        assert_problem(client.post("/v1/predict", content=b'{"policy": "cam", "images": {', headers={
+            "Content-Type": "application/json"}), 422, "not valid JSON")
+
+    def test_history_policy_takes_image_history(self, client):
+        policy, _ = register_version(client.app, name="chunky", demos=camera_demos({"top": (16, 16, 3)}),
+                                     config=camera_config(**ACT_HISTORY))
+        obs = RNG.normal(size=(2, STATE)).astype(np.float32)
+        top, past = frames((16, 16, 3), 2), frames((16, 16, 3), 2)[:, None]
+        expected = policy.predict(obs, history=obs[:, None], images={"top": top}, image_history={"top": past})
+        answer = client.post("/v1/predict", json={
+            "policy": "chunky", "observations": obs.tolist(), "history": obs[:, None].tolist(),
+            "images": {"top": [png(f) for f in top]}, "image_history": {"top": [[png(p[0])] for p in past]}})
+        assert answer.status_code == 200, answer.text
+        close(answer.json()["actions"], expected.actions)
+        close(answer.json()["action_chunks"], expected.action_chunks)
