@@ -9,8 +9,9 @@ activation - the keypoint read-out robomimic and Diffusion Policy use for manipu
 
 - ``conv`` (default): three small conv layers; about 10 MFLOP a 64x64 frame, so a CPU
   trains on thousands of frames in minutes.
-- ``resnet18``: torchvision's ResNet-18 up to ``layer3`` (stride 16), BatchNorm replaced by
-  GroupNorm, trained from scratch (no pretrained weights can be fetched here).
+- ``resnet18``: ResNet-18's conv trunk as torchvision builds it (as robomimic's
+  ``ResNet18Conv``), GroupNorm for BatchNorm, trained from scratch (no pretrained weights
+  can be fetched here); for frames of about 84 px and more.
 
 ``random_shift`` is DrQ's augmentation (pad by replicating the border, crop back at a random
 offset), applied by the training loop to uint8 batches.
@@ -68,14 +69,41 @@ def _conv_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
     return layers, 64, 4
 
 
-def _resnet18_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
-    from torchvision.models import resnet18  # only for this encoder: torchvision is heavy to import
+class _BasicBlock(nn.Module):
+    """ResNet's two-conv residual block (He et al. 2016), GroupNorm for BatchNorm."""
 
-    net = resnet18(weights=None, norm_layer=_group_norm)
-    if in_channels != 3:
-        net.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
-    trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3)
-    return trunk, 256, 16
+    def __init__(self, in_channels: int, channels: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, channels, 3, stride=stride, padding=1, bias=False)
+        self.norm1 = _group_norm(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.norm2 = _group_norm(channels)
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or in_channels != channels:
+            projection = nn.Conv2d(in_channels, channels, 1, stride=stride, bias=False)
+            self.shortcut = nn.Sequential(projection, _group_norm(channels))
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = torch.relu(self.norm1(self.conv1(x)))
+        return torch.relu(self.norm2(self.conv2(out)) + self.shortcut(x))
+
+
+def _resnet18_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
+    """ResNet-18's convolutional trunk, layer for layer as torchvision's ``resnet18`` (7x7 stem,
+    max pool, four stages of two basic blocks, 64-512 channels, stride 32; no classifier).
+    Written here because torchvision's wheels do not load beside the CPU build of torch."""
+    stages, channels = [], 64
+    for width, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+        stages += [_BasicBlock(channels, width, stride), _BasicBlock(width, width, 1)]
+        channels = width
+    trunk = nn.Sequential(
+        nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False),
+        _group_norm(64),
+        nn.ReLU(),
+        nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
+        *stages,
+    )
+    return trunk, 512, 32
 
 
 TRUNKS = {"conv": _conv_trunk, "resnet18": _resnet18_trunk}

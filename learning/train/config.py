@@ -90,7 +90,7 @@ class TrainConfig:
     """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout."""
     image_encoder: ImageEncoder = "conv"
     """Per-camera image encoder for datasets with cameras: conv (small conv net + spatial
-    softmax) or resnet18 (torchvision's, trained from scratch); ignored without cameras."""
+    softmax) or resnet18 (ResNet-18's trunk, trained from scratch); ignored without cameras."""
     random_shift: int = 4
     """Camera frames are shifted by up to this many pixels each way per training sample
     (DrQ's random shift, border replicated); 0 turns it off; ignored without cameras."""

@@ -148,3 +148,13 @@ def test_random_shift_moves_frames_within_the_pad():
     assert all(2 <= r <= 6 and 2 <= c <= 6 for r, c in where)
     assert len(set(where)) > 10  # offsets vary per frame
     assert torch.equal(random_shift(frames, 0, torch.Generator()), frames)
+
+
+def test_resnet18_trunk_has_torchvisions_shape():
+    """11,176,512 parameters: torchvision's resnet18 (11,689,512) less its 512x1000 classifier,
+    GroupNorm having BatchNorm's weight and bias per channel; stride 32 to 512 channels."""
+    from learning.models.vision import TRUNKS
+
+    trunk, channels, stride = TRUNKS["resnet18"](3)
+    assert sum(p.numel() for p in trunk.parameters()) == 11_689_512 - 513_000
+    assert trunk(torch.zeros(1, 3, 96, 96)).shape == (1, channels, 96 // stride, 96 // stride)
