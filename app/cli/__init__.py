@@ -13,6 +13,8 @@ cli = typer.Typer(
 )
 for command in (server.migrate, server.api, server.worker, server.up, *client.VERBS):
     cli.command()(command)  # type: ignore[type-var]
+for name, command in client.KEY_VERBS.items():
+    server.keys_cli.command(name)(command)
 cli.add_typer(server.keys_cli, name="keys")
 
 

@@ -24,6 +24,7 @@ from bcserve_client.resources import JobTimeout
 from bcserve_client.types import (
     Alias,
     AliasChange,
+    ApiKey,
     Dataset,
     Env,
     Job,
@@ -34,8 +35,8 @@ from bcserve_client.types import (
 )
 
 __all__ = [
-    "Alias", "AliasChange", "ApiError", "BadRequest", "BcserveError", "Client", "ClientError", "Conflict",
-    "ConnectionFailed", "Dataset", "Env", "Forbidden", "InvalidInput", "Job", "JobTimeout",
+    "Alias", "AliasChange", "ApiError", "ApiKey", "BadRequest", "BcserveError", "Client", "ClientError",
+    "Conflict", "ConnectionFailed", "Dataset", "Env", "Forbidden", "InvalidInput", "Job", "JobTimeout",
     "NotFound", "Page", "PayloadTooLarge", "Policy", "PolicyVersion", "Prediction", "ProgressBar",
     "RateLimited", "RemotePolicy", "ServerError", "ServiceUnavailable", "Unauthorized",
     "UnsupportedMediaType",

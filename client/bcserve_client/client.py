@@ -6,7 +6,7 @@ import os
 
 import httpx
 
-from bcserve_client.resources import Datasets, Envs, Evaluations, Jobs, Policies
+from bcserve_client.resources import Datasets, Envs, Evaluations, Jobs, Keys, Policies
 from bcserve_client.transport import Transport
 
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -37,6 +37,7 @@ class Client:
         self.policies = Policies(self)
         self.evaluations = Evaluations(self)
         self.envs = Envs(self)
+        self.keys = Keys(self)
 
     def ready(self) -> bool:
         """Whether ``/readyz`` says database, broker and artifact store are reachable."""

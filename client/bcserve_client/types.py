@@ -119,6 +119,8 @@ class PolicyVersion:
     ensemble_size: int
     policy_type: str = "mlp"
     """The policy family: mlp, gmm, act or diffusion."""
+    images: dict[str, list[int]] = field(default_factory=dict)
+    """Cameras the policy expects in ``predict``: ``{camera: [H, W, C]}`` ({} for state only)."""
     env_id: str | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
     evaluations: list[dict[str, Any]] = field(default_factory=list)
@@ -144,6 +146,18 @@ class AliasChange:
     previous_version: int | None
     changed_at: datetime
     key_name: str | None = None
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+
+@dataclass
+class ApiKey:
+    """A key stored in the database; ``key`` itself only in the answer that created it."""
+
+    id: int
+    name: str | None
+    role: str
+    created_at: datetime
+    key: str | None = None
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
 

@@ -128,12 +128,12 @@ class TestUp:
             assert client.jobs.list().count == 0
 
     def test_client_verbs(self, up):
-        started = run_cli("collect", "CartPole-v1", "--episodes", "3", "--url", up.url)
+        started = run_cli("collect", "CartPole-v1", "--episodes", "3", "--json", "--url", up.url)
         assert started.returncode == 0, started.stderr
         job = json.loads(started.stdout)
         assert job["kind"] == "collect" and job["status"] == "queued"
 
-        waited = run_cli("wait", job["id"], timeout=90, BCSERVE_URL=up.url)  # URL from the env
+        waited = run_cli("wait", job["id"], "--json", timeout=90, BCSERVE_URL=up.url)  # URL from the env
         assert waited.returncode == 0, f"{waited.stdout}\n{waited.stderr}\n{up.logs()}"
         result = json.loads(waited.stdout)
         assert result["id"] == job["id"] and result["status"] == "succeeded"
@@ -146,7 +146,7 @@ class TestUp:
         listed = run_cli("jobs", "--url", up.url)
         assert listed.returncode == 0, listed.stderr
         (line,) = [ln for ln in listed.stdout.splitlines() if ln.startswith(job["id"])]
-        assert line.split()[1:] == ["collect", "succeeded", "100%"]
+        assert line.split()[1:4] == ["collect", "succeeded", "100%"]
         filtered = run_cli("jobs", "--kind", "train", "--url", up.url)
         assert filtered.returncode == 0 and job["id"] not in filtered.stdout
 
