@@ -6,8 +6,8 @@ import json
 import re
 from typing import Any
 
-from fastapi import APIRouter, Request
-from fastapi.responses import FileResponse
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import FileResponse, Response
 from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -112,7 +112,10 @@ def _create(
 async def upload_dataset(
     request: Request, session: SessionDep, store: StoreDep, settings: SettingsDep
 ) -> Dataset:
-    """Upload demonstrations: multipart ``file`` + ``name``, or a JSON body of episodes."""
+    """Upload demonstrations: multipart ``file`` + ``name``, or a JSON body of episodes.
+
+    The file's format is told from its content: .npz, HDF5 (Minari, robomimic), JSON Lines,
+    or a LeRobotDataset (v3.0, v2.1) as one .tar, .tar.gz or .zip of its root."""
     content_type = request.headers.get("content-type", "")
     limit = settings.max_upload_bytes
     if content_type.startswith("multipart/form-data"):
@@ -125,7 +128,7 @@ async def upload_dataset(
             "multipart/form-data with a 'file' part, or application/json episodes"
         )
     try:
-        demos, fmt = await run_in_threadpool(service.parse_upload, upload)
+        demos, fmt = await run_in_threadpool(service.parse_upload, upload, limit)
         return await run_in_threadpool(_create, request, session, store, upload, demos, fmt)
     finally:
         upload.path.unlink(missing_ok=True)  # moved into the store on success
@@ -152,18 +155,39 @@ def get_dataset(dataset_id: str, session: SessionDep) -> Dataset:
 @router.get(
     "/{dataset_id}/download",
     response_class=FileResponse,
-    responses=binary(*sorted({media for media, _ in service.FORMAT_FILES.values()}), description="Upload"),
+    responses=binary(*service.DOWNLOAD_TYPES, description="Upload"),
 )
 def download_dataset(dataset_id: str, session: SessionDep, store: StoreDep) -> FileResponse:
     """The file exactly as uploaded (JSON bodies come back as JSON Lines)."""
     dataset = service.get_dataset(session, dataset_id)
-    media_type, ext = service.FORMAT_FILES[dataset.format]
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", dataset.name) or dataset.id
     try:
         path = store.local_path(dataset.sha256)
     except ArtifactNotFound:
         raise Unavailable(f"the file of dataset {dataset.id!r} is missing from the artifact store") from None
+    media_type, ext = service.download_type(dataset, path)
     return FileResponse(path, media_type=media_type, filename=f"{safe}.{ext}")
+
+
+@router.get(
+    "/{dataset_id}/frames",
+    response_class=Response,
+    responses={**binary("image/png", description="The frame as PNG"), **problems(404, 422)},
+)
+def dataset_frame(
+    dataset_id: str,
+    session: SessionDep,
+    store: StoreDep,
+    camera: str = Query(description="Camera name (a key of the dataset's images)"),
+    index: int = Query(description="Row (transition) index, 0 to num_transitions - 1"),
+) -> Response:
+    """One camera frame of a stored dataset as PNG."""
+    dataset = service.get_dataset(session, dataset_id)
+    try:
+        png = service.dataset_frame(store, dataset, camera, index)
+    except ArtifactNotFound:
+        raise Unavailable(f"the arrays of dataset {dataset.id!r} are missing from the store") from None
+    return Response(png, media_type="image/png", headers={"Cache-Control": "private, max-age=3600"})
 
 
 @router.delete("/{dataset_id}", response_model=DatasetDeleted)

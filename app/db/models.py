@@ -69,6 +69,9 @@ class Dataset(Base):
     num_episodes: Mapped[int] = mapped_column(Integer)
     num_transitions: Mapped[int] = mapped_column(Integer)
     observation_dim: Mapped[int] = mapped_column(Integer)
+    """The state's size (0 for camera-only data)."""
+    images: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """Camera -> [H, W, C] of its uint8 frames (``images_<cam>`` in the canonical arrays); {} without."""
     action: Mapped[dict[str, Any]] = mapped_column(JSON)
     goal_dims: Mapped[list[Any]] = mapped_column(JSON, default=list)
     episode_return: Mapped[dict[str, Any] | None] = mapped_column(JSON)
@@ -87,6 +90,7 @@ class Dataset(Base):
             num_episodes=description["num_episodes"],
             num_transitions=description["num_transitions"],
             observation_dim=description["observation_dim"],
+            images=description.get("images", {}),
             action=description["action"],
             episode_return=description["episode_return"],
             stats={k: v for k, v in description.items() if k.startswith("episode_length")},

@@ -32,7 +32,10 @@ class DatasetPublic(BaseModel):
     format: str
     num_episodes: int
     num_transitions: int
-    observation_dim: int
+    observation_dim: int = Field(description="The state's size (0 when the observations are cameras only).")
+    images: dict[str, list[int]] = Field(
+        default_factory=dict, description="Camera -> [H, W, C] of its uint8 frames; {} without cameras."
+    )
     action: ActionPublic
     goal_dims: list[int]
     episode_return: ReturnStats | None
@@ -49,9 +52,15 @@ class DatasetsPublic(BaseModel):
 
 
 class EpisodeIn(BaseModel):
-    observations: list[Any]
+    observations: list[Any] | None = Field(
+        default=None, description="One state row per step; may be left out when the episode has images."
+    )
     actions: list[Any] | None = None
     rewards: list[float] | None = None
+    images: dict[str, list[str]] | None = Field(
+        default=None,
+        description="Camera -> one base64 PNG or JPEG frame per step (every episode has the same cameras).",
+    )
 
 
 class DatasetCreate(BaseModel):

@@ -9,12 +9,15 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, Job, PolicyVersion
-from app.errors import InvalidInput, NotFound
+from app.errors import InvalidInput, NotFound, PayloadTooLarge
 from app.services.artifacts import remove_unreferenced
 from app.storage import ArtifactStore
 from learning.data import loading, quality
+from learning.data.archive import ArchiveLimits
 from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.data.errors import DataTooLarge
 from learning.data.formats import DataError
+from learning.data.npz import read_frame
 from learning.envs.compatibility import fit_demonstrations
 
 FORMAT_FILES = {
@@ -22,7 +25,15 @@ FORMAT_FILES = {
     "minari": ("application/x-hdf5", "hdf5"),
     "robomimic": ("application/x-hdf5", "hdf5"),
     "jsonl": ("application/x-ndjson", "jsonl"),
+    "lerobot": ("application/x-tar", "tar"),
 }
+"""Media type and file extension of each format's download (a LeRobot zip or tar.gz: ``download_type``)."""
+DOWNLOAD_TYPES = sorted(
+    {media for media, _ in FORMAT_FILES.values()} | {"application/zip", "application/gzip"}
+)
+"""Every media type a download may have."""
+ARCHIVE_EXPANSION = 4
+"""A LeRobotDataset archive may unpack to this many times the upload limit (BCSERVE_MAX_UPLOAD_MB)."""
 
 
 @dataclass(frozen=True)
@@ -37,13 +48,17 @@ class Upload:
     goal_dims: str | list[int] | None
 
 
-def _invalid(exc: DataError) -> InvalidInput:
-    return InvalidInput(str(exc), errors=[{"loc": [exc.field], "msg": exc.detail}])
+def _invalid(exc: DataError) -> InvalidInput | PayloadTooLarge:
+    kind = PayloadTooLarge if isinstance(exc, DataTooLarge) else InvalidInput
+    return kind(str(exc), errors=[{"loc": [exc.field], "msg": exc.detail}])
 
 
-def parse_upload(upload: Upload) -> tuple[Demonstrations, str]:
+def parse_upload(upload: Upload, max_upload_bytes: int | None = None) -> tuple[Demonstrations, str]:
+    """Read a staged upload of any format; camera frames come back mapped from unlinked
+    staging files, so nothing is left in the temp area whatever happens."""
+    limits = ArchiveLimits(ARCHIVE_EXPANSION * max_upload_bytes) if max_upload_bytes else ArchiveLimits()
     try:
-        return loading.load_demonstrations(upload.path)
+        return loading.load_demonstrations(upload.path, archive_limits=limits)
     except DataError as exc:
         raise _invalid(exc) from None
 
@@ -160,6 +175,35 @@ def load_demonstrations(store: ArtifactStore, dataset: Dataset) -> Demonstration
     """The canonical arrays of a dataset, with the action spec stored at upload."""
     demos, _ = loading.load_demonstrations(store.local_path(dataset.arrays_sha256))
     return replace(demos, action_spec=ActionSpec.from_dict(dataset.action))
+
+
+def download_type(dataset: Dataset, path: Path) -> tuple[str, str]:
+    """(media type, extension) of a dataset's download; a LeRobot archive is told by its bytes."""
+    if dataset.format != "lerobot":
+        return FORMAT_FILES[dataset.format]
+    with path.open("rb") as f:
+        head = f.read(4)
+    if head.startswith(b"PK"):
+        return "application/zip", "zip"
+    if head.startswith(b"\x1f\x8b"):
+        return "application/gzip", "tar.gz"
+    return FORMAT_FILES["lerobot"]
+
+
+def dataset_frame(store: ArtifactStore, dataset: Dataset, camera: str, index: int) -> bytes:
+    """One stored frame as PNG bytes; 404 for an unknown camera, 422 for a row out of range."""
+    from learning.data.frames import encode_png
+
+    if camera not in (dataset.images or {}):
+        cameras = ", ".join(sorted(dataset.images or {})) or "none: it has no cameras"
+        raise NotFound(f"dataset {dataset.id!r} has no camera {camera!r} (cameras: {cameras})")
+    if not 0 <= index < dataset.num_transitions:
+        last = dataset.num_transitions - 1
+        raise InvalidInput(
+            f"index {index} is out of range: dataset {dataset.id!r} has rows 0 to {last}",
+            errors=[{"loc": ["query", "index"], "msg": f"must be 0 to {last}"}],
+        )
+    return encode_png(read_frame(store.local_path(dataset.arrays_sha256), camera, index))
 
 
 def get_dataset(session: Session, dataset_id: str) -> Dataset:

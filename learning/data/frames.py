@@ -23,7 +23,7 @@ from learning.data.errors import DataError, DataTooLarge
 
 MAX_FRAME_PIXELS = 4096 * 4096
 """Largest accepted frame (H x W); refuses decompression bombs before decoding."""
-MAX_FRAMES_BYTES = 256 << 30
+MAX_FRAMES_BYTES = 64 << 30
 """Largest accepted camera (T x H x W x C bytes): what one dataset may put on disk."""
 BLOCK_BYTES = 1 << 22
 """Frame bytes written or copied at a time."""
@@ -45,16 +45,20 @@ class FrameFile:
     Rows may come in any order (``write``) or in order (``append``); ``finish`` checks
     every row arrived and returns a read-only mapped array (the file is unlinked at once,
     so nothing is left behind; the map keeps its data until the array is freed). Use it
-    as a context manager: leaving it without ``finish`` removes the file."""
+    as a context manager: leaving it without ``finish`` removes the file. ``rows`` -1:
+    as many rows as are appended (frames whose count is known only at the end)."""
 
     def __init__(self, directory: str | Path, field: str, shape: tuple[int, int, int, int]) -> None:
         check_frame_size(field, shape[1], shape[2])
         check_frames_bytes(field, shape)
+        self.growing = shape[0] < 0
+        if self.growing:
+            shape = (MAX_FRAMES_BYTES // max(1, shape[1] * shape[2] * shape[3]), *shape[1:])
         self.field, self.shape = field, shape
         self.frame_bytes = shape[1] * shape[2] * shape[3]
         fd, name = tempfile.mkstemp(dir=directory, prefix=".frames-")
         self.fd, self.path = fd, Path(name)
-        self.written = np.zeros(shape[0], bool)
+        self.written = np.zeros(0 if self.growing else shape[0], bool)
         self._appended = 0
         self._pending: list[bytes] = []
         self._pending_start = 0
@@ -76,9 +80,14 @@ class FrameFile:
         """One (H, W, C) uint8 frame for ``row``."""
         if frame.shape != self.shape[1:]:
             raise DataError(self.field, f"row {row}: frame is {frame.shape}, expected {self.shape[1:]}")
-        if not 0 <= row < self.shape[0]:
+        if self.growing:
+            if row >= self.shape[0]:
+                raise DataTooLarge(self.field, f"holds over {MAX_FRAMES_BYTES >> 30} GiB of frames")
+            if row != self._appended:
+                raise ValueError("a growing FrameFile is written by append only")
+        elif not 0 <= row < self.shape[0]:
             raise DataError(self.field, f"has more frames than the {self.shape[0]} rows")
-        if self.written[row]:
+        elif self.written[row]:
             raise DataError(self.field, f"row {row} has two frames")
         if self._pending and row != self._pending_start + len(self._pending):
             self._flush()
@@ -86,13 +95,17 @@ class FrameFile:
             self._pending_start = row
         self._pending.append(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
         self._pending_bytes += self.frame_bytes
-        self.written[row] = True
+        if not self.growing:
+            self.written[row] = True
         if self._pending_bytes >= BLOCK_BYTES:
             self._flush()
 
     def finish(self) -> np.ndarray:
         """The frames as a read-only (rows, H, W, C) uint8 array mapped from the (unlinked) file."""
         self._flush()
+        if self.growing:
+            self.shape = (self._appended, *self.shape[1:])
+            self.written = np.ones(self._appended, bool)
         missing = np.flatnonzero(~self.written)
         if missing.size:
             detail = f"has no frame for row {int(missing[0])} ({missing.size} rows lack one)"
@@ -169,8 +182,10 @@ def decode_image(data: bytes, where: str) -> np.ndarray:
             check_frame_size(where, height, width)
             image = image.convert("L" if image.mode in ("L", "1", "I;16", "I") else "RGB")
             array = np.asarray(image, dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as err:
-        raise DataError(where, f"is not a readable PNG or JPEG image ({err})") from None
+    except UnidentifiedImageError:
+        raise DataError(where, "is not a PNG or JPEG image") from None
+    except (OSError, ValueError, SyntaxError) as err:
+        raise DataError(where, f"is not a readable PNG or JPEG image ({err}); is it truncated?") from None
     return array[:, :, None] if array.ndim == 2 else array
 
 

@@ -1,9 +1,10 @@
 """HDF5 demonstrations in the Minari layout (``episode_N`` groups) or the robomimic layout
-(``data/demo_N`` groups).
+(``data/demo_N`` groups; ``obs/<cam>_image`` uint8 (N, H, W, C) keys are camera ``<cam>``).
 
 HDF5 is read only through hard links to data stored inside the file (no external links,
 external storage or virtual datasets, which could pull in other files on the server).
-Each field is copied episode by episode, in chunks, into one preallocated array.
+Each field is copied episode by episode, in chunks, into one preallocated array; camera
+frames into a staging file next to the upload (``learning.data.frames``).
 """
 
 from __future__ import annotations
@@ -13,14 +14,16 @@ import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
-from learning.data.demonstrations import Demonstrations
+from learning.data.demonstrations import CAMERA_NAME, Demonstrations
 from learning.data.formats import (
+    CHUNK_BYTES,
     DataError,
     build_demonstrations,
     check_finite,
@@ -29,6 +32,10 @@ from learning.data.formats import (
     is_discrete,
     rows_per_chunk,
 )
+from learning.data.frames import FrameFile
+
+IMAGE_SUFFIX = "_image"
+"""robomimic's name ending for camera observations: ``obs/agentview_image`` is camera ``agentview``."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,7 @@ class _Episode:
     name: str
     length: int
     fields: dict[str, list[_Part]]
+    images: dict[str, _Part] = dataclass_field(default_factory=dict)
 
 
 def read_minari(path: str | Path) -> Demonstrations:
@@ -66,7 +74,8 @@ def read_robomimic(path: str | Path) -> Demonstrations:
             [
                 _robomimic_episode(f"data/{name}", _group(data, name, f"data/{name}"))
                 for name in _numbered(data, "demo_")
-            ]
+            ],
+            staging=Path(path).parent,
         )
 
 
@@ -193,26 +202,46 @@ def _minari_episode(name: str, group: h5py.Group) -> _Episode:
 
 
 def _robomimic_episode(name: str, group: h5py.Group) -> _Episode:
-    fields = {"observations": _leaves(group, "obs", f"{name}/obs")}
+    state, images = _split_cameras(_leaves(group, "obs", f"{name}/obs"))
+    fields = {"observations": state}
     if "actions" in group:
         fields["actions"] = _leaves(group, "actions", f"{name}/actions")
     reference = "actions" if "actions" in fields else "observations"
-    steps = _rows(fields[reference])
+    reference_parts = fields[reference] or list(images.values())
+    steps = _rows(reference_parts)
     if steps < 1:
         raise DataError(name, "is empty: it has no steps")
-    for key, field in (
-        ("next_obs", "next_observations"),
-        ("rewards", "rewards"),
-        ("dones", "terminals"),
-    ):
+    for key, target in (("rewards", "rewards"), ("dones", "terminals")):
         if key in group:
-            fields[field] = _leaves(group, key, f"{name}/{key}")
-    for parts in fields.values():
-        _expect_rows(parts, steps, f"{name}/{reference} has {steps}; give one row per step")
-    return _Episode(name, steps, fields)
+            fields[target] = _leaves(group, key, f"{name}/{key}")
+    if "next_obs" in group and state:
+        fields["next_observations"] = _split_cameras(_leaves(group, "next_obs", f"{name}/next_obs"))[0]
+    for parts in [*fields.values(), list(images.values())]:
+        _expect_rows(parts, steps, f"{reference_parts[0].path} has {steps}; give one row per step")
+    return _Episode(name, steps, fields, images)
 
 
-def _hdf5_demonstrations(episodes: list[_Episode]) -> Demonstrations:
+def _split_cameras(parts: list[_Part]) -> tuple[list[_Part], dict[str, _Part]]:
+    """State parts (sorted key order) and camera -> its ``<cam>_image`` uint8 (N, H, W, C) part."""
+    state, images = [], {}
+    for part in parts:
+        key = part.path.rsplit("/", 1)[-1]
+        if not key.endswith(IMAGE_SUFFIX):
+            state.append(part)
+            continue
+        camera = key.removesuffix(IMAGE_SUFFIX)
+        if part.dataset.dtype != np.uint8 or part.dataset.ndim != 4 or part.dataset.shape[3] not in (1, 3):
+            raise DataError(
+                part.path,
+                f"is {part.dataset.dtype} {part.dataset.shape}; frames must be uint8 (N, H, W, C), C 1 or 3",
+            )
+        if not CAMERA_NAME.fullmatch(camera):
+            raise DataError(part.path, f"names camera {camera!r}: 1-64 letters, digits, '_' or '-'")
+        images[camera] = part
+    return state, images
+
+
+def _hdf5_demonstrations(episodes: list[_Episode], staging: Path | None = None) -> Demonstrations:
     if not episodes:
         raise DataError("file", "holds no episodes: the dataset is empty")
     if not all("next_observations" in e.fields for e in episodes):
@@ -229,10 +258,32 @@ def _hdf5_demonstrations(episodes: list[_Episode]) -> Demonstrations:
     if "actions" in arrays and arrays["actions"].dtype == np.int64:
         arrays["actions"] = arrays["actions"][:, 0]
     ids = np.repeat(np.arange(len(episodes), dtype=np.int64), [e.length for e in episodes])
-    return build_demonstrations(**arrays, episode_ids=ids)
+    images = {cam: _gather_frames(episodes, cam, total, staging or Path(".")) for cam in first.images}
+    return build_demonstrations(**arrays, episode_ids=ids, images=images)
+
+
+def _gather_frames(episodes: list[_Episode], camera: str, total: int, staging: Path) -> np.ndarray:
+    """Copy one camera of every episode, in chunks, into a staged (total, H, W, C) array."""
+    shape = episodes[0].images[camera].dataset.shape[1:]
+    with FrameFile(staging, f"obs/{camera}{IMAGE_SUFFIX}", (total, *shape)) as frames:
+        for episode in episodes:
+            part = episode.images[camera]
+            step = max(1, CHUNK_BYTES // math.prod(shape))
+            for start in range(0, episode.length, step):
+                frames.append(part.dataset[start : min(start + step, episode.length)])
+        return frames.finish()
 
 
 def _check_same_layout(episode: _Episode, first: _Episode) -> None:
+    if set(episode.images) != set(first.images):
+        camera = sorted(set(episode.images) ^ set(first.images))[0]
+        has = "has" if camera in episode.images else "lacks"
+        raise DataError(episode.name, f"{has} camera obs/{camera}{IMAGE_SUFFIX} unlike {first.name}")
+    for camera, part in episode.images.items():
+        if part.dataset.shape[1:] != first.images[camera].dataset.shape[1:]:
+            expected = first.images[camera].dataset.shape[1:]
+            detail = f"frames are {part.dataset.shape[1:]} but {first.name}'s are {expected}"
+            raise DataError(part.path, detail + ": a camera keeps one size")
     if set(episode.fields) != set(first.fields):
         key = sorted(set(episode.fields) ^ set(first.fields))[0]
         raise DataError(

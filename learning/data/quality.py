@@ -14,6 +14,7 @@ def describe(demos: Demonstrations) -> dict:
         "num_episodes": demos.num_episodes,
         "num_transitions": demos.num_transitions,
         "observation_dim": demos.observation_dim,
+        "images": {cam: list(shape) for cam, shape in demos.image_shapes.items()},
         "action": demos.action_spec.to_dict(),
         "episode_return": None if returns is None else _summary(returns),
         "episode_length": _summary(demos.episode_lengths()),
@@ -44,7 +45,8 @@ _SIMPLE_CONTROL_MAX_OBS_DIM = 10
 
 
 def warnings(demos: Demonstrations, env_id: str | None = None) -> list[str]:
-    """Advice about the data; never blocks an upload."""
+    """Advice about the data; never blocks an upload. Frames are not examined (the state
+    checks skip a dataset without state)."""
     found = [
         _few_demonstrations(demos, env_id),
         _constant_features(demos),
@@ -84,7 +86,7 @@ def _task_family(env_id: str | None, observation_dim: int) -> tuple[str, int, in
 
 
 def _constant_features(demos: Demonstrations) -> str | None:
-    if demos.num_transitions < 2:
+    if demos.num_transitions < 2 or demos.observation_dim == 0:
         return None
     spread = demos.observations.max(axis=0) - demos.observations.min(axis=0)
     constant = np.flatnonzero(spread == 0)
@@ -98,6 +100,8 @@ def _constant_features(demos: Demonstrations) -> str | None:
 
 
 def _duplicates(demos: Demonstrations) -> str | None:
+    if demos.observation_dim == 0:  # camera-only: equal actions alone are no duplicate
+        return None
     columns = [demos.observations] + ([] if demos.actions is None else [demos.actions])
     hashes = np.sort(_row_hashes(columns))  # sorting beats np.unique's hash table here
     repeats = int(np.count_nonzero(hashes[1:] == hashes[:-1]))
