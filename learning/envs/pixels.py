@@ -124,6 +124,7 @@ class _Rig:
     """A renderer on a restyled copy of one task's model, with its cameras and frame buffer."""
 
     def __init__(self, task: PixelTask, model: mujoco.MjModel) -> None:
+        _check_headless()
         sizes = {(c.height, c.width) for c in task.cameras.values()}
         if len(sizes) != 1:
             raise ValueError(f"{task.env_id}: the cameras of one env share one frame size")
@@ -149,6 +150,18 @@ class _Rig:
             blocks = big.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 3).sum(axis=(1, 3), dtype=np.uint16)
             frames[name] = ((blocks + SUPERSAMPLE**2 // 2) // SUPERSAMPLE**2).astype(np.uint8)
         return frames
+
+
+def _check_headless() -> None:
+    """RuntimeError, instead of GLFW aborting the process, where MuJoCo picked a windowed GL."""
+    from mujoco.rendering.classic import gl_context
+
+    backend = getattr(getattr(gl_context, "GLContext", None), "__module__", "none")
+    if backend == "mujoco.glfw" and not os.environ.get("DISPLAY"):
+        raise RuntimeError(
+            "pixel envs render headless: MuJoCo was imported with MUJOCO_GL unset before "
+            "learning.envs set it; set MUJOCO_GL=egl (or osmesa) or import learning.envs first"
+        )
 
 
 _rigs = threading.local()

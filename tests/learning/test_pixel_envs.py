@@ -1,0 +1,215 @@
+"""Pixel environments: spaces, frames, determinism, experts on the privileged state, and
+collect / evaluate / DAgger with frames (a few short episodes: a frame costs ~1-3 ms)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from learning.data.demonstrations import Demonstrations
+from learning.data.errors import DataError
+from learning.envs.chunk_execution import ChunkExecutor, Execution
+from learning.envs.compatibility import fit_demonstrations
+from learning.envs.experts import get_expert, has_expert
+from learning.envs.interactive import aggregate
+from learning.envs.observed import Observed
+from learning.envs.pixels import PIXEL_TASKS, PRIVILEGED
+from learning.envs.registry import describe_env, make_env, supported_env_ids
+from learning.envs.rollout import collect, evaluate
+
+REACHER = "bcserve/ReacherPixels-v0"
+PENDULUM = "bcserve/InvertedPendulumPixels-v0"
+SHAPES = {REACHER: ("top", 6, 10), PENDULUM: ("side", 0, 4)}
+"""env -> (camera, state dim, privileged dim)."""
+
+
+@pytest.fixture(scope="module")
+def reacher_demos() -> Demonstrations:
+    return collect(get_expert(REACHER), REACHER, episodes=3, seed=0, max_steps=20, num_envs=2)
+
+
+@pytest.mark.parametrize("env_id", [REACHER, PENDULUM])
+class TestSpaces:
+    def test_supported_and_described_with_cameras(self, env_id):
+        cam, state_dim, _ = SHAPES[env_id]
+        assert env_id in supported_env_ids()
+        d = describe_env(env_id)
+        assert d["images"] == {cam: [64, 64, 3]}
+        assert d["observation"]["dim"] == state_dim
+        assert d["has_expert"] is True and has_expert(env_id)
+        assert d["max_episode_steps"] == describe_env(PIXEL_TASKS[env_id].base_id)["max_episode_steps"]
+
+    def test_observation_is_state_and_frames_and_info_has_the_full_observation(self, env_id):
+        cam, state_dim, full_dim = SHAPES[env_id]
+        env = make_env(env_id)
+        try:
+            obs, info = env.reset(seed=1)
+            assert env.observation_space.contains(obs)
+            assert obs["state"].shape == (state_dim,) and obs["state"].dtype == np.float32
+            assert obs["images"][cam].shape == (64, 64, 3) and obs["images"][cam].dtype == np.uint8
+            full = info[PRIVILEGED]
+            assert full.shape == (full_dim,)
+            state_part = full[list(PIXEL_TASKS[env_id].state_indices)].astype(np.float32)
+            np.testing.assert_array_equal(obs["state"], state_part)
+            obs, _, _, _, info = env.step(env.action_space.sample())
+            assert env.observation_space.contains(obs) and info[PRIVILEGED].shape == (full_dim,)
+        finally:
+            env.close()
+
+    def test_same_seed_same_frames_other_seed_other_frames(self, env_id):
+        cam = SHAPES[env_id][0]
+
+        def frames(seed: int) -> np.ndarray:
+            env = make_env(env_id)
+            try:
+                obs, _ = env.reset(seed=seed)
+                out = [obs["images"][cam]]
+                for _ in range(3):
+                    obs, *_ = env.step(np.full(env.action_space.shape, 0.5, dtype=np.float32))
+                    out.append(obs["images"][cam])
+                return np.stack(out)
+            finally:
+                env.close()
+
+        a = frames(3)
+        np.testing.assert_array_equal(a, frames(3))
+        assert not np.array_equal(a, frames(4))
+        assert not np.array_equal(a[0], a[-1])  # the scene moves
+
+
+def _reacher_frame_with_target(env, xy: tuple[float, float]) -> np.ndarray:
+    """The top frame with the arm where it is and the target moved to ``xy``."""
+    base = env.unwrapped
+    qpos = base.data.qpos.copy()
+    qpos[2:4] = xy
+    base.set_state(qpos, base.data.qvel.copy())  # runs mj_forward
+    return env.get_wrapper_attr("render_frames")()["top"]
+
+
+class TestReacherPicture:
+    def test_the_target_is_drawn_where_it_is_and_only_it_changes(self):
+        env = make_env(REACHER)
+        try:
+            env.reset(seed=0)
+            a = _reacher_frame_with_target(env, (0.12, 0.12))
+            b = _reacher_frame_with_target(env, (-0.12, -0.12))
+        finally:
+            env.close()
+
+        def red(frame: np.ndarray) -> np.ndarray:  # (k, 2) rows, cols of the target's pixels
+            f = frame.astype(int)
+            return np.argwhere((f[..., 0] > 180) & (f[..., 1] < 90) & (f[..., 2] < 90))
+
+        # x to the right, y up; ~97 px a metre from the centre (the arena's +-0.33 m in 64 px)
+        for frame, (x, y) in ((a, (0.12, 0.12)), (b, (-0.12, -0.12))):
+            pixels = red(frame)
+            assert len(pixels) >= 6  # a clear blob of pure red, not a speck
+            row, col = pixels.mean(axis=0)
+            assert col == pytest.approx(31.5 + 97 * x, abs=2.0)
+            assert row == pytest.approx(31.5 - 97 * y, abs=2.0)
+        changed = np.argwhere(np.any(a != b, axis=-1))  # (k, 2) pixels that differ
+        near = [np.abs(changed - red(f).mean(axis=0)).max(axis=1) <= 4 for f in (a, b)]
+        assert len(changed) and np.all(near[0] | near[1])  # only around the two target spots
+
+    def test_the_whole_arena_is_in_view(self):
+        env = make_env(REACHER)
+        try:
+            frame = env.reset(seed=0)[0]["images"]["top"].astype(int)
+        finally:
+            env.close()
+        wall = (frame[..., 0] > 150) & (frame[..., 1] < 150) & (frame[..., 2] > 80)  # pink walls
+        rows = np.flatnonzero(wall.sum(axis=1) > 40)  # rows that a wall crosses from side to side
+        cols = np.flatnonzero(wall.sum(axis=0) > 40)
+        assert rows.min() < 5 and rows.max() > 58 and cols.min() < 5 and cols.max() > 58
+        assert not wall[6:58, 6:58].sum(axis=1).max() > 10  # inside: no wall, the arena
+
+
+class TestExperts:
+    def test_reacher_expert_succeeds_from_the_privileged_state_as_on_reacher(self):
+        pixels = evaluate(get_expert(REACHER), REACHER, episodes=4, seed=0, num_envs=4)
+        state = evaluate(get_expert("Reacher-v5"), "Reacher-v5", episodes=4, seed=0, num_envs=4)
+        assert pixels.success_rate is not None and pixels.success_rate >= 0.75
+        assert pixels.returns == state.returns  # same seeds, same physics, same expert
+
+    def test_pendulum_expert_balances(self):
+        result = evaluate(get_expert(PENDULUM), PENDULUM, episodes=2, seed=0, max_steps=100, num_envs=2)
+        assert result.lengths == [100, 100] and result.success_rate == 1.0
+
+    def test_expert_acts_on_the_privileged_observation(self):
+        expert = get_expert(REACHER)
+        assert expert.env_id == REACHER
+        full = np.random.default_rng(0).uniform(-1, 1, (5, 10)).astype(np.float32)
+        seen = Observed(full[:, [0, 1, 2, 3, 6, 7]], np.arange(5), privileged=full)
+        np.testing.assert_array_equal(expert.act_observed(seen), get_expert("Reacher-v5").act(full))
+
+
+class TestCollect:
+    def test_frames_align_with_the_rows(self, reacher_demos):
+        demos = reacher_demos
+        assert demos.observations.shape == (60, 6) and demos.actions.shape == (60, 2)
+        assert demos.image_shapes == {"top": (64, 64, 3)}
+        assert demos.images["top"].shape == (60, 64, 64, 3) and demos.images["top"].dtype == np.uint8
+        env = make_env(REACHER)
+        try:
+            obs, _ = env.reset(seed=1)  # episode 1 starts at row 20 with seed 0 + 1
+        finally:
+            env.close()
+        np.testing.assert_array_equal(demos.images["top"][20], obs["images"]["top"])
+        np.testing.assert_array_equal(demos.observations[20], obs["state"])
+
+    def test_pendulum_has_no_state(self):
+        demos = collect(get_expert(PENDULUM), PENDULUM, episodes=1, seed=0, max_steps=5)
+        assert demos.observations.shape == (5, 0) and demos.images["side"].shape == (5, 64, 64, 3)
+
+    def test_fits_its_env_and_no_other(self, reacher_demos):
+        assert fit_demonstrations(reacher_demos, REACHER).dim == 2
+        with pytest.raises(DataError, match="observations: have 6 dims"):
+            fit_demonstrations(reacher_demos, "Reacher-v5")
+        stateless = dataclasses.replace(reacher_demos, images={})
+        with pytest.raises(DataError, match=r"images: .*camera 'top'"):
+            fit_demonstrations(stateless, REACHER)
+        side = dataclasses.replace(reacher_demos, images={"side": reacher_demos.images["top"]})
+        with pytest.raises(DataError, match=r"images_side: .*no camera 'side'"):
+            fit_demonstrations(side, REACHER)
+
+    def test_aggregate_keeps_frames(self, reacher_demos):
+        both = aggregate(reacher_demos, reacher_demos)
+        assert both.images["top"].shape == (120, 64, 64, 3) and both.num_episodes == 6
+        np.testing.assert_array_equal(both.images["top"][60:], reacher_demos.images["top"])
+
+
+class _FrameReader:
+    """Acts on frames only: pushes toward the frame's brightest column (records what it saw)."""
+
+    def __init__(self) -> None:
+        self.seen: list[tuple[tuple, tuple]] = []
+
+    def act_observed(self, observed: Observed) -> np.ndarray:
+        frames = observed.images["side"]  # (n, 64, 64, 3)
+        self.seen.append((observed.observations.shape, frames.shape))
+        column = frames.astype(np.float32).sum(axis=(1, 3)).argmax(axis=1)  # (n,)
+        return ((column - 31.5) / 32.0)[:, None].astype(np.float32)
+
+
+class TestPoliciesSeeFrames:
+    def test_evaluate_passes_every_running_envs_frames(self):
+        reader = _FrameReader()
+        result = evaluate(reader, PENDULUM, episodes=3, seed=0, max_steps=10, num_envs=2)
+        assert len(result.returns) == 3
+        assert reader.seen[0] == ((2, 0), (2, 64, 64, 3))
+        assert all(state[0] == frames[0] for state, frames in reader.seen)
+
+    def test_chunk_executor_keeps_a_frame_history_padded_with_the_first(self):
+        calls = []
+
+        def chunks(observations, history, images, image_history):
+            calls.append((images["side"].copy(), image_history["side"].copy()))
+            return np.zeros((len(observations), 1, 1), dtype=np.float32)
+
+        executor = ChunkExecutor(chunks, chunk_size=1, history=2, execution=Execution())
+        evaluate(executor, PENDULUM, episodes=1, seed=0, max_steps=4, num_envs=1)
+        (first, past0), (second, past1), (_, past2) = calls[:3]
+        assert past0.shape == (1, 2, 64, 64, 3)
+        np.testing.assert_array_equal(past0[0, 0], first[0])  # before the start: the first frame
+        np.testing.assert_array_equal(past1[0], np.stack([first[0], first[0]]))
+        np.testing.assert_array_equal(past2[0], np.stack([first[0], second[0]]))
