@@ -13,6 +13,7 @@ from urllib.parse import quote
 import numpy as np
 
 from bcserve_client.errors import BcserveError
+from bcserve_client.frames import encode_frames
 from bcserve_client.progress import ProgressBar
 from bcserve_client.types import (
     Alias,
@@ -250,27 +251,42 @@ class Policies(_Resource):
     def predict(
         self,
         name: str,
-        observations: Any,
+        observations: Any = None,
         *,
         version: Version = None,
         goals: Any = None,
         history: Any = None,
+        images: dict[str, Any] | None = None,
+        image_history: dict[str, Any] | None = None,
         seed: int | None = None,
         return_uncertainty: bool | None = None,
     ) -> Prediction:
         """Actions for a batch (B, obs_dim) of observations, or one (obs_dim,) observation.
 
+        Camera policies take ``images`` ``{camera: (B, H, W, C) uint8}`` ((H, W, C) with one
+        observation), sent as PNG, and ``observations`` may be None when they have no state;
+        ``image_history`` ``{camera: (B, T, H, W, C)}`` (oldest first) goes with ``history``.
         ``history`` (B, H, obs_dim) and ``seed`` go to the families that use them. Retried like a
         read: a prediction has no side effect.
         """
-        obs = np.asarray(observations, dtype=np.float32)
-        single = obs.ndim == 1
-        body: dict[str, Any] = {"policy": name, ("observation" if single else "observations"): obs.tolist()}
+        body: dict[str, Any] = {"policy": name}
+        single = False
+        if observations is not None:
+            obs = np.asarray(observations, dtype=np.float32)
+            single = obs.ndim == 1
+            body["observation" if single else "observations"] = obs.tolist()
+        elif images is None:
+            raise ValueError("pass observations and/or images")
         if goals is not None:
             body["goal" if single else "goals"] = np.asarray(goals, dtype=np.float32).tolist()
         extra = _drop_none(version=version, seed=seed, return_uncertainty=return_uncertainty)
         if history is not None:
             extra["history"] = np.asarray(history, dtype=np.float32).tolist()
+        if images is not None:
+            extra["images"] = {c: encode_frames(_rows(f, single), f"images.{c}") for c, f in images.items()}
+        if image_history is not None:
+            extra["image_history"] = {c: encode_frames(_rows(f, single), f"image_history.{c}", history=True)
+                                      for c, f in image_history.items()}
         answer = self.http.json("POST", "/v1/predict", json={**body, **extra}, idempotent=True)
         return Prediction.from_json(answer)
 
@@ -301,6 +317,12 @@ class Keys(_Resource):
 
     def revoke(self, key_id: int) -> None:
         self.http.request("DELETE", f"/v1/keys/{_seg(key_id)}")
+
+
+def _rows(frames: Any, single: bool) -> np.ndarray:
+    """Frames with their row axis: one observation's may come without it."""
+    array = np.asarray(frames)
+    return array[None] if single else array
 
 
 def _jsonable(value: Any) -> Any:

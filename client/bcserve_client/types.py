@@ -119,6 +119,8 @@ class PolicyVersion:
     ensemble_size: int
     policy_type: str = "mlp"
     """The policy family: mlp, gmm, act or diffusion."""
+    images: dict[str, list[int]] = field(default_factory=dict)
+    """Cameras the policy expects in ``predict``: ``{camera: [H, W, C]}`` ({} for state only)."""
     env_id: str | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
     evaluations: list[dict[str, Any]] = field(default_factory=list)
