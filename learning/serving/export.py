@@ -7,7 +7,9 @@ import io
 import warnings
 from collections.abc import Iterator
 
+import onnx
 import torch
+from onnx import numpy_helper
 from torch import Tensor, nn
 
 from learning.models.base import PolicyModel
@@ -17,47 +19,62 @@ OPSET = 17
 
 
 class _Served(nn.Module):
-    """observations [, goals] [, history] -> the named outputs of the model's ``serve``, as a tuple."""
+    """The named inputs, in ``input_names`` order -> the named outputs of the model's ``serve``."""
 
-    def __init__(self, model: PolicyModel, goal_conditioned: bool) -> None:
+    def __init__(self, model: PolicyModel, input_names: list[str]) -> None:
         super().__init__()
         self.model = model
-        self.goal_conditioned = goal_conditioned
+        self.input_names = input_names
         self.names: list[str] = []
 
-    def outputs(self, observations: Tensor, *extra: Tensor) -> dict[str, Tensor]:
-        goals = extra[0] if self.goal_conditioned else None
-        history = extra[-1] if self.model.history else None
-        return self.model.serve(observations, goals, history)
+    def outputs(self, *inputs: Tensor) -> dict[str, Tensor]:
+        named = dict(zip(self.input_names, inputs, strict=True))
+        images = {n.partition(".")[2]: t for n, t in named.items() if n.startswith("images.")}
+        past = {n.partition(".")[2]: t for n, t in named.items() if n.startswith("image_history.")}
+        return self.model.serve(named["observations"], named.get("goals"), named.get("history"), None,
+                                images or None, past or None)
 
-    def forward(self, observations: Tensor, *extra: Tensor) -> tuple[Tensor, ...]:
-        out = self.outputs(observations, *extra)
+    def forward(self, *inputs: Tensor) -> tuple[Tensor, ...]:
+        out = self.outputs(*inputs)
         return tuple(out[name] for name in self.names)
+
+
+def _example_inputs(policy: Policy) -> dict[str, Tensor]:
+    """One example of each input the exported graph takes (batch 2), by name."""
+    spec, steps = policy.spec, policy.model.history
+    inputs = {"observations": torch.zeros(2, spec.observation_dim)}
+    if policy.goal_conditioned:
+        inputs["goals"] = torch.zeros(2, len(spec.goal_dims))
+    if steps:
+        inputs["history"] = torch.zeros(2, steps, spec.observation_dim)
+    for camera, shape in sorted(spec.images.items()):
+        inputs[f"images.{camera}"] = torch.zeros(2, *shape, dtype=torch.uint8)
+    if steps:
+        for camera, shape in sorted(spec.images.items()):
+            inputs[f"image_history.{camera}"] = torch.zeros(2, steps, *shape, dtype=torch.uint8)
+    return inputs
 
 
 def to_onnx(policy: Policy) -> bytes:
     """ONNX model bytes with the same outputs as ``Policy.predict``.
 
-    Inputs: ``observations`` (batch, obs_dim) float32, for a goal-conditioned policy
-    ``goals`` (batch, goal_dim), and for one that takes a history ``history`` (batch, H,
-    obs_dim). Outputs: those of its ``serve``: ``actions`` and ``std`` (continuous), or
-    ``actions`` (int64), ``probabilities``, ``entropy``, ``agreement`` (discrete); plus
-    ``mode_weights`` (``gmm``) and ``action_chunks`` (``act``). The batch axis is dynamic.
-    Normalisation, the observation mask, every ensemble member and the ensemble reduction
-    are inside the graph. ``diffusion`` (a sampling loop) raises ValueError: safetensors only.
+    Inputs: ``observations`` (batch, obs_dim) float32 (obs_dim may be 0 for a camera policy),
+    for a goal-conditioned policy ``goals`` (batch, goal_dim), for one that takes a history
+    ``history`` (batch, H, obs_dim); for each camera ``images.<cam>`` (batch, height, width,
+    channels) uint8 and, with a history, ``image_history.<cam>`` (batch, H, height, width,
+    channels) uint8, oldest first. Outputs: those of its ``serve``: ``actions`` and ``std``
+    (continuous), or ``actions`` (int64), ``probabilities``, ``entropy``, ``agreement``
+    (discrete); plus ``mode_weights`` (``gmm``) and ``action_chunks`` (``act``). The batch axis
+    is dynamic. Normalisation, the observation mask, the image encoders, every ensemble member
+    and the ensemble reduction are inside the graph. ``diffusion`` (a sampling loop) raises
+    ValueError: safetensors only.
     """
     if not policy.model.exports_onnx:
         raise ValueError(f"format: {policy.spec.policy_type} policies are offered as safetensors only")
-    obs = torch.zeros(2, policy.spec.observation_dim)
-    inputs: tuple[Tensor, ...] = (obs,)
-    input_names = ["observations"]
-    if policy.goal_conditioned:
-        inputs += (torch.zeros(2, len(policy.spec.goal_dims)),)
-        input_names.append("goals")
-    if policy.model.history:
-        inputs += (torch.zeros(2, policy.model.history, policy.spec.observation_dim),)
-        input_names.append("history")
-    served = _Served(policy.model, policy.goal_conditioned).eval()
+    named = _example_inputs(policy)
+    input_names = list(named)
+    inputs = tuple(named.values())
+    served = _Served(policy.model, input_names).eval()
     with torch.no_grad():
         served.names = list(served.outputs(*inputs))
     dynamic = {name: {0: "batch"} for name in input_names + served.names}
@@ -80,7 +97,29 @@ def to_onnx(policy: Policy) -> bytes:
             dynamic_axes=dynamic,
             opset_version=OPSET,
         )
-    return buffer.getvalue()
+    state = {f"model.{name}": tensor for name, tensor in served.model.state_dict().items()}
+    return _untie_empty_initializers(buffer.getvalue(), state)
+
+
+def _untie_empty_initializers(model_bytes: bytes, state: dict[str, Tensor]) -> bytes:
+    """Give back their own initializers to the empty buffers the exporter tied together.
+
+    Its initializer de-duplication compares values only, so a policy without state (its empty
+    float ``input_mean``/``input_std`` and empty int64 ``observation_index``) comes out with
+    ``input_mean = Identity(observation_index)``: an int64 tensor where a float is expected,
+    which onnxruntime refuses. Each such Identity becomes an initializer of the buffer itself.
+    """
+    model = onnx.load_from_string(model_bytes)
+    graph = model.graph
+    initializers = {i.name: i for i in graph.initializer}
+    tied = [n for n in graph.node if n.op_type == "Identity" and n.input[0] in initializers
+            and n.output[0] in state and state[n.output[0]].numel() == 0]
+    if not tied:
+        return model_bytes
+    for node in tied:
+        graph.node.remove(node)
+        graph.initializer.append(numpy_helper.from_array(state[node.output[0]].numpy(), name=node.output[0]))
+    return model.SerializeToString()
 
 
 @contextlib.contextmanager
