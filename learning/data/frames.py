@@ -180,8 +180,8 @@ def decode_image(data: bytes, where: str) -> np.ndarray:
         with Image.open(io.BytesIO(data), formats=("PNG", "JPEG")) as image:
             width, height = image.size
             check_frame_size(where, height, width)
-            image = image.convert("L" if image.mode in ("L", "1", "I;16", "I") else "RGB")
-            array = np.asarray(image, dtype=np.uint8)
+            converted = image.convert("L" if image.mode in ("L", "1", "I;16", "I") else "RGB")
+            array = np.asarray(converted, dtype=np.uint8)
     except UnidentifiedImageError:
         raise DataError(where, "is not a PNG or JPEG image") from None
     except (OSError, ValueError, SyntaxError) as err:

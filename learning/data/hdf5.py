@@ -264,8 +264,9 @@ def _hdf5_demonstrations(episodes: list[_Episode], staging: Path | None = None) 
 
 def _gather_frames(episodes: list[_Episode], camera: str, total: int, staging: Path) -> np.ndarray:
     """Copy one camera of every episode, in chunks, into a staged (total, H, W, C) array."""
-    shape = episodes[0].images[camera].dataset.shape[1:]
-    with FrameFile(staging, f"obs/{camera}{IMAGE_SUFFIX}", (total, *shape)) as frames:
+    height, width, channels = episodes[0].images[camera].dataset.shape[1:]
+    shape = (height, width, channels)
+    with FrameFile(staging, f"obs/{camera}{IMAGE_SUFFIX}", (total, height, width, channels)) as frames:
         for episode in episodes:
             part = episode.images[camera]
             step = max(1, CHUNK_BYTES // math.prod(shape))

@@ -140,7 +140,7 @@ def _json_episode(label: str, episode: Any) -> dict[str, np.ndarray]:
         raise DataError(label, f"observations {shape}; expected a non-empty list of rows")
     try:  # per-episode checks name the line; the concatenation is checked again later
         if obs.shape[1] or not images:
-            build_demonstrations(**arrays)
+            build_demonstrations(**arrays)  # type: ignore[arg-type]
     except DataError as err:
         raise DataError(label, f"{err.field} {err.detail}") from None
     return arrays

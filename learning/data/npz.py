@@ -171,7 +171,7 @@ def _write_npy(out: IO[bytes], array: np.ndarray) -> None:
         out.write(array.tobytes())
         return
     for block in row_blocks(array):
-        out.write(memoryview(block).cast("B"))
+        out.write(memoryview(block.reshape(-1).view(np.uint8)))  # type: ignore[arg-type]
 
 
 def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo, key: str) -> np.ndarray:
