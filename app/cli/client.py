@@ -35,6 +35,7 @@ from app.cli.tables import (
     space_text,
     text,
     when,
+    when_iso,
 )
 
 # --- jobs ---------------------------------------------------------------------------------
@@ -259,7 +260,7 @@ def _show_dataset(d: dict[str, Any]) -> None:
                 ),
                 ("size", f"{d.get('size_bytes', 0):,} bytes"),
                 ("sha256", d.get("sha256")),
-                ("created", d.get("created_at")),
+                ("created", when_iso(d.get("created_at"))),
             ]
         )
     )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 import os
 from pathlib import Path
 from typing import Annotated, Any
@@ -125,7 +124,10 @@ def version(
             ]
         )
     )
-    config = [(k, compact(v)) for k, v in sorted(found.config.items())]
+    config = [
+        (k, compact(v) if v is None or isinstance(v, list | dict) else text(v))
+        for k, v in sorted(found.config.items())
+    ]
     typer.echo("\nconfig\n" + indent(fields(config)) if config else "\nconfig  defaults")
     metrics = fields([(k, metric_text(v)) for k, v in sorted(found.metrics.items())])
     if metrics:
@@ -274,7 +276,7 @@ def predict(
             version=version_arg(version),
             goals=goals,
             seed=seed,
-            **({"images": frames} if frames else {}),
+            images=frames or None,
         )
     if as_json:
         print_json(answer.raw)
@@ -302,10 +304,11 @@ def _prediction(body: dict[str, Any]) -> str:
     return f"{which}\n{table(headers, rows)}"
 
 
-def read_images(specs: list[str]) -> dict[str, list[str]]:
-    """``["top=a.png", "top=b.png", "wrist=c.jpg"]`` -> ``{"top": [b64(a), b64(b)], "wrist": [...]}``:
-    a camera given more than once gets one frame per row, in order."""
-    frames: dict[str, list[str]] = {}
+def read_images(specs: list[str]) -> dict[str, list[bytes]]:
+    """``["top=a.png", "top=b.png", "wrist=c.jpg"]`` -> ``{"top": [a's bytes, b's], "wrist": [c's]}``
+    (the client sends each file as it is, base64): a camera given more than once gets one frame
+    per row, in order."""
+    frames: dict[str, list[bytes]] = {}
     for spec in specs:
         camera, sep, file = spec.partition("=")
         if not sep or not camera or not file:
@@ -317,5 +320,5 @@ def read_images(specs: list[str]) -> dict[str, list[str]]:
             fail(f"--image {spec!r}: cannot read {path}: {exc.strerror or exc}", 2)
         if not data.startswith((b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")):
             fail(f"--image {spec!r}: {path} is not a PNG or JPEG file", 2)
-        frames.setdefault(camera, []).append(base64.b64encode(data).decode("ascii"))
+        frames.setdefault(camera, []).append(data)
     return frames

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import builtins
 import os
 import time
@@ -264,7 +265,8 @@ class Policies(_Resource):
         """Actions for a batch (B, obs_dim) of observations, or one (obs_dim,) observation.
 
         Camera policies take ``images`` ``{camera: (B, H, W, C) uint8}`` ((H, W, C) with one
-        observation), sent as PNG, and ``observations`` may be None when they have no state;
+        observation), sent as PNG, or a list of encoded PNG/JPEG files (``bytes``, one per row),
+        sent as they are; ``observations`` may be None when they have no state;
         ``image_history`` ``{camera: (B, T, H, W, C)}`` (oldest first) goes with ``history``.
         ``history`` (B, H, obs_dim) and ``seed`` go to the families that use them. Retried like a
         read: a prediction has no side effect.
@@ -283,7 +285,7 @@ class Policies(_Resource):
         if history is not None:
             extra["history"] = np.asarray(history, dtype=np.float32).tolist()
         if images is not None:
-            extra["images"] = {c: encode_frames(_rows(f, single), f"images.{c}") for c, f in images.items()}
+            extra["images"] = {c: _frames(f, single, f"images.{c}") for c, f in images.items()}
         if image_history is not None:
             extra["image_history"] = {c: encode_frames(_rows(f, single), f"image_history.{c}", history=True)
                                       for c, f in image_history.items()}
@@ -317,6 +319,13 @@ class Keys(_Resource):
 
     def revoke(self, key_id: int) -> None:
         self.http.request("DELETE", f"/v1/keys/{_seg(key_id)}")
+
+
+def _frames(frames: Any, single: bool, where: str) -> list[Any]:
+    """One base64 frame per row: encoded PNG or JPEG files (a list of bytes) as they are, arrays as PNG."""
+    if isinstance(frames, list | tuple) and frames and all(isinstance(f, bytes) for f in frames):
+        return [base64.b64encode(f).decode("ascii") for f in frames]
+    return encode_frames(_rows(frames, single), where)
 
 
 def _rows(frames: Any, single: bool) -> np.ndarray:

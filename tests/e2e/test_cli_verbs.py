@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from tests.conftest import make_database
@@ -308,6 +309,53 @@ class TestErrors:
         )
         assert bad_json.startswith("bcserve: --config is not valid JSON")
         assert one_line_error(world.cli("predict", POLICY), 2) == "bcserve: give --obs and/or --image"
+
+
+def test_camera_policy_upload_train_and_predict_with_image_files(world, tmp_path):
+    """``upload`` of an .npz with a camera, a one-epoch camera policy, ``predict --image``."""
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(60, 8, 8, 3), dtype=np.uint8)
+    observations = rng.normal(size=(60, 2)).astype(np.float32)
+    np.savez(
+        tmp_path / "cams.npz",
+        observations=observations,
+        actions=(observations[:, 0] > 0).astype(np.int64),
+        episode_ids=np.repeat(np.arange(6), 10),
+        images_top=frames,
+    )
+    uploaded = world.cli("upload", str(tmp_path / "cams.npz"), "--name", "cams", "--json")
+    assert uploaded.returncode == 0, uploaded.stderr
+    dataset = json.loads(uploaded.stdout)
+    assert dataset == world.api(f"/v1/datasets/{dataset['id']}") and dataset["images"] == {"top": [8, 8, 3]}
+    assert re.search(r"^cameras +top 8x8x3$", world.cli("dataset", dataset["id"]).stdout, re.M)
+    config = json.dumps({"epochs": 1, "hidden_dims": [8]})
+    trained = world.cli("train", dataset["id"], "--policy", "cli-cams", "--config", config, "--wait")
+    assert trained.returncode == 0, f"{trained.stderr}\n{world.service.logs()}"
+    assert re.search(r"^cameras +top 8x8x3$", world.cli("version", "cli-cams@1").stdout, re.M)
+
+    Image.fromarray(frames[0]).save(tmp_path / "f0.png")
+    Image.fromarray(frames[1]).save(tmp_path / "f1.jpg", quality=95)
+    one = world.cli("predict", "cli-cams", "--obs", "[0.5, 1.0]", "--image", f"top={tmp_path / 'f0.png'}")
+    assert re.fullmatch(r"cli-cams@1: action [01]\n", one.stdout), one.stderr
+    two = world.cli(
+        "predict",
+        "cli-cams",
+        "--obs",
+        json.dumps(observations[:2].tolist()),
+        "--json",
+        "--image",
+        f"top={tmp_path / 'f0.png'}",
+        "--image",
+        f"top={tmp_path / 'f1.jpg'}",
+    )
+    assert two.returncode == 0, two.stderr
+    with world.service.client() as client:  # the same frames sent as arrays by the client
+        same = client.policies.predict("cli-cams", observations[:2], images={"top": frames[:2]})
+    assert json.loads(two.stdout)["actions"][0] == same.actions.tolist()[0]  # the PNG is lossless
+    missing = one_line_error(world.cli("predict", "cli-cams", "--obs", "[0.5, 1.0]"))
+    assert missing == "bcserve: 422 Invalid input: images: missing camera 'top' (expected: top)"
 
 
 def test_keys_list_and_revoke(world):
