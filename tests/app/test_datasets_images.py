@@ -82,6 +82,29 @@ class TestLeRobotUpload:
         assert_problem(r, 404, "no cameras")
 
 
+class TestPixelEnvCompatibility:
+    def test_fits_reacher_pixels(self, client, tmp_path):
+        path, _ = lerobot_archive(tmp_path, codec="libx264", episodes=2, length=5)
+        body = upload(client, path.read_bytes(), env_id="bcserve/ReacherPixels-v0").json()
+        assert body["env_id"] == "bcserve/ReacherPixels-v0" and body["images"] == {"top": [64, 64, 3]}
+        assert body["action"]["low"] == [-1.0, -1.0]  # the env's box
+
+    def test_fits_inverted_pendulum_pixels_without_state(self, client, tmp_path):
+        path, _ = lerobot_archive(tmp_path, codec="libx264", state_dim=0, action_dim=1, episodes=2, length=5,
+                                  cameras={"side": (64, 64, 3)})  # fmt: skip
+        r = upload(client, path.read_bytes(), env_id="bcserve/InvertedPendulumPixels-v0")
+        assert r.status_code == 201, r.text
+        assert r.json()["observation_dim"] == 0
+
+    @pytest.mark.parametrize(
+        ("cameras", "fragment"), [({"top": (32, 32, 3)}, "images_top"), ({"side": (64, 64, 3)}, "side")]
+    )
+    def test_camera_mismatch_is_refused(self, client, tmp_path, cameras, fragment):
+        path, _ = lerobot_archive(tmp_path, codec="libx264", episodes=1, length=4, cameras=cameras)
+        assert_problem(upload(client, path.read_bytes(), env_id="bcserve/ReacherPixels-v0"), 422, fragment)
+        assert_nothing_stored(client)
+
+
 class TestOtherFormatsWithCameras:
     def test_robomimic_image_keys_are_cameras(self, client, tmp_path):
         rng = np.random.default_rng(1)
