@@ -104,12 +104,24 @@ def _from_json(data: Any, dtype: np.dtype, count: int, where: str) -> np.ndarray
     if not isinstance(data, list):
         raise BadTensor(f"{where}: 'data' must be a list")
     try:
-        array = np.asarray(data, dtype=dtype)
+        array = np.asarray(data, dtype=dtype) if dtype.kind not in "iu" else _integers(data, dtype, where)
     except (TypeError, ValueError, OverflowError):
         raise BadTensor(f"{where}: 'data' must be {NAMES[dtype]} numbers in a regular list") from None
     if array.size != count:
         raise BadTensor(f"{where}: 'data' has {array.size} values, the shape needs {count}")
     return array
+
+
+def _integers(data: list[Any], dtype: np.dtype, where: str) -> np.ndarray:
+    """Integer tensors (camera frames are UINT8): whole numbers in the type's range, never a
+    float silently truncated or wrapped."""
+    array = np.asarray(data)
+    if array.size and array.dtype.kind not in "iu":
+        raise BadTensor(f"{where}: 'data' must be {NAMES[dtype]} whole numbers, not {array.dtype.name}")
+    info = np.iinfo(dtype)
+    if array.size and (array.min() < info.min or array.max() > info.max):
+        raise BadTensor(f"{where}: 'data' has values outside {info.min}..{info.max} ({NAMES[dtype]})")
+    return array.astype(dtype)
 
 
 def encode(header: dict[str, Any], outputs: list[tuple[str, np.ndarray, bool]]) -> tuple[bytes, int | None]:

@@ -143,9 +143,13 @@ class TestOip:
         answer = httpx.post(f"{server.url}/v2/models/cam/infer", json=body, headers=AUTH)
         assert answer.status_code == 400
         assert "'observations' [B, 3] FP32 is required" in answer.json()["error"]
-        body["inputs"][0]["data"] = [300] * 768
-        answer = httpx.post(f"{server.url}/v2/models/cam/infer", json=body, headers=AUTH)
-        assert answer.status_code == 400 and "images.top" in answer.json()["error"]
+        for bad, fragment in [(300, "values outside 0..255 (UINT8)"), (-1, "outside 0..255"),
+                              (1.5, "UINT8 whole numbers, not float64")]:
+            body["inputs"][0]["data"] = [bad] * 768
+            answer = httpx.post(f"{server.url}/v2/models/cam/infer", json=body, headers=AUTH)
+            assert answer.status_code == 400, answer.text
+            error = answer.json()["error"]
+            assert "input 'images.top': 'data' " in error and fragment in error
 
 
 class TestClient:
