@@ -46,7 +46,8 @@ import numpy as np
 PRIVILEGED = "privileged_observation"
 """``info`` key of the underlying env's full observation."""
 SUPERSAMPLE = 2
-"""Frames render at this multiple of their size and are box-averaged down (anti-aliasing)."""
+"""Frames render at this multiple of their size and are box-averaged down (anti-aliasing;
+``_downsampled`` is written for 2)."""
 
 
 @dataclass(frozen=True)
@@ -145,11 +146,20 @@ class _Rig:
         frames = {}
         for name, cam in self.cameras.items():
             self.renderer.update_scene(data, camera=cam)
-            big = self.renderer.render(out=self.buffer)  # (S*H, S*W, 3)
-            h, w = big.shape[0] // SUPERSAMPLE, big.shape[1] // SUPERSAMPLE
-            blocks = big.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 3).sum(axis=(1, 3), dtype=np.uint16)
-            frames[name] = ((blocks + SUPERSAMPLE**2 // 2) // SUPERSAMPLE**2).astype(np.uint8)
+            frames[name] = _downsampled(self.renderer.render(out=self.buffer))
         return frames
+
+
+def _downsampled(big: np.ndarray) -> np.ndarray:
+    """(2H, 2W, 3) uint8 -> (H, W, 3) uint8, each pixel the rounded mean of its 2 x 2 block
+    (strided sums: a reshape-and-sum over two axes costs 6x more)."""
+    total = big[0::2, 0::2].astype(np.uint16)
+    total += big[1::2, 0::2]
+    total += big[0::2, 1::2]
+    total += big[1::2, 1::2]
+    total += 2
+    total >>= 2
+    return total.astype(np.uint8)
 
 
 def _check_headless() -> None:
