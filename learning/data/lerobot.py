@@ -293,6 +293,7 @@ def _decode_videos(root: Path, info: _Info, rows: _Rows, camera: _Camera, frames
             if episode not in placement:
                 raise DataError("meta/episodes", f"has no row for episode {episode} ({camera.key})")
             chunk, file_index, start, end = placement[episode]
+            end = start + len(final_rows) / info.fps if math.isinf(end) else end  # no to_timestamp
             fields = {"video_key": camera.key, "chunk_index": chunk, "file_index": file_index}
         else:
             chunk, start, end = episode // info.chunks_size, 0.0, math.inf

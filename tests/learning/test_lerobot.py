@@ -135,6 +135,13 @@ class TestRejectVideo:
         pq.write_table(pa.table(table), path)
         _rejects(tmp_path, root, "matches no row of episode 1", "tolerance")
 
+    def test_v30_without_to_timestamp_ends_episodes_by_length(self, tmp_path):
+        root, data = _root(tmp_path, version="v3.0", episodes=4, length=[5, 6, 7, 8], episodes_per_file=4)
+        path = root / "meta/episodes/chunk-000/file-000.parquet"
+        pq.write_table(pq.read_table(path).drop(["videos/observation.images.top/to_timestamp"]), path)
+        demos = _read(archive(root, tmp_path / "a.tar", "tar"))
+        assert np.abs(_levels(demos.images["top"]) - data.levels).max() < 6
+
     def test_v30_needs_episode_metadata(self, tmp_path):
         root, _ = _root(tmp_path, version="v3.0")
         for p in (root / "meta" / "episodes").rglob("*.parquet"):
