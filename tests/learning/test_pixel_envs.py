@@ -6,6 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from learning.algos import dagger_state
+from learning.algos.bc import train_bc
+from learning.algos.dagger import ROLLOUT_SEED_OFFSET, train_dagger
+from learning.algos.options import DaggerOptions
 from learning.data.demonstrations import Demonstrations
 from learning.data.errors import DataError
 from learning.envs.chunk_execution import ChunkExecutor, Execution
@@ -16,6 +20,8 @@ from learning.envs.observed import Observed
 from learning.envs.pixels import PIXEL_TASKS, PRIVILEGED
 from learning.envs.registry import describe_env, make_env, supported_env_ids
 from learning.envs.rollout import collect, evaluate
+from learning.serving.actor import policy_actor
+from learning.train.config import TrainConfig
 
 REACHER = "bcserve/ReacherPixels-v0"
 PENDULUM = "bcserve/InvertedPendulumPixels-v0"
@@ -213,3 +219,85 @@ class TestPoliciesSeeFrames:
         np.testing.assert_array_equal(past0[0, 0], first[0])  # before the start: the first frame
         np.testing.assert_array_equal(past1[0], np.stack([first[0], first[0]]))
         np.testing.assert_array_equal(past2[0], np.stack([first[0], second[0]]))
+
+
+def _tiny(family: str = "mlp", **options) -> TrainConfig:
+    return TrainConfig(
+        policy_type=family,
+        hidden_dims=(16,),
+        batch_size=16,
+        max_steps=3,
+        val_split=0.0,
+        options=options or None,
+    )
+
+
+class TestCameraPolicies:
+    """Policies trained on frames (a few gradient steps: this checks the plumbing, not skill)."""
+
+    def test_single_step_policy_acts_on_the_envs_frames_as_policy_predict_does(self, reacher_demos):
+        policy = train_bc(_tiny(), reacher_demos).policy
+        assert policy.spec.images == {"top": (64, 64, 3)}
+        actor = policy_actor(policy)
+        rows = slice(0, 5)
+        seen = Observed(
+            reacher_demos.observations[rows], np.arange(5), {"top": reacher_demos.images["top"][rows]}
+        )
+        expected = policy.predict(
+            reacher_demos.observations[rows], images={"top": reacher_demos.images["top"][rows]}
+        )
+        np.testing.assert_allclose(actor.act_observed(seen), expected.actions, rtol=1e-5, atol=1e-6)
+        one = evaluate(actor, REACHER, episodes=2, seed=0, max_steps=8, num_envs=1)
+        two = evaluate(policy_actor(policy), REACHER, episodes=2, seed=0, max_steps=8, num_envs=2)
+        assert one.lengths == [8, 8]
+        np.testing.assert_allclose(one.returns, two.returns, rtol=1e-5)
+
+    def test_history_policy_gets_the_frame_history(self):
+        demos = collect(get_expert(PENDULUM), PENDULUM, episodes=2, seed=0, max_steps=12)
+        policy = train_bc(_tiny("act", history=2, chunk_size=4), demos).policy
+        actor = policy_actor(policy, seed=0)
+        assert isinstance(actor, ChunkExecutor) and actor.history == 2
+        result = evaluate(actor, PENDULUM, episodes=2, seed=0, max_steps=10, num_envs=2)
+        assert len(result.lengths) == 2 and actor.policy_calls > 0
+        frames, state = demos.images["side"][:2], demos.observations[:2]  # (2, 64, 64, 3), (2, 0)
+        past = np.zeros((2, 2, 0), dtype=np.float32)
+        chunks = {}
+        for name, rows in (("same", [0, 1]), ("other", [8, 9])):
+            older = np.stack([demos.images["side"][rows]] * 2, axis=1)  # (2, 2, 64, 64, 3)
+            seen = {"images": {"side": frames}, "image_history": {"side": older}}
+            chunks[name] = actor.predict_chunks(state, past, **seen)
+            expected = policy.predict(state, history=past, **seen)
+            np.testing.assert_allclose(chunks[name], expected.action_chunks, rtol=1e-5, atol=1e-6)
+        assert not np.allclose(chunks["same"], chunks["other"])  # the past frames reach the model
+
+    def test_a_policy_asks_for_the_camera_it_was_trained_on(self, reacher_demos):
+        actor = policy_actor(train_bc(_tiny(), reacher_demos).policy)
+        with pytest.raises(ValueError, match="images: missing camera 'top'"):
+            evaluate(actor, PENDULUM, episodes=1, max_steps=2)
+
+    def test_dagger_relabels_from_the_privileged_state_and_keeps_frames(self, reacher_demos):
+        checkpoints, figures = [], []
+        options = DaggerOptions(iterations=2, episodes_per_iteration=2, beta=0.5)
+        train_dagger(
+            _tiny(),
+            reacher_demos,
+            REACHER,
+            options,
+            on_checkpoint=checkpoints.append,
+            on_iteration=figures.append,
+        )
+        assert [f["transitions"] for f in figures] == [60, 160]  # 2 rollouts of Reacher's 50 steps
+        config_fingerprint = dagger_state.fingerprint(
+            _tiny(), reacher_demos, REACHER, {**dataclasses.asdict(options), "seed": 0}
+        )
+        dataset = dagger_state.decode(checkpoints[-1], config_fingerprint).dataset
+        assert dataset.images["top"].shape == (160, 64, 64, 3)
+        np.testing.assert_array_equal(dataset.images["top"][:60], reacher_demos.images["top"])
+        env = make_env(REACHER)
+        try:  # the first rollout resets with seed 0 + ROLLOUT_SEED_OFFSET; its first label is the expert's
+            obs, info = env.reset(seed=ROLLOUT_SEED_OFFSET)
+        finally:
+            env.close()
+        np.testing.assert_array_equal(dataset.images["top"][60], obs["images"]["top"])
+        full = info[PRIVILEGED].astype(np.float32)[None]
+        np.testing.assert_array_equal(dataset.actions[60], get_expert("Reacher-v5").act(full)[0])
