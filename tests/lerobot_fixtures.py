@@ -57,31 +57,45 @@ def write_lerobot(
     image_column: bool = False,
     episodes_per_file: int = 2,
     seed: int = 0,
+    state: np.ndarray | None = None,
+    actions: np.ndarray | None = None,
+    images: dict[str, np.ndarray] | None = None,
 ) -> LeRobotData:
     """A LeRobotDataset tree at ``root``: ``cameras`` (default ``{"top": (64, 64, 3)}``) as MP4
     video in ``codec`` (libsvtav1 for AV1, libx264 for H.264), or PNG image columns with
     ``image_column``; ``state_dim`` 0 leaves ``observation.state`` out. v3.0 packs
-    ``episodes_per_file`` episodes into each data and video file."""
+    ``episodes_per_file`` episodes into each data and video file. ``state`` (T, state_dim),
+    ``actions`` (T, action_dim) and ``images`` {cam: (T, H, W, C) uint8} replace the made-up
+    ones (e.g. real rollouts, to train on); T must be the sum of the episode lengths."""
+    if images is not None:
+        cameras = {cam: tuple(frames.shape[1:]) for cam, frames in images.items()}
     cameras = {"top": (64, 64, 3)} if cameras is None else cameras
     lengths = [length] * episodes if isinstance(length, int) else list(length)
     rng = np.random.default_rng(seed)
     total = sum(lengths)
     episode_ids = np.repeat(np.arange(len(lengths)), lengths)
     frame_index = np.concatenate([np.arange(n) for n in lengths])
-    state = rng.normal(size=(total, state_dim)).astype(np.float32) if state_dim else None
-    actions = rng.uniform(-1, 1, size=(total, action_dim)).astype(np.float32)
+    if state is None:
+        state = rng.normal(size=(total, state_dim)).astype(np.float32) if state_dim else None
+    state = None if state is None or state.shape[1] == 0 else state
+    state_dim = 0 if state is None else state.shape[1]
+    if actions is None:
+        actions = rng.uniform(-1, 1, size=(total, action_dim)).astype(np.float32)
+    actions = np.asarray(actions, np.float32).reshape(total, -1)
+    action_dim = actions.shape[1]
     rewards = rng.normal(size=total).astype(np.float32)
-    images = {
-        cam: np.stack([_frame(r, shape, i) for r in range(total)])
-        for i, (cam, shape) in enumerate(cameras.items())
-    }
+    if images is None:
+        images = {
+            cam: np.stack([_frame(r, shape, i) for r in range(total)])
+            for i, (cam, shape) in enumerate(cameras.items())
+        }
     columns = {
         "episode_index": episode_ids, "frame_index": frame_index, "index": np.arange(total),
         "timestamp": (frame_index / fps).astype(np.float32), "task_index": np.zeros(total, np.int64),
         "action": actions, "next.reward": rewards,
     }  # fmt: skip
     if state is not None:
-        columns["observation.state"] = state
+        columns["observation.state"] = np.asarray(state, np.float32)
     if image_column:
         for cam, frames in images.items():
             columns[f"observation.images.{cam}"] = [_png(f) for f in frames]
