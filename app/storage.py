@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import tempfile
 import time
 import uuid
@@ -185,13 +186,18 @@ class ArtifactStore:
         raise NotImplementedError
 
     def remove_temp_files_older_than(self, before: float) -> int:
-        """Remove staged files last written before ``before``: what a killed process left."""
+        """Remove staged files last written before ``before``: what a killed process left
+        (directories too: a LeRobot archive's unpacked tree, ``learning.data.lerobot``)."""
         removed = 0
         for path in self.tmp_dir.glob("*"):
             try:
-                if path.is_file() and path.stat().st_mtime < before:
+                if path.stat().st_mtime >= before:
+                    continue
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
                     path.unlink()
-                    removed += 1
+                removed += 1
             except FileNotFoundError:  # finished (or swept) by another process meanwhile
                 pass
         return removed
