@@ -13,9 +13,12 @@ from learning.envs.rollout import (
     EvalResult,
     _success,
     collect,
+    collect_episodes,
+    episode_policy,
     evaluate,
     normalized_score,
     random_baseline,
+    run_episodes,
 )
 
 
@@ -177,6 +180,44 @@ class TestSuccessRules:
         assert _success(episode, "CartPole-v1") is True
         assert _success(episode, "HalfCheetah-v5") is True
         assert _success(Episode(**{**episode.__dict__, "info": {}}), "CartPole-v1") is False
+
+    def test_a_pixel_env_is_judged_on_its_privileged_observations(self):
+        near, far = np.zeros((1, 10), np.float32), np.zeros((1, 10), np.float32)
+        far[0, 8:10] = 0.1  # fingertip 14 cm from the target
+        arm = np.zeros((1, 6), np.float32)  # the state shows no target
+        episode = Episode(0, arm, np.zeros((1, 2), np.float32), np.ones(1), arm, False, True, {},
+                          privileged_observations=far, privileged_next_observations=near)  # fmt: skip
+        assert _success(episode, "bcserve/ReacherPixels-v0") is True
+        moved_away = Episode(**{**episode.__dict__, "privileged_next_observations": far})
+        assert _success(moved_away, "bcserve/ReacherPixels-v0") is False
+
+
+class TestPixelRollouts:
+    def test_collected_episodes_carry_frames_and_privileged_observations_evaluations_keep_none(self):
+        env_id = "bcserve/ReacherPixels-v0"
+        kept: list[Episode] = []
+        run_episodes(episode_policy(get_expert(env_id)), env_id, episodes=2, seed=0, max_steps=4, num_envs=2,
+                     on_episode=kept.append, keep_images=False)  # fmt: skip
+        assert all(e.images == {} and e.privileged_observations.shape == (4, 10) for e in kept)
+        [episode] = collect_episodes(get_expert(env_id), env_id, episodes=1, seed=0, max_steps=4)
+        assert episode.images["top"].shape == (4, 64, 64, 3) and episode.observations.shape == (4, 6)
+        np.testing.assert_array_equal(episode.observations, episode.full_observations[:, [0, 1, 2, 3, 6, 7]])
+        np.testing.assert_array_equal(episode.full_observations[1:], episode.full_next_observations[:-1])
+        assert episode.privileged_observations is not None and kept[0].privileged_observations is not None
+        np.testing.assert_array_equal(episode.privileged_observations, kept[0].privileged_observations)
+
+    def test_random_baseline_and_plain_act_functions_run_on_pixel_envs(self):
+        env_id = "bcserve/InvertedPendulumPixels-v0"
+        seen = []
+
+        def act(states: np.ndarray) -> np.ndarray:  # a plain act function gets the (empty) states
+            seen.append(states.shape)
+            return np.zeros((len(states), 1), np.float32)
+
+        assert len(evaluate(act, env_id, episodes=2, max_steps=3, num_envs=2).returns) == 2
+        assert seen[0] == (2, 0)
+        a = random_baseline(env_id, episodes=3, seed=1, max_steps=20, num_envs=1)
+        assert a == random_baseline(env_id, episodes=3, seed=1, max_steps=20, num_envs=3)
 
 
 class TestRandomBaseline:
