@@ -216,3 +216,14 @@ class TestLeRobotRejections:
         video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
         assert_problem(upload(client, archive(root, tmp_path / "a.tar.gz").read_bytes()), 422, "mp4")
         assert_nothing_stored(client)
+
+
+def test_sweep_removes_an_unpacked_tree_a_killed_upload_left(client):
+    import time
+
+    store = client.app.state.store
+    left = store.tmp_dir / ".lerobot-killed" / "dataset" / "meta"
+    left.mkdir(parents=True)
+    (left / "info.json").write_text("{}")
+    assert store.remove_temp_files_older_than(time.time() + 1) == 1
+    assert list(store.tmp_dir.iterdir()) == []
