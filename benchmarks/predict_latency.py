@@ -12,8 +12,9 @@ in-process forward of the same networks, so the service's overhead is a ratio.
 The camera section serves a policy with a 6-value state and one 64 x 64 RGB camera ``top``
 (the default conv encoder) and prints single-observation p50 for the frame sent as a base64
 PNG and as a nested list through ``/v1/predict``, through ``bcserve_client`` (PNG), and as
-binary UINT8 through OIP, next to the state-only policy's p50 of the same run (target: one
-64 x 64 frame over HTTP <= 3 ms). ``--section images`` runs only that and the state-only p50.
+binary UINT8 through OIP, next to the state-only policy's single-observation p50, all taking
+turns request by request (target: one 64 x 64 frame over HTTP <= 3 ms). ``--section images``
+runs only that section.
 
     python benchmarks/predict_latency.py [--requests 2000] [--threads 1] [--section all|images]
 """
@@ -258,51 +259,72 @@ def camera_oip_body(state: np.ndarray, frame: np.ndarray) -> tuple[bytes, str]:
     return head + state.tobytes() + frame.tobytes(), headers
 
 
-async def oip_latencies(port: int, body: bytes, headers: str, n: int) -> np.ndarray:
-    out = np.empty(n)
-    async with RawClient(port) as client:
-        for _ in range(100):
-            await client.post("/v2/models/camera/infer", body, headers)
-        for i in range(n):
-            start = time.perf_counter()
-            await client.post("/v2/models/camera/infer", body, headers)
-            out[i] = time.perf_counter() - start
-    return out
+class BlockingClient:
+    """``RawClient`` without asyncio, so several ways of asking can take turns request by request."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.file = self.sock.makefile("rb")
+
+    def close(self) -> None:
+        self.file.close()
+        self.sock.close()
+
+    def post(self, path: str, body: bytes, headers: str = JSON) -> bytes:
+        self.sock.sendall(f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{headers}"
+                          f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+        status, length = self.file.readline(), 0
+        while (line := self.file.readline()) not in (b"\r\n", b""):
+            if line.lower().startswith(b"content-length:"):
+                length = int(line.split(b":")[1])
+        if not status.startswith(b"HTTP/1.1 200"):
+            raise RuntimeError((status + self.file.read(length)).decode(errors="replace"))
+        return self.file.read(length)
 
 
-def run_images(port: int, policy, requests: int, state_p50: float) -> None:
-    """One 64 x 64 frame (+ 6 state values) a request, each way it can be sent."""
+def run_images(port: int, policy, requests: int) -> None:
+    """One 64 x 64 frame (+ 6 state values) a request, each way it can be sent, and the
+    state-only policy's single observation: the ways take turns, request by request, so a
+    shared machine's load falls on all of them alike."""
     rng = np.random.default_rng(2)
     state = rng.normal(size=(1, CAMERA_STATE)).astype(np.float32)
     frame = rendered_frames(1, seed=3)[0]
     forward = in_process_seconds(policy, state, 500, images={"top": frame[None]})
     print(f"camera policy: state {CAMERA_STATE} + top {FRAME[0]}x{FRAME[1]}x{FRAME[2]} "
           f"({policy.spec.image_encoder} encoder) -> 2 actions; in-process forward {forward * 1e3:.3f} ms")
-    print(f"  state-only single obs p50 (this run): {state_p50 * 1e3:6.3f} ms")
-    ways = {
-        "/v1/predict JSON, base64 PNG": {"top": [png_base64(frame)]},
-        "/v1/predict JSON, nested list": {"top": [frame.tolist()]},
+    observation = state[0].tolist()
+    camera = {"policy": "camera", "observation": observation}
+    oip_body, oip_headers = camera_oip_body(state, frame)
+    raw = BlockingClient(port)
+    ways: dict[str, tuple] = {
+        "state-only policy (obs 17)": ("/v1/predict", json.dumps(
+            {"policy": "single", "observation": [0.1] * OBS_DIM}).encode(), JSON),
+        "/v1/predict JSON, base64 PNG": ("/v1/predict", json.dumps(
+            {**camera, "images": {"top": [png_base64(frame)]}}).encode(), JSON),
+        "/v1/predict JSON, nested list": ("/v1/predict", json.dumps(
+            {**camera, "images": {"top": [frame.tolist()]}}).encode(), JSON),
+        "/v2 OIP binary UINT8": ("/v2/models/camera/infer", oip_body, oip_headers),
     }
-    for name, images in ways.items():
-        body = json.dumps({"policy": "camera", "observation": state[0].tolist(), "images": images}).encode()
-        lat = asyncio.run(latencies(port, body, requests))
-        print(f"  {name:<31} p50 {np.percentile(lat, 50) * 1e3:6.3f} ms  p99 "
-              f"{np.percentile(lat, 99) * 1e3:6.3f} ms  ({len(body):,} bytes)")
-    body, headers = camera_oip_body(state, frame)
-    lat = asyncio.run(oip_latencies(port, body, headers, requests))
-    print(f"  {'/v2 OIP binary UINT8':<31} p50 {np.percentile(lat, 50) * 1e3:6.3f} ms  p99 "
-          f"{np.percentile(lat, 99) * 1e3:6.3f} ms  ({len(body):,} bytes)")
-    with Client(f"http://127.0.0.1:{port}") as client:
-        ask = lambda: client.policies.predict("camera", state[0], images={"top": frame})  # noqa: E731
-        for _ in range(100):
-            ask()
-        lat = np.empty(requests)
-        for i in range(requests):
-            start = time.perf_counter()
-            ask()
-            lat[i] = time.perf_counter() - start
-    print(f"  {'bcserve_client (PNG, httpx)':<31} p50 {np.percentile(lat, 50) * 1e3:6.3f} ms  p99 "
-          f"{np.percentile(lat, 99) * 1e3:6.3f} ms")
+    client = Client(f"http://127.0.0.1:{port}")
+    asks = {name: (lambda w=way: raw.post(*w)) for name, way in ways.items()}
+    asks["bcserve_client (PNG, httpx)"] = lambda: client.policies.predict("camera", state[0],
+                                                                          images={"top": frame})
+    lat = {name: np.empty(requests) for name in asks}
+    try:
+        for i in range(-100, requests):  # 100 warm-up rounds
+            for name, ask in asks.items():
+                start = time.perf_counter()
+                ask()
+                if i >= 0:
+                    lat[name][i] = time.perf_counter() - start
+    finally:
+        raw.close()
+        client.close()
+    for name, values in lat.items():
+        size = f"  ({len(ways[name][1]):,} bytes)" if name in ways else ""
+        print(f"  {name:<31} p50 {np.percentile(values, 50) * 1e3:6.3f} ms  p99 "
+              f"{np.percentile(values, 99) * 1e3:6.3f} ms{size}")
 
 
 def main() -> None:
@@ -327,15 +349,15 @@ def main() -> None:
             register(database_url, store, name, policy)
         api, port = start_api(directory, database_url, args.threads)
         try:
-            state_p50 = run(port, policies, args.requests, args.section == "all")
-            run_images(port, camera, args.requests, state_p50)
+            if args.section == "all":
+                run(port, policies, args.requests)
+            run_images(port, camera, args.requests)
         finally:
             api.terminate()
             api.wait(10)
 
 
-def run(port: int, policies: dict, requests: int, everything: bool = True) -> float:
-    """Prints the state-only figures; returns the single policy's single-observation p50."""
+def run(port: int, policies: dict, requests: int) -> None:
     rng = np.random.default_rng(1)
     one = rng.normal(size=(1, OBS_DIM)).astype(np.float32)
     batch = rng.normal(size=(1024, OBS_DIM)).astype(np.float32)
@@ -351,8 +373,6 @@ def run(port: int, policies: dict, requests: int, everything: bool = True) -> fl
         print(f"  {name:<9} single obs: p50 {p50[name] * 1e3:6.3f} ms  p99 "
               f"{np.percentile(lat, 99) * 1e3:6.3f} ms   in-process forward "
               f"{forward * 1e3:6.3f} ms   service/in-process {p50[name] / forward:5.1f}x")
-    if not everything:
-        return p50["single"]
     print(f"  ensemble5 p50 / single p50: {p50['ensemble5'] / p50['single']:.2f}x")
     for name in FAMILIES:
         model, options = policies[name].model, policies[name].spec.options
@@ -378,7 +398,6 @@ def run(port: int, policies: dict, requests: int, everything: bool = True) -> fl
     ]:
         served = asyncio.run(batch_throughput(port, path, payload, len(batch), 50, headers))
         print(f"    {name:<17} {served:10,.0f} obs/s   service/in-process {served / forward:.2f}x")
-    return p50["single"]
 
 
 if __name__ == "__main__":
