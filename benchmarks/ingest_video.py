@@ -10,7 +10,9 @@ subprocess so that peak-memory figures don't mix:
   decoded into a list and stacked into one array, then ``np.savez`` of everything.
 
 Peak memory is the rise of the process's peak RSS (VmHWM, reset before the work) over its
-RSS after imports. Throughput is decoded frame bytes (T x H x W x C) per second.
+RSS after imports. Throughput is decoded frame bytes (T x H x W x C) per second. Both cases
+run once more with their data segment (RLIMIT_DATA: heap and private memory, not file maps)
+capped below the decoded frames' size, standing in for a dataset larger than free memory.
 Run: ``python benchmarks/ingest_video.py [--episodes 40 --length 300 --size 96]``.
 """
 
@@ -107,9 +109,17 @@ def run_case(kind: str, source: Path, work: Path) -> dict:
     return {"phases": phases, "peak_mb": (peak - baseline) * 1024 / MB, "exact_peak": exact}
 
 
-def in_subprocess(kind: str, source: Path, work: Path) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--case", kind, str(source), str(work)],
-                         check=True, capture_output=True, text=True)  # fmt: skip
+def in_subprocess(kind: str, source: Path, work: Path, data_limit: int | None = None) -> dict:
+    def limit() -> None:
+        import resource
+
+        if data_limit:
+            resource.setrlimit(resource.RLIMIT_DATA, (data_limit, data_limit))
+
+    command = [sys.executable, __file__, "--case", kind, str(source), str(work)]
+    out = subprocess.run(command, check=data_limit is None, capture_output=True, text=True, preexec_fn=limit)
+    if out.returncode:
+        return {"failed": (out.stderr.strip().splitlines() or ["?"])[-1][:120]}
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -135,6 +145,12 @@ def main(episodes: int, length: int, size: int) -> None:
         print(f"speed naive/ours time: {ref_s / mine_s:.2f}x; peak memory naive/ours:"
               f" {ref['peak_mb'] / max(mine['peak_mb'], 1e-9):.1f}x; ours per phase: "
               + ", ".join(f"{k} {v:.2f} s" for k, v in mine["phases"].items()))  # fmt: skip
+        cap = int(0.75 * frames * size * size * 3)
+        for name in ("ours", "naive"):
+            result = in_subprocess(name, source, work, data_limit=cap)
+            (work / "canonical.npz").unlink(missing_ok=True)
+            outcome = f"failed: {result['failed']}" if "failed" in result else "ingested"
+            print(f"with RLIMIT_DATA {cap / MB:.0f} MB (0.75x the decoded frames): {name} {outcome}")
         if not (mine["exact_peak"] and ref["exact_peak"]):
             print("(peak from ru_maxrss: /proc/self/clear_refs was not writable)")
 
