@@ -220,6 +220,9 @@ class TestPredictWithFrames:
                                                   "images": {"side": [png(f) for f in side]}})
         assert answer.status_code == 200, answer.text
         close(answer.json()["actions"], served["pixels"].predict(None, images={"side": side}).actions)
+        one = client.post("/v1/predict", json={"policy": "pixels", "observation": [],
+                                               "images": {"side": [png(side[1])]}})
+        close(one.json()["action"], answer.json()["actions"][1])  # an empty state, as a pixel env gives
         assert_problem(client.post("/v1/predict", json={"policy": "pixels", "images": {"side": []}}), 422)
 
     def test_versions_list_the_cameras_they_expect(self, client, served):
