@@ -96,7 +96,7 @@ class ChunkExecutor:
             history = None
             if self.history:
                 history = np.stack([np.stack(states[k].history) for k in due])  # (d, H, obs_dim)
-            frames = {}
+            frames: dict[str, dict[str, np.ndarray] | None] = {}
             if images:
                 frames["images"] = {cam: f[due] for cam, f in images.items()}  # (d, h, w, c)
                 frames["image_history"] = None

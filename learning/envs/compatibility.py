@@ -10,6 +10,7 @@ of by every algorithm later. Every refusal is a ``DataError`` naming the field.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.data.formats import DataError
@@ -21,7 +22,7 @@ def check_fit(
     *,
     observation_dim: int,
     action: ActionSpec | None,
-    images: dict[str, tuple[int, ...]] | None = None,
+    images: Mapping[str, tuple[int, ...]] | None = None,
 ) -> ActionSpec:
     """The env's action spec once ``observation_dim`` (the state's size), ``action`` (None or
     type "none": observation-only) and ``images`` (camera -> (H, W, C); None: not checked)
@@ -75,7 +76,9 @@ def fit_demonstrations(demos: Demonstrations, env_id: object) -> ActionSpec:
     return check_fit(env_id, observation_dim=demos.observation_dim, action=held, images=cameras)
 
 
-def _check_cameras(env_id: str, have: dict[str, tuple[int, ...]], want: dict[str, tuple[int, ...]]) -> None:
+def _check_cameras(
+    env_id: str, have: Mapping[str, tuple[int, ...]], want: Mapping[str, tuple[int, ...]]
+) -> None:
     """DataError naming the camera that the data has and the env lacks, or the reverse, or
     whose frame shape differs."""
     if not want and have:

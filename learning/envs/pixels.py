@@ -215,14 +215,14 @@ class PixelObservation(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         return self._observe(obs, info)
 
-    def step(self, action: Any) -> tuple[dict, float, bool, bool, dict]:
+    def step(self, action: Any) -> tuple[dict, Any, bool, bool, dict]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         observation, info = self._observe(obs, info)
         return observation, reward, terminated, truncated, info
 
     def render_frames(self) -> dict[str, np.ndarray]:
         """Every camera's current frame, {camera: (H, W, 3) uint8}."""
-        return self._rig.frames(self.env.unwrapped.data)
+        return self._rig.frames(self.env.unwrapped.data)  # type: ignore[attr-defined]
 
     def _observe(self, obs: np.ndarray, info: dict) -> tuple[dict, dict]:
         state = np.asarray(obs, dtype=np.float32)[self._state]
@@ -232,7 +232,7 @@ class PixelObservation(gym.Wrapper):
 def make_pixel_env(env_id: str, **kwargs: Any) -> gym.Env:
     """The bare pixel env (``gym.make`` adds the time limit and the usual wrappers)."""
     task = PIXEL_TASKS[env_id]
-    base = gym.make(task.base_id, **kwargs).unwrapped
+    base: Any = gym.make(task.base_id, **kwargs).unwrapped  # a MujocoEnv: .model, .data
     rig = _rig(task, base.model, f"{env_id} {sorted(kwargs.items())!r}")
     return PixelObservation(base, task, rig)
 

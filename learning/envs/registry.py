@@ -190,7 +190,9 @@ def _description(env_id: str) -> dict:
     try:
         obs_space, images = env.observation_space, {}
         if isinstance(obs_space, gym.spaces.Dict):  # a pixel env (learning.envs.pixels)
-            images = {cam: list(box.shape) for cam, box in obs_space["images"].items()}
+            cameras = obs_space["images"]
+            assert isinstance(cameras, gym.spaces.Dict)
+            images = {cam: list(box.shape or ()) for cam, box in cameras.items()}
             obs_space = obs_space["state"]
         assert isinstance(obs_space, gym.spaces.Box)
         rule = SUCCESS_RULES.get(env_id)
