@@ -62,7 +62,8 @@ def decode_images(
             counted = (where, len(frames))
         elif len(frames) != counted[1]:
             raise InvalidInput(f"{where}: {len(frames)} rows, but {counted[0]} has {counted[1]}")
-        shape = tuple(expected[camera])
+        height, width, channels = expected[camera]
+        shape = (height, width, channels)
         out[camera] = _history(frames, shape, where) if history else _frames(frames, shape, where)
     return out
 
