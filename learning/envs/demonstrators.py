@@ -12,7 +12,9 @@ single-step MSE policy, and these demonstrators reproduce them with the built-in
 
 They act per episode, so they implement ``act_episodes(observations, episode_ids)``
 (``learning.envs.rollout`` passes the ids). Episode ``i``'s choices come from a generator
-seeded with ``(seed, i)``: the same episodes are demonstrated whatever the batching.
+seeded with ``(seed, i)``: the same episodes are demonstrated whatever the batching. Like
+the experts they act on the env's full observation, so in a pixel env
+(``bcserve/ReacherPixels-v0``) they read the privileged one (``act_observed``).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from learning.envs.experts import Expert, ReacherIK, get_expert
+from learning.envs.observed import Observed
 
 
 class BimodalReacher:
@@ -49,6 +52,10 @@ class BimodalReacher:
             if rows.any():
                 actions[rows] = branch.act(observations[rows])
         return actions
+
+    def act_observed(self, observed: Observed) -> np.ndarray:
+        """``act_episodes`` on the env's full observation (a pixel env's privileged one)."""
+        return self.act_episodes(observed.full, observed.episode_ids)
 
 
 def reacher_hold(observations: np.ndarray) -> np.ndarray:
@@ -115,6 +122,10 @@ class Pausing:
         if holding.any():
             actions[holding] = self.hold(observations[holding])
         return actions
+
+    def act_observed(self, observed: Observed) -> np.ndarray:
+        """``act_episodes`` on the env's full observation (a pixel env's privileged one)."""
+        return self.act_episodes(observed.full, observed.episode_ids)
 
 
 def pausing_reacher(seed: int = 0) -> Pausing:

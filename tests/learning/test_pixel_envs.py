@@ -14,6 +14,7 @@ from learning.data.demonstrations import Demonstrations
 from learning.data.errors import DataError
 from learning.envs.chunk_execution import ChunkExecutor, Execution
 from learning.envs.compatibility import fit_demonstrations
+from learning.envs.demonstrators import BimodalReacher, pausing_reacher
 from learning.envs.experts import get_expert, has_expert
 from learning.envs.interactive import aggregate
 from learning.envs.observed import Observed
@@ -301,3 +302,10 @@ class TestCameraPolicies:
         np.testing.assert_array_equal(dataset.images["top"][60], obs["images"]["top"])
         full = info[PRIVILEGED].astype(np.float32)[None]
         np.testing.assert_array_equal(dataset.actions[60], get_expert("Reacher-v5").act(full)[0])
+
+
+@pytest.mark.parametrize("make", [BimodalReacher, pausing_reacher])
+def test_demonstrators_act_on_the_privileged_state_as_on_reacher(make):
+    pixels = evaluate(make(seed=1), REACHER, episodes=3, seed=0, max_steps=20)
+    state = evaluate(make(seed=1), "Reacher-v5", episodes=3, seed=0, max_steps=20)
+    assert pixels.returns == state.returns
