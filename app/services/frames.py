@@ -19,13 +19,16 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from app.errors import InvalidInput
+from app.errors import InvalidInput, PayloadTooLarge
 
 Shape = tuple[int, int, int]
 SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")
 FORMATS = ("PNG", "JPEG")
 METADATA_ALLOWANCE = 1 << 20
 """Bytes an encoded frame may hold beyond twice its raw pixels (ICC profiles, EXIF)."""
+MAX_DECODED_BYTES = 256 << 20
+"""Pixels one request may decode, over all its frames: a PNG of one colour is a few hundred
+bytes whatever its size, so a small body could otherwise ask for gigabytes."""
 
 
 def decode_images(
@@ -51,6 +54,7 @@ def decode_images(
         for camera in sorted(expected):
             if camera not in images:
                 raise InvalidInput(f"{field}: missing camera {camera!r} (expected: {names})")
+    _check_decoded_size(images, expected, field, history)
     out: dict[str, np.ndarray] = {}
     counted = None if rows is None else ("observations", rows)
     for camera in sorted(images):
@@ -66,6 +70,18 @@ def decode_images(
         shape = (height, width, channels)
         out[camera] = _history(frames, shape, where) if history else _frames(frames, shape, where)
     return out
+
+
+def _check_decoded_size(images: dict[str, list[Any]], expected: dict[str, Shape], field: str,
+                        history: bool) -> None:
+    total = 0
+    for camera, frames in images.items():
+        if isinstance(frames, list):
+            count = sum(len(f) for f in frames if isinstance(f, list)) if history else len(frames)
+            total += count * int(np.prod(expected[camera]))
+    if total > MAX_DECODED_BYTES:
+        raise PayloadTooLarge(f"{field}: the frames decode to {total >> 20} MiB, more than the "
+                              f"{MAX_DECODED_BYTES >> 20} MiB one request may; send fewer rows a request")
 
 
 def image_rows(images: dict[str, list[Any]] | None) -> int | None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from app.errors import InvalidInput
+from app.errors import InvalidInput, PayloadTooLarge
 from app.services.frames import decode_frame, decode_images
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.train.config import TrainConfig
@@ -107,6 +107,17 @@ class TestDecodeImages:
         images = {"top": [png(f) for f in frames(TOP, 2)], "wrist": [png(f) for f in frames(WRIST, 3)]}
         detail = problem(lambda: decode_images(images, EXPECTED, None))
         assert "images.wrist: 3 rows, but images.top has 2" in detail
+
+    def test_the_pixels_a_request_may_decode_are_bounded(self, monkeypatch):
+        import app.services.frames as module
+
+        one_colour = png(np.zeros(TOP, np.uint8))
+        monkeypatch.setattr(module, "MAX_DECODED_BYTES", 10 * 8 * 6 * 3)
+        assert decode_images({"top": [one_colour] * 10}, {"top": TOP}, 10)["top"].shape == (10, *TOP)
+        with pytest.raises(PayloadTooLarge, match="images: the frames decode to"):
+            decode_images({"top": [one_colour] * 11}, {"top": TOP}, 11)
+        with pytest.raises(PayloadTooLarge, match="image_history"):
+            decode_images({"top": [[one_colour] * 4] * 3}, {"top": TOP}, 3, history=True)
 
     def test_a_policy_without_cameras(self):
         assert "expected: none: this policy takes no cameras" in problem(
