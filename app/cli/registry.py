@@ -238,6 +238,8 @@ def export(
     name, wanted = policy_ref(ref)
     with connect(url) as client:
         chosen = default_version(client, name, wanted)
+        if isinstance(chosen, str):  # an alias: the file is named, and taken, by its number
+            chosen = client.policies.version(name, chosen).version
         data = client.policies.artifact(name, chosen, format=fmt)
     path = output or Path(f"{name}-v{chosen}.{ARTIFACT_SUFFIX[fmt]}")
     partial = path.with_name(f".{path.name}.partial")

@@ -13,11 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from app.cli import cli
 from app.cli.registry import alias_stack
-from app.cli.summaries import describe, summary
+from app.cli.summaries import describe, finish, summary
 from app.cli.tables import duration, table
 from bcserve_client import AliasChange, Job
 from bcserve_client.types import build
@@ -112,6 +113,33 @@ class TestSummaries:
     )
     def test_duration(self, seconds, shown):
         assert duration(T0, T0 + timedelta(seconds=seconds)) == shown
+
+
+class TestFinish:
+    """How a waited-for job ends the command: its summary or JSON, and the exit code."""
+
+    def test_succeeded_prints_the_summary_and_exits_0(self, capsys):
+        with pytest.raises(typer.Exit) as ended:
+            finish(job("collect", result={"dataset_id": "d" * 32, "mean_return": 1.0}), as_json=False)
+        assert ended.value.exit_code == 0
+        assert capsys.readouterr().out.startswith(f"dataset {'d' * 32} ")
+
+    @pytest.mark.parametrize("status", ["failed", "cancelled"])
+    def test_failed_or_cancelled_exits_1_with_the_error_on_one_line(self, capsys, status):
+        ended_job = job("train", status=status, error="ValueError: observations: NaN\nin row 3")
+        with pytest.raises(typer.Exit) as ended:
+            finish(ended_job, as_json=False)
+        assert ended.value.exit_code == 1
+        printed = capsys.readouterr()
+        assert printed.out == ""
+        assert printed.err == f"bcserve: job {'a' * 32} {status}: ValueError: observations: NaN in row 3\n"
+
+    def test_json_is_the_job_whatever_its_end(self, capsys):
+        ended_job = job("evaluate", status="failed", error="boom")
+        with pytest.raises(typer.Exit) as ended:
+            finish(ended_job, as_json=True)
+        assert ended.value.exit_code == 1
+        assert json.loads(capsys.readouterr().out) == ended_job.raw
 
 
 def moves(*versions: int | None, alias: str = "production") -> list[AliasChange]:

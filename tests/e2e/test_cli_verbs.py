@@ -180,6 +180,8 @@ class TestListings:
         assert re.search(r"^  hidden_dims +\[16\]$", shown, re.M)  # config
         assert re.search(r"^  best_val_loss +[\d.]+$", shown, re.M)  # metrics
         assert re.search(r"^  val_loss +4 values, last [\d.]+$", shown, re.M)
+        default = world.cli("version", POLICY).stdout  # no production alias yet: the latest
+        assert re.search(rf"^version +{POLICY}@2$", default, re.M)
         evaluations = shown.split("\nevaluations\n")[1]
         (evaluation,) = table(evaluations)
         assert evaluation["ENV"] == "CartPole-v1" and evaluation["EPISODES"] == "2"
@@ -196,8 +198,8 @@ class TestListings:
         assert {r["PROGRESS"] for r in rows} == {"100%"}
         every = table(world.cli("jobs").stdout)
         assert {r["KIND"] for r in every} == {"train", "collect", "evaluate"}
-        assert table(world.cli("jobs", "--limit", "1").stdout.rsplit("\n(", 1)[0]) == every[:1]
-        assert "(1 of " in world.cli("jobs", "--limit", "1").stdout
+        first, more = world.cli("jobs", "--limit", "1").stdout.rsplit("\n", 2)[:2]
+        assert table(first) == every[:1] and more == f"(1 of {len(every)}; --limit shows more)"
         shown = world.cli("job", world.train_job).stdout
         assert re.search(r"^status +succeeded \(100%\)$", shown, re.M)
         assert re.search(rf"^summary +{POLICY}@1, kept epoch", shown, re.M)
@@ -277,12 +279,8 @@ class TestRegistry:
         session = onnxruntime.InferenceSession(str(onnx_file))
         assert session.get_inputs()[0].shape[-1] == 4
         weights = tmp_path / "w.safetensors"
-        assert (
-            world.cli(
-                "export", f"{POLICY}@production", "--format", "safetensors", "-o", str(weights)
-            ).returncode
-            == 0
-        )
+        by_alias = world.cli("export", f"{POLICY}@production", "--format", "safetensors", "-o", str(weights))
+        assert by_alias.stdout.startswith(f"wrote {POLICY}@1 (safetensors, ")  # production is 1
         data = weights.read_bytes()
         (length,) = struct.unpack("<Q", data[:8])
         assert isinstance(json.loads(data[8 : 8 + length]), dict)  # a safetensors header
