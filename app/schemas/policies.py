@@ -84,6 +84,12 @@ class AliasPublic(BaseModel):
     version: int
 
 
+GREY_64X64_PNG = (
+    "iVBORw0KGgoAAAANSUhEUgAAAEAAAABACAIAAAAlC+aJAAAATUlEQVR42u3PQQ0AAAgEIDX5RTeFDzdoQCepz6aeExAQEBAQEBAQEBAQ"
+    "EBAQEBAQEBAQEBAQEBAQEBAQEBAQEBAQEBAQEBAQEBAQELi3oiwCAJt186UAAAAASUVORK5CYII="
+)
+"""A 64 x 64 RGB frame of one grey, base64 PNG: the camera example's frame."""
+
 PREDICT_EXAMPLES: dict[str, Any] = {
     "one observation": {
         "summary": "One CartPole-v1 observation, the policy's production version (else latest)",
@@ -104,7 +110,7 @@ PREDICT_EXAMPLES: dict[str, Any] = {
         "value": {
             "policy": "reacher-pixels",
             "observations": [[1.0, 1.0, 0.0, 0.0, 0.1, -0.2]],
-            "images": {"top": ["iVBORw0KGgoAAAANSUhEUgAAAEAAAABA..."]},
+            "images": {"top": [GREY_64X64_PNG]},
         },
     },
 }
