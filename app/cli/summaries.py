@@ -9,7 +9,7 @@ from typing import Any
 import typer
 
 from app.cli.tables import duration, percent, plus_minus, text
-from bcserve_client import Client, Job, ProgressBar
+from bcserve_client import Client, ConnectionFailed, Job, ProgressBar
 
 POLL_S = 0.5
 INTERRUPTED = 130
@@ -79,8 +79,10 @@ def finish(job: Job, as_json: bool) -> None:
 
 def follow(client: Client, job: Job, as_json: bool) -> None:
     """Draw a progress bar until the job ends, then ``finish``. Ctrl-C stops only the waiting:
-    the job goes on, and the message says how to pick it up again (exit code 130)."""
+    the job goes on, and the message says how to pick it up again (exit code 130); so does a
+    server that stops answering while we wait (exit code 1)."""
     bar = ProgressBar(100, desc=f"{job.kind} {job.id[:8]}")
+    again = f"bcserve wait {job.id} follows it again, bcserve cancel {job.id} stops it"
     try:
         while True:
             _draw(bar, job)
@@ -91,11 +93,13 @@ def follow(client: Client, job: Job, as_json: bool) -> None:
     except KeyboardInterrupt:
         bar.close()
         typer.echo(
-            f"bcserve: stopped waiting; job {job.id} is still {job.status} on the server "
-            f"(bcserve wait {job.id} follows it again, bcserve cancel {job.id} stops it)",
-            err=True,
+            f"bcserve: stopped waiting; job {job.id} is still {job.status} on the server ({again})", err=True
         )
         raise typer.Exit(INTERRUPTED) from None
+    except ConnectionFailed as exc:
+        bar.close()
+        typer.echo(f"bcserve: {exc}; job {job.id} was {job.status} ({again})".replace("\n", " "), err=True)
+        raise typer.Exit(1) from None
     bar.close()
     finish(job, as_json)
 

@@ -27,16 +27,21 @@ T0 = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
 
 
 def job(kind: str, **fields) -> Job:
+    return build(Job, build_job("a" * 32, kind=kind, **fields))
+
+
+def build_job(job_id: str, **fields) -> dict:
+    """A job's JSON as the API answers it: succeeded after 12.34 s unless ``fields`` say otherwise."""
     base = {
-        "id": "a" * 32,
-        "kind": kind,
+        "id": job_id,
+        "kind": "train",
         "status": "succeeded",
         "progress": 1.0,
         "created_at": T0.isoformat(),
         "started_at": T0.isoformat(),
         "finished_at": (T0 + timedelta(seconds=12.34)).isoformat(),
     }
-    return build(Job, {**base, **fields})
+    return {**base, **fields}
 
 
 class TestTable:
@@ -204,19 +209,31 @@ class TestArguments:
 
 class Recorder(ThreadingHTTPServer):
     """Answers POST /v1/predict with a fixed prediction and keeps each request's JSON body, to see
-    the request ``bcserve predict`` builds (the verb against a real service: test_cli_verbs.py)."""
+    the request ``bcserve predict`` builds (the verb against a real service: test_cli_verbs.py);
+    answers GET /v1/jobs/ID with a running job, and goes away after ``vanish_after`` of those."""
 
     def __init__(self) -> None:
         self.bodies: list[dict] = []
+        self.vanish_after = 0
         recorder = self
 
         class Handler(BaseHTTPRequestHandler):
+            def do_GET(self) -> None:
+                job_id = self.path.rsplit("/", 1)[1]
+                self.answer(build_job(job_id, status="running", progress=0.25, finished_at=None))
+                recorder.vanish_after -= 1
+                if recorder.vanish_after == 0:
+                    threading.Thread(target=lambda: (recorder.shutdown(), recorder.server_close())).start()
+
             def do_POST(self) -> None:
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
                 recorder.bodies.append({"path": self.path, **body})
                 rows = len(body.get("observations") or next(iter(body["images"].values())))
                 answer = {"policy": body["policy"], "version": 4}
                 answer.update({"action": 1} if "observation" in body else {"actions": [1] * rows})
+                self.answer(answer)
+
+            def answer(self, answer: dict) -> None:
                 data = json.dumps(answer).encode()
                 self.send_response(200)
                 self.send_header("Content-Type", "application/json")
@@ -306,3 +323,15 @@ class TestPredictImages:
             "version": "production",
             "images": {"side": [base64.b64encode(first).decode(), base64.b64encode(second).decode()]},
         }
+
+
+def test_a_server_gone_while_waiting_is_one_line_naming_the_job(recorder):
+    recorder.vanish_after = 2
+    result = CliRunner().invoke(cli, ["wait", "b" * 32, "--url", recorder.url])
+    assert result.exit_code == 1, result.output
+    said = result.output.splitlines()[-1]
+    assert said.startswith(f"bcserve: cannot reach {recorder.url}")
+    assert said.endswith(
+        f"; job {'b' * 32} was running (bcserve wait {'b' * 32} follows it again, "
+        f"bcserve cancel {'b' * 32} stops it)"
+    )
