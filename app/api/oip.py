@@ -87,14 +87,19 @@ def _versions(state: Any, name: str) -> list[str]:
 
 
 def _metadata(policy: Policy) -> tuple[list[TensorMetadata], list[TensorMetadata]]:
-    spec = policy.spec
-    inputs = []
+    spec, steps = policy.spec, policy.model.history
+    cameras = sorted(spec.images.items())
+    described: list[tuple[str, str, list[int]]] = []
     if spec.observation_dim or not spec.images:
-        inputs.append(TensorMetadata(name="observations", datatype="FP32", shape=[-1, spec.observation_dim]))
+        described.append(("observations", "FP32", [-1, spec.observation_dim]))
     if spec.goal_dims:
-        inputs.append(TensorMetadata(name="goals", datatype="FP32", shape=[-1, len(spec.goal_dims)]))
-    for camera, shape in sorted(spec.images.items()):
-        inputs.append(TensorMetadata(name=f"images.{camera}", datatype="UINT8", shape=[-1, *shape]))
+        described.append(("goals", "FP32", [-1, len(spec.goal_dims)]))
+    if steps and spec.observation_dim:
+        described.append(("history", "FP32", [-1, steps, spec.observation_dim]))
+    described += [(f"images.{camera}", "UINT8", [-1, *shape]) for camera, shape in cameras]
+    if steps:
+        described += [(f"image_history.{camera}", "UINT8", [-1, steps, *shape]) for camera, shape in cameras]
+    inputs = [TensorMetadata(name=n, datatype=d, shape=s) for n, d, s in described]
     if spec.action.type == "discrete":
         n = spec.action.num_actions or 0
         outputs = [("actions", "INT64", [-1]), ("probabilities", "FP32", [-1, n]),

@@ -98,6 +98,10 @@ class TestOip:
         ]
         pixels = triton_client.get_model_metadata("pixels", headers=AUTH)
         assert pixels["inputs"] == [{"name": "images.side", "datatype": "UINT8", "shape": [-1, 16, 16, 3]}]
+        chunky = triton_client.get_model_metadata("chunky", headers=AUTH)
+        assert [(i["name"], i["shape"]) for i in chunky["inputs"]] == [
+            ("observations", [-1, STATE]), ("history", [-1, 1, STATE]), ("images.top", [-1, 16, 16, 3]),
+            ("image_history.top", [-1, 1, 16, 16, 3])]
 
     @pytest.mark.parametrize("binary", [False, True], ids=["json", "binary"])
     def test_same_actions_as_policy_predict(self, triton_client, policies, binary):
