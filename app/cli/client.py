@@ -282,6 +282,7 @@ def envs(as_json: JsonOpt = False, url: UrlOpt = None) -> None:
         [
             e.id,
             space_text(e.observation),
+            cameras(e.raw.get("images")),
             space_text(e.action),
             e.max_episode_steps,
             e.has_expert,
@@ -289,7 +290,8 @@ def envs(as_json: JsonOpt = False, url: UrlOpt = None) -> None:
         ]
         for e in found
     ]
-    listing("environments", ["id", "observation", "action", "max steps", "expert", "success"], rows)
+    headers = ["id", "observation", "cameras", "action", "max steps", "expert", "success"]
+    listing("environments", headers, rows)
 
 
 def keys_list(as_json: JsonOpt = False, url: UrlOpt = None) -> None:

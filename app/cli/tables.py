@@ -103,12 +103,10 @@ def action_text(action: dict[str, Any]) -> str:
 
 
 def space_text(space: dict[str, Any]) -> str:
-    """An action space as ``discrete(2)``; an observation as its state size and cameras."""
+    """An action space as ``discrete(2)``; an observation as its state size (``-``: none)."""
     if space.get("type") in ("discrete", "continuous", "none"):
         return action_space(space)
-    state = f"state {space['dim']}" if space.get("dim") else ""
-    images = cameras(space.get("images")) if space.get("images") else ""
-    return ", ".join(p for p in (state, images) if p) or "-"
+    return f"state {space['dim']}" if space.get("dim") else "-"
 
 
 def compact(value: Any) -> str | None:

@@ -215,6 +215,8 @@ class TestListings:
             "yes",
         )
         assert rows["HalfCheetah-v5"]["EXPERT"] == "no"
+        pixels = rows["bcserve/InvertedPendulumPixels-v0"]
+        assert (pixels["OBSERVATION"], pixels["CAMERAS"]) == ("-", "side 64x64x3")
 
     @pytest.mark.parametrize(
         ("args", "path", "params"),
