@@ -192,7 +192,7 @@ def rollback(
     as_json: JsonOpt = False,
     url: UrlOpt = None,
 ) -> None:
-    """Move an alias back to the version it pointed at before its last move (alias history)."""
+    """Undo an alias's last promotion (read from its history); again goes one further back."""
     with connect(url) as client:
         stack = alias_stack(client.policies.alias_history(policy), alias)
         if not stack:
