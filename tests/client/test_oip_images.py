@@ -7,6 +7,7 @@ import io
 import os
 from collections.abc import Iterator
 
+import gymnasium as gym
 import httpx
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from app.db.migrate import upgrade
 from bcserve_client import RemotePolicy
 from bcserve_client.frames import encode_frames, png
 from learning.algos.bc import train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.envs.registry import make_env
 from learning.serving.policy import Policy
 from tests.app.test_predict_images import ACT_HISTORY, CAMERAS, STATE, camera_config, camera_demos
 from tests.client.conftest import ADMIN, READ, Server, register
@@ -33,7 +36,17 @@ def policies() -> dict[str, Policy]:
         "cam": train_bc(camera_config(), camera_demos()).policy,
         "pixels": train_bc(camera_config(), camera_demos({"side": (16, 16, 3)}, state=0)).policy,
         "chunky": train_bc(camera_config(**ACT_HISTORY), camera_demos({"top": (16, 16, 3)})).policy,
+        "pendulum": train_bc(camera_config(), pendulum_demos()).policy,
     }
+
+
+def pendulum_demos() -> Demonstrations:
+    """bcserve/InvertedPendulumPixels-v0's shapes: no state, camera side 64x64x3, 1 action in [-3, 3]."""
+    rng = np.random.default_rng(4)
+    return Demonstrations(np.zeros((40, 0), np.float32), rng.uniform(-3, 3, size=(40, 1)).astype(np.float32),
+                          np.repeat(np.arange(2), 20),
+                          images={"side": rng.integers(0, 256, size=(40, 64, 64, 3), dtype=np.uint8)},
+                          action_spec=ActionSpec("continuous", 1, None, [-3.0], [3.0]))
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +196,23 @@ class TestClient:
         close(second, policy.predict(obs, history=history, images={"top": frames[1]},
                                      image_history={"top": frames[0][:, None]}).actions)
         assert remote.requests == 2
+
+    @pytest.mark.parametrize("vector", [False, True], ids=["one env", "vector env"])
+    def test_remote_policy_drives_a_pixel_env(self, server, policies, vector):
+        env_id = "bcserve/InvertedPendulumPixels-v0"
+        env = gym.vector.SyncVectorEnv([lambda: make_env(env_id)] * 2) if vector else make_env(env_id)
+        observation, _ = env.reset(seed=0)
+        with server.client(READ) as client:
+            remote = RemotePolicy(client, "pendulum")
+            for _ in range(3):
+                action = remote(observation)
+                frames = observation["images"]["side"]
+                frames = frames if vector else frames[None]
+                expected = policies["pendulum"].predict(None, images={"side": frames})
+                close(action, expected.actions if vector else expected.actions[0])
+                observation, *_ = env.step(action)
+        env.close()
+        assert remote.requests == 3 and action.shape == ((2, 1) if vector else (1,))
 
     def test_png_encoding_is_lossless(self):
         for shape in [(5, 7, 3), (6, 4, 1), (3, 9)]:
