@@ -27,7 +27,7 @@ FORMATS = ("PNG", "JPEG")
 METADATA_ALLOWANCE = 1 << 20
 """Bytes an encoded frame may hold beyond twice its raw pixels (ICC profiles, EXIF)."""
 MAX_DECODED_BYTES = 256 << 20
-"""Pixels one request may decode, over all its frames: a PNG of one colour is a few hundred
+"""Pixels one request may decode, over all the frames of a field: a PNG of one colour is a few hundred
 bytes whatever its size, so a small body could otherwise ask for gigabytes."""
 
 
@@ -42,7 +42,8 @@ def decode_images(
     frames, oldest first) as uint8 arrays (B, H, W, C) / (B, history, H, W, C).
 
     ``rows`` is the number of observations sent (None: the cameras say it, and must agree).
-    ``image_history`` may leave cameras out altogether (the policy repeats the current frame).
+    ``image_history`` is not required to name every camera here: ``Policy.predict`` says what
+    a policy needs. Each field may decode up to ``MAX_DECODED_BYTES`` (413 beyond).
     """
     field = "image_history" if history else "images"
     images = images or {}
