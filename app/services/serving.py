@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
 from typing import Any
 
@@ -35,14 +36,19 @@ def check_batch(state: Any, rows: int) -> None:
         )
 
 
+@functools.cache
+def _parameters(cls: type) -> frozenset[str]:
+    """The keyword inputs ``cls.predict`` takes (``inspect.signature`` costs ~20 us a call)."""
+    return frozenset(inspect.signature(cls.predict).parameters)
+
+
 def run_predict(
     policy: Policy, observations: np.ndarray, goals: np.ndarray | None, **extra: Any
 ) -> Prediction:
     """``policy.predict``; its ValueErrors (shapes, NaN, unused inputs) become a 4xx naming the input."""
     extra = {k: v for k, v in extra.items() if v is not None}
     if extra:
-        takes = inspect.signature(policy.predict).parameters
-        unused = sorted(set(extra) - set(takes))
+        unused = sorted(set(extra) - _parameters(type(policy)))
         if unused:
             raise InvalidInput(f"{', '.join(unused)}: this policy does not take it")
     try:
