@@ -52,11 +52,11 @@ def _check_algorithm(body: TrainingJobCreate, dataset: Dataset) -> str | None:
 
 
 def _check_mask(mask: tuple[int, ...], dataset: Dataset) -> None:
-    """observation_mask must name existing, non-goal dims and leave some input."""
+    """observation_mask must name existing, non-goal dims and leave some input (cameras count)."""
     dim = dataset.observation_dim
     if any(i >= dim for i in mask):
         problem = f"indices must be < {dim}, the dataset's observation_dim; got {list(mask)}"
-    elif len(mask) == dim:
+    elif len(mask) == dim and not dataset.images:
         problem = "masks every observation dim; leave some input"
     elif set(mask) & set(dataset.goal_dims or ()):
         problem = f"must not drop the dataset's goal_dims {dataset.goal_dims}"

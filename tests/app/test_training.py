@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import base64
 import io
 from dataclasses import fields
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from app.db.models import Job
 from learning.algos.options import OPTIONS as ALGORITHM_OPTIONS
@@ -130,6 +132,21 @@ class TestAccepted:
         r = post(client, dataset["id"], config={"observation_mask": [0]})
         assert r.status_code == 202, r.text
         assert r.json()["params"]["config"]["observation_mask"] == [0]
+
+    @pytest.mark.parametrize("state_dim", [0, 2])
+    def test_cameras_are_input_enough(self, client, state_dim):
+        """A camera dataset without state (or with all of it masked) still has an input: accepted."""
+        buf = io.BytesIO()
+        Image.new("RGB", (8, 8), (90, 90, 90)).save(buf, format="PNG")
+        frame = base64.b64encode(buf.getvalue()).decode("ascii")
+        episode = {"images": {"top": [frame] * 3}, "actions": [[0.1], [0.2], [0.3]]}
+        if state_dim:
+            episode["observations"] = [[0.0] * state_dim] * 3
+        r = client.post("/v1/datasets", json={"name": "cams", "episodes": [episode, episode]})
+        assert r.status_code == 201, r.text
+        assert r.json()["observation_dim"] == state_dim and r.json()["images"] == {"top": [8, 8, 3]}
+        accepted = post(client, r.json()["id"], config={"observation_mask": list(range(state_dim))})
+        assert accepted.status_code == 202, accepted.text
 
 
 class TestRejected:

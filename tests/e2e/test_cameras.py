@@ -1,0 +1,180 @@
+"""Camera observations through the real service: LeRobot uploads, pixel envs, frames in predict and OIP.
+
+A real API process and a real ``bcserve worker`` (tests/e2e/conftest.py): LeRobotDataset v3.0 (AV1)
+on the embedded broker and v2.1 (H.264) on Redis go upload -> train -> predict (PNG, nested lists,
+OIP binary); ReacherPixels and InvertedPendulumPixels go collect -> train (DAgger too) -> evaluate.
+Datasets are tiny and training short: this is behaviour, not quality (benchmarks measure that).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tritonclient.http as triton
+from PIL import Image
+
+from bcserve_client import Dataset
+from tests.e2e.conftest import Service
+from tests.e2e.test_service import evaluate, train
+from tests.lerobot_fixtures import frame_level, lerobot_archive
+
+SMALL = {"max_steps": 30, "hidden_dims": [32]}
+"""Training that takes a second or two: every other option default (augmentation, conv encoder)."""
+
+
+def collect(
+    service: Service, env_id: str, episodes: int, seed: int = 0, max_steps: int | None = None
+) -> Dataset:
+    with service.client() as client:
+        started = client.datasets.collect(env_id, episodes, seed=seed, max_steps=max_steps)
+        job = service.wait_job(started.id, timeout=120)
+        assert job.status == "succeeded", (job, service.logs())
+        return client.datasets.get(job.result["dataset_id"])
+
+
+def trained(service: Service, dataset_id: str, policy: str, **config) -> dict:
+    """Train ``policy`` on the dataset; its version answer (raw JSON)."""
+    job = train(service, dataset_id, policy, **config)
+    assert job.status == "succeeded", (job, service.logs())
+    assert job.result == {"policy": policy, "version": 1}
+    with service.http() as http:
+        answer = http.get(f"/v1/policies/{policy}/versions/1")
+    assert answer.status_code == 200, answer.text
+    return answer.json()
+
+
+def upload_lerobot(service: Service, tmp_path: Path, name: str, **options) -> tuple[dict, np.ndarray]:
+    """A LeRobot archive whose actions follow the frame brightness and the state; its dataset answer
+    and the actions written."""
+    rng = np.random.default_rng(1)
+    episodes, length = 3, 10
+    total = episodes * length
+    state = rng.normal(size=(total, 4)).astype(np.float32)
+    levels = np.array([frame_level(r) for r in range(total)], np.float32)
+    actions = np.stack([(levels - 125) / 95, np.tanh(state[:, 0])], axis=1).astype(np.float32)
+    path, data = lerobot_archive(
+        tmp_path, episodes=episodes, length=length, state=state, actions=actions, **options
+    )
+    with service.http() as http:
+        with path.open("rb") as f:
+            answer = http.post("/v1/datasets", data={"name": name}, files={"file": (path.name, f)})
+    assert answer.status_code == 201, answer.text
+    body = answer.json()
+    assert (body["num_episodes"], body["num_transitions"]) == (episodes, total)
+    assert body["images"] == {"top": [64, 64, 3]} and body["observation_dim"] == 4
+    assert data.state is not None
+    return body, data.state
+
+
+def stored_frame(service: Service, dataset_id: str, index: int) -> tuple[bytes, np.ndarray]:
+    """The dataset's ``top`` frame at row ``index`` from the frames endpoint: PNG bytes and pixels."""
+    with service.http() as http:
+        answer = http.get(f"/v1/datasets/{dataset_id}/frames", params={"camera": "top", "index": index})
+    assert answer.status_code == 200, answer.text
+    assert answer.headers["content-type"] == "image/png" and answer.content[:4] == b"\x89PNG"
+    pixels = np.asarray(Image.open(io.BytesIO(answer.content)).convert("RGB"))
+    assert pixels.shape == (64, 64, 3) and pixels.dtype == np.uint8
+    return answer.content, pixels
+
+
+def oip_actions(service: Service, policy: str, state: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    client = triton.InferenceServerClient(url=service.url.removeprefix("http://"))
+    try:
+        meta = client.get_model_metadata(policy)
+        assert {"name": "images.top", "datatype": "UINT8", "shape": [-1, 64, 64, 3]} in meta["inputs"], meta
+        inputs = [
+            triton.InferInput("observations", list(state.shape), "FP32"),
+            triton.InferInput("images.top", list(frames.shape), "UINT8"),
+        ]
+        inputs[0].set_data_from_numpy(state, binary_data=True)
+        inputs[1].set_data_from_numpy(frames, binary_data=True)
+        result = client.infer(
+            policy, inputs, outputs=[triton.InferRequestedOutput("actions", binary_data=True)]
+        )
+        return result.as_numpy("actions")
+    finally:
+        client.close()
+
+
+def serve_lerobot(service: Service, tmp_path: Path, name: str, **options) -> None:
+    """Upload -> train -> version lists the camera -> the same actions from PNG, nested lists and OIP."""
+    dataset, state = upload_lerobot(service, tmp_path, name, **options)
+    rows = [0, 7, 23]
+    pngs, frames = zip(*(stored_frame(service, dataset["id"], r) for r in rows), strict=True)
+    for row, pixels in zip(rows, frames, strict=True):  # the right frame on the right row, through the codec
+        centre = pixels[32:, 32:].astype(float).mean()
+        assert abs(centre - frame_level(row)) < 8, (row, centre, frame_level(row))
+    version = trained(service, dataset["id"], name, **SMALL)
+    assert version["images"] == {"top": [64, 64, 3]} and version["observation_dim"] == 4
+    assert version["dataset_id"] == dataset["id"]
+    observations = state[rows]
+    as_png = {
+        "policy": name,
+        "observations": observations.tolist(),
+        "images": {"top": [base64.b64encode(p).decode("ascii") for p in pngs]},
+    }
+    as_lists = {**as_png, "images": {"top": [f.tolist() for f in frames]}}
+    with service.http() as http:
+        answers = [http.post("/v1/predict", json=body) for body in (as_png, as_lists)]
+    for answer in answers:
+        assert answer.status_code == 200, answer.text
+    png_actions, list_actions = (np.asarray(a.json()["actions"], np.float32) for a in answers)
+    assert png_actions.shape == (len(rows), 2) and np.isfinite(png_actions).all()
+    np.testing.assert_array_equal(png_actions, list_actions)
+    np.testing.assert_array_equal(oip_actions(service, name, observations, np.stack(frames)), png_actions)
+    with service.http() as http:  # a frame missing from one camera's rows is a 422 naming it
+        short = http.post("/v1/predict", json={**as_png, "images": {"top": as_png["images"]["top"][:2]}})
+    assert short.status_code == 422 and "images.top" in short.text, short.text
+
+
+class TestEmbeddedBroker:
+    def test_lerobot_v30_av1_upload_train_serve(self, embedded_service, tmp_path):
+        serve_lerobot(embedded_service, tmp_path, "lerobot-v30", version="v3.0", codec="libsvtav1")
+
+
+@pytest.mark.slow
+class TestRedisBroker:
+    def test_lerobot_v21_h264_upload_train_serve(self, redis_service, tmp_path):
+        serve_lerobot(redis_service, tmp_path, "lerobot-v21", version="v2.1", codec="libx264")
+
+    def test_reacher_pixels_collect_train_evaluate_dagger(self, redis_service):
+        env_id = "bcserve/ReacherPixels-v0"
+        dataset = collect(redis_service, env_id, episodes=3)
+        assert dataset.raw["images"] == {"top": [64, 64, 3]} and dataset.observation_dim == 6
+        assert dataset.num_transitions == 150  # Reacher's 50 steps an episode
+        version = trained(redis_service, dataset.id, "reacher-pixels", **SMALL)
+        assert version["images"] == {"top": [64, 64, 3]}
+        result = evaluate(redis_service, "reacher-pixels", episodes=2, env_id=env_id, seed=5)
+        assert 0 <= result["success_rate"] <= 1 and np.isfinite(result["normalized_score"]), result
+        assert len(result["returns"]) == 2
+        with redis_service.client() as client:
+            started = client.jobs.train(
+                dataset.id,
+                "reacher-dagger",
+                algorithm="dagger",
+                env_id=env_id,
+                config=SMALL,
+                options={"iterations": 2, "episodes_per_iteration": 1},
+            )
+        job = redis_service.wait_job(started.id, timeout=180)
+        assert job.status == "succeeded", (job, redis_service.logs())
+        rounds = job.metrics["dagger"]
+        assert [r["iteration"] for r in rounds] == [0, 1]
+        assert rounds[1]["transitions"] == rounds[0]["transitions"] + 50  # one relabelled episode aggregated
+        with redis_service.client() as client:
+            assert client.policies.version("reacher-dagger", 1).images == {"top": [64, 64, 3]}
+
+    def test_inverted_pendulum_pixels_act_history_without_state(self, redis_service):
+        env_id = "bcserve/InvertedPendulumPixels-v0"
+        dataset = collect(redis_service, env_id, episodes=2, max_steps=20)
+        assert dataset.raw["images"] == {"side": [64, 64, 3]} and dataset.observation_dim == 0
+        version = trained(redis_service, dataset.id, "pendulum-pixels", policy_type="act", history=1, **SMALL)
+        assert version["images"] == {"side": [64, 64, 3]} and version["observation_dim"] == 0
+        assert version["policy_type"] == "act" and version["config"]["history"] == 1
+        result = evaluate(redis_service, "pendulum-pixels", episodes=2, env_id=env_id, seed=5, max_steps=20)
+        assert len(result["returns"]) == 2 and np.isfinite(result["returns"]).all()
+        assert 0 <= result["success_rate"] <= 1 and np.isfinite(result["normalized_score"]), result
