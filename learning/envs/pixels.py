@@ -20,7 +20,8 @@ never shown to a policy. Rewards, termination and time limits are the underlying
 Frames come from ``mujoco.Renderer`` on a copy of the env's model (so visual changes leave
 the physics alone), rendered at twice the size without MSAA and averaged 2 x 2: the same
 anti-aliasing as 4x MSAA at under half its cost with Mesa's software EGL (1.3 vs 3.0 ms a
-64 x 64 frame on this machine). The envs of one thread share one renderer per task.
+64 x 64 frame on this machine). The envs of one thread share one renderer per task. A
+process forked after its parent rendered cannot render (a RuntimeError, not a hang).
 ``MUJOCO_GL`` defaults to ``egl``, or ``osmesa`` where no libEGL is installed; it is set
 here, before MuJoCo is first imported (``learning.envs`` imports this module first).
 """
@@ -125,7 +126,9 @@ class _Rig:
     """A renderer on a restyled copy of one task's model, with its cameras and frame buffer."""
 
     def __init__(self, task: PixelTask, model: mujoco.MjModel) -> None:
+        global _rendering_pid
         _check_headless()
+        _check_not_forked()
         sizes = {(c.height, c.width) for c in task.cameras.values()}
         if len(sizes) != 1:
             raise ValueError(f"{task.env_id}: the cameras of one env share one frame size")
@@ -140,9 +143,11 @@ class _Rig:
             self.renderer.scene.flags[flag] = 0
         self.cameras = {name: cam.mjv() for name, cam in task.cameras.items()}
         self.buffer = np.empty((SUPERSAMPLE * height, SUPERSAMPLE * width, 3), dtype=np.uint8)
+        _rendering_pid = os.getpid()
 
     def frames(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Every camera's view of ``data``, {camera: (H, W, 3) uint8} (new arrays)."""
+        _check_not_forked()
         frames = {}
         for name, cam in self.cameras.items():
             self.renderer.update_scene(data, camera=cam)
@@ -171,6 +176,20 @@ def _check_headless() -> None:
         raise RuntimeError(
             "pixel envs render headless: MuJoCo was imported with MUJOCO_GL unset before "
             "learning.envs set it; set MUJOCO_GL=egl (or osmesa) or import learning.envs first"
+        )
+
+
+_rendering_pid: int | None = None
+"""The process whose GL state the renderers live in (set by the first one)."""
+
+
+def _check_not_forked() -> None:
+    """RuntimeError in a child forked after its parent rendered: EGL (and Mesa's rasteriser
+    threads) do not survive fork, and rendering there would hang forever."""
+    if _rendering_pid is not None and _rendering_pid != os.getpid():
+        raise RuntimeError(
+            "pixel envs cannot render in a process forked after its parent rendered (GL state does "
+            "not survive fork); render only in the child, or start it with the 'spawn' method"
         )
 
 

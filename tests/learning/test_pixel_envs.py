@@ -2,6 +2,9 @@
 collect / evaluate / DAgger with frames (a few short episodes: a frame costs ~1-3 ms)."""
 
 import dataclasses
+import os
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -309,3 +312,29 @@ def test_demonstrators_act_on_the_privileged_state_as_on_reacher(make):
     pixels = evaluate(make(seed=1), REACHER, episodes=3, seed=0, max_steps=20)
     state = evaluate(make(seed=1), "Reacher-v5", episodes=3, seed=0, max_steps=20)
     assert pixels.returns == state.returns
+
+
+def test_a_child_forked_after_rendering_gets_an_error_instead_of_hanging():
+    make_env(REACHER).reset(seed=0)  # this process has rendered
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: report what rendering does, then leave at once
+        try:
+            make_env(REACHER).reset(seed=0)
+            message = b"rendered"
+        except RuntimeError as e:
+            message = str(e).encode()
+        os.write(write, message[:500])
+        os._exit(0)
+    os.close(write)
+    for _ in range(200):  # 20 s at most
+        done, _ = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child hung")
+    with os.fdopen(read, "rb") as pipe:
+        assert b"forked after its parent rendered" in pipe.read()
