@@ -206,11 +206,17 @@ def _rig(task: PixelTask, model: mujoco.MjModel, key: str) -> _Rig:
 
 
 class PixelObservation(gym.Wrapper):
-    """The underlying MuJoCo env observed as the module docstring says."""
+    """The underlying MuJoCo env observed as the module docstring says.
+
+    ``blind`` True skips rendering and shows black frames, for a rollout whose policy never
+    looks (the random baseline): ``env.set_wrapper_attr("blind", True, force=False)``.
+    """
 
     def __init__(self, env: gym.Env, task: PixelTask, rig: _Rig) -> None:
         super().__init__(env)
         self.task, self._rig = task, rig
+        self.blind = False
+        self._shapes = {name: (c.height, c.width, 3) for name, c in task.cameras.items()}
         self._state = list(task.state_indices)
         base = env.observation_space
         assert isinstance(base, gym.spaces.Box)
@@ -245,7 +251,11 @@ class PixelObservation(gym.Wrapper):
 
     def _observe(self, obs: np.ndarray, info: dict) -> tuple[dict, dict]:
         state = np.asarray(obs, dtype=np.float32)[self._state]
-        return {"state": state, "images": self.render_frames()}, {**info, PRIVILEGED: obs}
+        if self.blind:
+            images = {name: np.zeros(shape, np.uint8) for name, shape in self._shapes.items()}
+        else:
+            images = self.render_frames()
+        return {"state": state, "images": images}, {**info, PRIVILEGED: obs}
 
 
 def make_pixel_env(env_id: str, **kwargs: Any) -> gym.Env:

@@ -169,7 +169,7 @@ def random_baseline(
     """A uniform random policy on the same reset seeds as ``evaluate``.
 
     Episode i draws its actions from its own generator seeded with (seed, i), so the
-    result does not depend on ``num_envs`` either.
+    result does not depend on ``num_envs`` either. A pixel env renders no frames for it.
     """
     check_env_id(env_id)
     spec = action_spec(env_id)
@@ -182,7 +182,7 @@ def random_baseline(
                 generators[i] = np.random.default_rng([seed, int(i)])
         return np.stack([_uniform_action(generators[i], spec) for i in ids])
 
-    return _score(policy, env_id, episodes, seed, max_steps, num_envs, None)
+    return _score(policy, env_id, episodes, seed, max_steps, num_envs, None, frames=False)
 
 
 def normalized_score(policy_return: float, random_return: float, expert_return: float) -> float | None:
@@ -258,16 +258,20 @@ def run_episodes(
     num_envs: int,
     on_episode: Callable[[Episode], None],
     keep_images: bool = True,
+    frames: bool = True,
 ) -> None:
     """The lock-step batch loop; calls ``on_episode`` as each episode finishes.
 
-    ``keep_images`` False keeps only each env's current frames (the episodes come without).
+    ``keep_images`` False keeps only each env's current frames (the episodes come without);
+    ``frames`` False renders none (black frames: for a policy that never looks at them).
     """
     _check_positive(episodes=episodes, num_envs=num_envs)
     if max_steps is not None:
         _check_positive(max_steps=max_steps)
     spec = action_spec(env_id)
     envs = [make_env(env_id, max_steps=max_steps) for _ in range(min(num_envs, episodes))]
+    for env in envs if not frames else ():
+        env.set_wrapper_attr("blind", True, force=False)  # a pixel env's (learning.envs.pixels)
     try:
         running = [_Running.start(env, i, seed, keep_images) for i, env in enumerate(envs)]
         next_index = len(running)
@@ -413,6 +417,7 @@ def _score(
     max_steps: int | None,
     num_envs: int,
     on_progress: ProgressFn | None,
+    frames: bool = True,
 ) -> EvalResult:
     _check_positive(episodes=episodes)
     returns = [math.nan] * episodes
@@ -433,6 +438,7 @@ def _score(
         num_envs=num_envs,
         on_episode=_with_progress(score, episodes, on_progress),
         keep_images=False,
+        frames=frames,
     )
     verdicts = [s for s in successes if s is not None]
     return EvalResult(returns, lengths, verdicts if len(verdicts) == episodes else None)

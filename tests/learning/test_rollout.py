@@ -7,6 +7,7 @@ import pytest
 
 from learning.data.demonstrations import Demonstrations
 from learning.envs.experts import get_expert
+from learning.envs.observed import Observed
 from learning.envs.registry import SUCCESS_RULES, UnknownEnvError, action_spec
 from learning.envs.rollout import (
     Episode,
@@ -218,6 +219,19 @@ class TestPixelRollouts:
         assert seen[0] == (2, 0)
         a = random_baseline(env_id, episodes=3, seed=1, max_steps=20, num_envs=1)
         assert a == random_baseline(env_id, episodes=3, seed=1, max_steps=20, num_envs=3)
+        assert a == random_baseline("InvertedPendulum-v5", episodes=3, seed=1, max_steps=20)  # same physics
+
+    def test_without_frames_the_pixel_env_renders_nothing(self):
+        env_id, seen = "bcserve/ReacherPixels-v0", []
+
+        def look(observed: Observed) -> np.ndarray:
+            seen.append(int(observed.images["top"].max()))
+            return np.zeros((len(observed.episode_ids), 2), np.float32)
+
+        for frames in (True, False):
+            run_episodes(look, env_id, episodes=1, seed=0, max_steps=2, num_envs=1, on_episode=lambda e: None,
+                         frames=frames)  # fmt: skip
+        assert seen[0] > 0 and seen[2:] == [0, 0]  # rendered, then black
 
 
 class TestRandomBaseline:
