@@ -41,7 +41,7 @@ def policy_actor(policy: Any, *, execution: Execution | None = None, seed: int |
     model = policy.model
     goal_dims = torch.tensor(list(policy.spec.goal_dims), dtype=torch.int64)
     generator = torch.Generator().manual_seed(seed or 0) if model.stochastic else None
-    cameras = tuple(policy.spec.images)
+    cameras = dict(policy.spec.images)  # camera -> (H, W, C)
 
     def predict(
         observations: np.ndarray,
@@ -87,10 +87,15 @@ class _FrameActor:
         return self._predict(observed.observations, images=observed.images).actions  # type: ignore[no-any-return]
 
 
-def _frames(frames: dict[str, np.ndarray], cameras: tuple[str, ...]) -> dict[str, torch.Tensor]:
-    """The policy's cameras' frames as uint8 tensors; ValueError naming a camera the env lacks."""
+def _frames(frames: dict[str, np.ndarray], cameras: dict[str, tuple[int, ...]]) -> dict[str, torch.Tensor]:
+    """The policy's cameras' frames (B, [history,] H, W, C) as uint8 tensors; ValueError naming
+    a camera the env lacks or whose frames are not the size the policy was trained on."""
     missing = [cam for cam in cameras if cam not in frames]
     if missing:
         have = ", ".join(frames) or "none"
         raise ValueError(f"images: missing camera {missing[0]!r} (the env has: {have})")
+    for cam, shape in cameras.items():
+        if tuple(frames[cam].shape[-3:]) != tuple(shape):
+            got = tuple(frames[cam].shape[-3:])
+            raise ValueError(f"images.{cam}: the env's frames are {got}, the policy expects {tuple(shape)}")
     return {cam: torch.from_numpy(np.ascontiguousarray(frames[cam], dtype=np.uint8)) for cam in cameras}

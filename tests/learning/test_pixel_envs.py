@@ -274,10 +274,14 @@ class TestCameraPolicies:
             np.testing.assert_allclose(chunks[name], expected.action_chunks, rtol=1e-5, atol=1e-6)
         assert not np.allclose(chunks["same"], chunks["other"])  # the past frames reach the model
 
-    def test_a_policy_asks_for_the_camera_it_was_trained_on(self, reacher_demos):
+    def test_a_policy_asks_for_the_camera_and_frame_size_it_was_trained_on(self, reacher_demos):
         actor = policy_actor(train_bc(_tiny(), reacher_demos).policy)
         with pytest.raises(ValueError, match="images: missing camera 'top'"):
             evaluate(actor, PENDULUM, episodes=1, max_steps=2)
+        small = dataclasses.replace(reacher_demos, images={"top": reacher_demos.images["top"][:, ::2, ::2]})
+        actor = policy_actor(train_bc(_tiny(), small).policy)  # trained on 32 x 32 frames
+        with pytest.raises(ValueError, match=r"images.top: the env's frames are \(64, 64, 3\)"):
+            evaluate(actor, REACHER, episodes=1, max_steps=2)
 
     def test_dagger_relabels_from_the_privileged_state_and_keeps_frames(self, reacher_demos):
         checkpoints, figures = [], []
