@@ -10,7 +10,10 @@ them takes the state-only path unchanged.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import orjson
@@ -38,8 +41,9 @@ INLINE_ROWS = 64
 INLINE_FRAMES = 8
 """... and with at most this many camera frames (a PNG decode costs about a thread hop)."""
 FRAMES_MARK = b'"image'
-"""Bodies holding it may carry frames: parsed by orjson, which builds their nested lists in half
-pydantic's time; the others (state only) are validated straight from bytes, as before."""
+"""Bodies holding it may carry frames: parsed by orjson (faster at nested lists than pydantic's
+JSON mode) with the garbage collector paused; the others (state only) are validated straight
+from bytes, as before."""
 
 
 def _as_batch(single, batch, field: str) -> tuple[np.ndarray | None, bool]:  # type: ignore[no-untyped-def]
@@ -78,6 +82,25 @@ def _history(body: PredictRequest, single: bool) -> np.ndarray | None:
     except ValueError:
         raise InvalidInput("'history' rows must all have the same length") from None
     return history[None] if single and history.ndim == 2 else history
+
+
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """The cyclic garbage collector off while a body with frames is parsed and answered.
+
+    A 64 x 64 RGB frame sent as nested lists is 4,160 lists (acyclic: nothing for the
+    collector to find), and the collections their allocation sets off cost several times the
+    parse itself (4 ms against 0.35 ms for orjson). Freed by reference counting before the
+    collector is back, they leave it nothing to do. Process-wide, so a request that finds it
+    already paused leaves it to whoever paused it.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def _parse(raw: bytes) -> PredictRequest:
@@ -172,10 +195,20 @@ PREDICT_RESPONSES: dict = {
 async def predict(request: Request) -> Response:
     """Ensembles answer from one batched forward pass over all members."""
     start = time.perf_counter()
-    body = _parse(await request.body())
-    if _inline(body):  # a thread hop costs more than answering a few rows here
-        return Response(_answer(request, body, start), media_type="application/json")
-    return Response(await run_in_threadpool(_answer, request, body, start), media_type="application/json")
+    raw = await request.body()
+    if FRAMES_MARK not in raw:  # state only
+        body = _parse(raw)
+        if _inline(body):  # a thread hop costs more than answering a few rows here
+            return Response(_answer(request, body, start), media_type="application/json")
+        return Response(await run_in_threadpool(_answer, request, body, start), media_type="application/json")
+    with _collector_paused():
+        body = _parse(raw)
+        if _inline(body):
+            answer = _answer(request, body, start)
+        else:
+            answer = await run_in_threadpool(_answer, request, body, start)
+        del body  # its frames' lists go while the collector is still off
+    return Response(answer, media_type="application/json")
 
 
 PATH = "/v1/predict"
