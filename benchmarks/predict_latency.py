@@ -308,6 +308,8 @@ def run_images(port: int, policy, requests: int) -> None:
     }
     client = Client(f"http://127.0.0.1:{port}")
     asks = {name: (lambda w=way: raw.post(*w)) for name, way in ways.items()}
+    single = np.full(OBS_DIM, 0.1, dtype=np.float32)
+    asks["bcserve_client, state-only"] = lambda: client.policies.predict("single", single)
     asks["bcserve_client (PNG, httpx)"] = lambda: client.policies.predict("camera", state[0],
                                                                           images={"top": frame})
     lat = {name: np.empty(requests) for name in asks}
