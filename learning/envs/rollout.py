@@ -21,15 +21,18 @@ A plain act function gets the state rows only. ``collect`` keeps the frames
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.data.frames import FrameFile
 from learning.envs.experts import Expert
 from learning.envs.observed import Observed
 from learning.envs.pixels import PRIVILEGED
@@ -201,22 +204,69 @@ def collect(
     max_steps: int | None = None,
     num_envs: int = 8,
     on_progress: ProgressFn | None = None,
+    frames_dir: str | Path | None = None,
 ) -> Demonstrations:
     """Demonstrations of ``expert_or_act`` on the seeds ``evaluate`` uses, with rewards
     (and a pixel env's frames, ``images``).
 
     An episodic demonstrator (``act_episodes``, ``learning.envs.demonstrators``) is used per episode.
+    ``frames_dir`` stages a pixel env's frames in files there as the episodes finish, so
+    memory holds about ``num_envs`` episodes of frames instead of all of them; ``images``
+    are then read-only maps of unlinked files (``learning.data.frames.FrameFile``).
     """
-    found = collect_episodes(
-        expert_or_act,
-        env_id,
-        episodes=episodes,
-        seed=seed,
-        max_steps=max_steps,
-        num_envs=num_envs,
-        on_progress=on_progress,
-    )
-    return demonstrations(found, action_spec(env_id))
+    spec = action_spec(env_id)
+    if frames_dir is None:
+        found = collect_episodes(
+            expert_or_act,
+            env_id,
+            episodes=episodes,
+            seed=seed,
+            max_steps=max_steps,
+            num_envs=num_envs,
+            on_progress=on_progress,
+        )
+        return demonstrations(found, spec)
+    _check_positive(episodes=episodes)
+    with contextlib.ExitStack() as stack:
+        staged = _StagedFrames(Path(frames_dir), stack)
+        run_episodes(
+            episode_policy(expert_or_act),
+            env_id,
+            episodes=episodes,
+            seed=seed,
+            max_steps=max_steps,
+            num_envs=num_envs,
+            on_episode=_with_progress(staged.add, episodes, on_progress),
+        )
+        return demonstrations(staged.episodes, spec, images=staged.finish())
+
+
+class _StagedFrames:
+    """Finished episodes taken in index order, their frames appended to one file a camera."""
+
+    def __init__(self, directory: Path, stack: contextlib.ExitStack) -> None:
+        self.directory, self.stack = directory, stack
+        self.episodes: list[Episode] = []
+        """Taken so far, in index order, without their frames."""
+        self._waiting: dict[int, Episode] = {}
+        self._files: dict[str, FrameFile] = {}
+
+    def add(self, episode: Episode) -> None:
+        self._waiting[episode.index] = episode
+        while len(self.episodes) in self._waiting:  # the next episode in index order is done
+            taken = self._waiting.pop(len(self.episodes))
+            for cam, frames in taken.images.items():  # (L, H, W, C)
+                if cam not in self._files:
+                    _, h, w, c = frames.shape
+                    rows_as_appended = (-1, h, w, c)
+                    staging = FrameFile(self.directory, f"images_{cam}", rows_as_appended)
+                    self._files[cam] = self.stack.enter_context(staging)
+                self._files[cam].append(frames)
+            self.episodes.append(replace(taken, images={}))
+
+    def finish(self) -> dict[str, np.ndarray]:
+        """Camera -> (T, H, W, C) read-only frames of every episode taken."""
+        return {cam: file.finish() for cam, file in self._files.items()}
 
 
 def collect_episodes(
@@ -459,8 +509,10 @@ def _with_progress(
     return handle
 
 
-def demonstrations(episodes: list[Episode], spec: ActionSpec) -> Demonstrations:
-    """Finished episodes (in index order) as one dataset, frames included."""
+def demonstrations(
+    episodes: list[Episode], spec: ActionSpec, images: dict[str, np.ndarray] | None = None
+) -> Demonstrations:
+    """Finished episodes (in index order) as one dataset, with their frames or ``images``."""
     lengths = [len(e.rewards) for e in episodes]
     ends = np.cumsum(lengths) - 1  # (E,) last row of each episode
     terminals = np.zeros(sum(lengths), dtype=bool)
@@ -468,7 +520,8 @@ def demonstrations(episodes: list[Episode], spec: ActionSpec) -> Demonstrations:
     terminals[ends] = [e.terminated for e in episodes]
     truncations[ends] = [e.truncated and not e.terminated for e in episodes]
     actions = np.concatenate([e.actions for e in episodes])
-    images = {cam: np.concatenate([e.images[cam] for e in episodes]) for cam in episodes[0].images}
+    if images is None:
+        images = {cam: np.concatenate([e.images[cam] for e in episodes]) for cam in episodes[0].images}
     return Demonstrations(
         observations=np.concatenate([e.observations for e in episodes]),  # (T, obs_dim)
         actions=actions.astype(np.int64 if spec.type == "discrete" else np.float32),

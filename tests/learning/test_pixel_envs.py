@@ -167,6 +167,14 @@ class TestCollect:
         np.testing.assert_array_equal(demos.images["top"][20], obs["images"]["top"])
         np.testing.assert_array_equal(demos.observations[20], obs["state"])
 
+    def test_frames_staged_on_disk_are_the_same_and_leave_no_file(self, reacher_demos, tmp_path):
+        expert = get_expert(REACHER)
+        staged = collect(expert, REACHER, episodes=3, seed=0, max_steps=20, num_envs=2, frames_dir=tmp_path)
+        assert not staged.images["top"].flags.writeable and list(tmp_path.iterdir()) == []
+        for name in ("observations", "actions", "episode_ids", "rewards", "terminals", "truncations"):
+            np.testing.assert_array_equal(getattr(staged, name), getattr(reacher_demos, name))
+        np.testing.assert_array_equal(staged.images["top"], reacher_demos.images["top"])
+
     def test_pendulum_has_no_state(self):
         demos = collect(get_expert(PENDULUM), PENDULUM, episodes=1, seed=0, max_steps=5)
         assert demos.observations.shape == (5, 0) and demos.images["side"].shape == (5, 64, 64, 3)
