@@ -219,6 +219,7 @@ def collect_demos(ctx: JobContext) -> dict[str, Any]:
         seed=params.seed,
         max_steps=params.max_steps,
         on_progress=lambda f: ctx.report(0.9 * f),
+        frames_dir=ctx.store.tmp_dir,  # a pixel env's frames wait on disk, not in memory
     )
     sha, size = store_arrays(ctx.store, demos)
 

@@ -227,6 +227,7 @@ def collect(
         )
         return demonstrations(found, spec)
     _check_positive(episodes=episodes)
+    Path(frames_dir).mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as stack:
         staged = _StagedFrames(Path(frames_dir), stack)
         run_episodes(
