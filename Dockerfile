@@ -2,8 +2,9 @@
 # (`make install`), so CI's `make test` exercises the same install path.
 FROM python:3.11-slim
 
+# libegl1, libegl-mesa0, libgl1-mesa-dri: headless EGL rendering of the pixel envs (software, no GPU)
 RUN apt-get update \
- && apt-get install -y --no-install-recommends make curl \
+ && apt-get install -y --no-install-recommends make curl libegl1 libegl-mesa0 libgl1-mesa-dri \
  && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /srv/bcserve

@@ -6,7 +6,7 @@ PIP := $(PY) -m pip
 EXTRAS ?=
 # e.g. `make install EXTRAS=s3` adds boto3 for an s3:// artifact store (the Dockerfile does).
 
-.PHONY: run test lint bench services browser install install-dev clean
+.PHONY: run test lint bench services browser gl install install-dev clean
 
 $(VENV)/.installed: pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,7 +40,13 @@ $(CHROMIUM):
 
 browser: $(CHROMIUM)
 
-test: install-dev services browser
+# The pixel envs render headless through EGL: Mesa's software rasteriser where there is no GPU.
+gl:
+	@ldconfig -p | grep -q libEGL_mesa || { DEBIAN_FRONTEND=noninteractive apt-get update -qq \
+	  && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+	  libegl1 libegl-mesa0 libgl1-mesa-dri < /dev/null; }
+
+test: install-dev services browser gl
 	$(PY) -m pytest --durations=25
 
 lint: install-dev
