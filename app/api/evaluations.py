@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Job
-from app.deps import CeleryDep, SessionDep, SettingsDep
+from app.deps import CeleryDep, SessionDep, SettingsDep, StoreDep
 from app.errors import InvalidInput
 from app.schemas.evaluations import CollectCreate, EvaluationCreate
 from app.schemas.job_params import CollectJobParams, EvaluateJobParams
@@ -14,7 +14,7 @@ from app.schemas.jobs import JobPublic
 from app.schemas.operations import EnvPublic
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
-from app.services.policies import get_version, training_dataset
+from app.services.policies import get_version, policy_cameras, training_dataset
 from learning.envs.registry import list_envs
 
 router = APIRouter(tags=["evaluation"])
@@ -36,7 +36,7 @@ def _check_episodes(episodes: int, limit: int) -> None:
 
 @router.post("/evaluations", status_code=202, response_model=JobPublic)
 def create_evaluation(
-    body: EvaluationCreate, session: SessionDep, celery: CeleryDep, settings: SettingsDep
+    body: EvaluationCreate, session: SessionDep, celery: CeleryDep, settings: SettingsDep, store: StoreDep
 ) -> Job:
     """Roll a policy version out in its environment; the result lands in the job."""
     _check_episodes(body.episodes, settings.max_eval_episodes)
@@ -48,7 +48,8 @@ def create_evaluation(
             f"policy {version.policy_name!r} v{version.version} has no environment: send env_id",
             errors=[{"loc": ["body", "env_id"], "msg": "required for this policy"}],
         )
-    require_env(env_id, observation_dim=version.observation_dim, action=version.action)
+    cameras = policy_cameras(store, version.config_sha256) or None  # state only: may act in a pixel env
+    require_env(env_id, observation_dim=version.observation_dim, action=version.action, images=cameras)
     _check_execution(body, version.config or {})
     params = EvaluateJobParams(
         policy=version.policy_name,

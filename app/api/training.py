@@ -47,6 +47,7 @@ def _check_algorithm(body: TrainingJobCreate, dataset: Dataset) -> str | None:
             env_id,
             observation_dim=dataset.observation_dim,
             action=None if action_type == "none" else dataset.action,
+            images=dataset.images or {},
         )
     return env_id
 

@@ -13,15 +13,20 @@ from learning.envs.registry import UnknownEnvError, describe_env
 
 
 def require_env(
-    env_id: str, *, observation_dim: int | None = None, action: dict[str, Any] | None = None
+    env_id: str,
+    *,
+    observation_dim: int | None = None,
+    action: dict[str, Any] | None = None,
+    images: dict[str, list[int]] | None = None,
 ) -> dict:
     """The env's description; 422 when it is unknown or the data/policy does not fit it
-    (``learning.envs.compatibility.check_fit``, the one rule)."""
+    (``learning.envs.compatibility.check_fit``, the one rule; ``images`` None: cameras unchecked)."""
     try:
         env = describe_env(env_id)
         if observation_dim is not None:
             fits = None if action is None else ActionSpec.from_dict(action)
-            check_fit(env_id, observation_dim=observation_dim, action=fits)
+            cameras = None if images is None else {cam: tuple(shape) for cam, shape in images.items()}
+            check_fit(env_id, observation_dim=observation_dim, action=fits, images=cameras)
     except (UnknownEnvError, DataError) as exc:
         detail = str(exc)
         if isinstance(exc, DataError):

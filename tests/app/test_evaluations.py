@@ -12,6 +12,7 @@ from learning.train.config import TrainConfig
 from tests.helpers import assert_problem, register_version
 
 BUILT_IN_EXPERTS = ("CartPole-v1", "Pendulum-v1", "InvertedPendulum-v5", "Reacher-v5")
+TINY = TrainConfig(hidden_dims=(8,), max_steps=1)
 
 
 def job_count(client) -> int:
@@ -177,6 +178,28 @@ class TestEvaluations:
         )
         assert body["errors"][0]["loc"] == ["body", "env_id"]
         assert job_count(client) == 0
+
+    def test_camera_policy_needs_its_camera_in_the_env(self, client):
+        """Cameras are checked up front (before: 202, then the job failed in the worker)."""
+        rng = np.random.default_rng(0)
+        side = rng.integers(0, 256, size=(40, 64, 64, 3), dtype=np.uint8)
+        demos = Demonstrations(rng.normal(size=(40, 4)).astype(np.float32), rng.uniform(-1, 1, (40, 1)),
+                               np.repeat(np.arange(4), 10), images={"side": side},
+                               action_spec=ActionSpec("continuous", 1, None, [-3.0], [3.0]))
+        register_version(client.app, name="cam", demos=demos, config=TINY)
+        r = client.post("/v1/evaluations", json={"policy": "cam", "env_id": "InvertedPendulum-v5"})
+        body = assert_problem(r, 422, "InvertedPendulum-v5", "images_side", "no cameras")
+        assert body["errors"][0]["loc"] == ["body", "env_id"]
+        assert job_count(client) == 0
+
+    def test_state_policy_may_act_in_a_pixel_env(self, client):
+        rng = np.random.default_rng(0)
+        demos = Demonstrations(rng.normal(size=(40, 6)).astype(np.float32), rng.uniform(-1, 1, (40, 2)),
+                               np.repeat(np.arange(4), 10),
+                               action_spec=ActionSpec("continuous", 2, None, [-1.0, -1.0], [1.0, 1.0]))
+        register_version(client.app, name="arm", demos=demos, config=TINY)
+        r = client.post("/v1/evaluations", json={"policy": "arm", "env_id": "bcserve/ReacherPixels-v0"})
+        assert r.status_code == 202, r.text
 
     @pytest.mark.parametrize("episodes", [0, -3, 1.5, "many"])
     def test_bad_episodes(self, client, add_version, episodes):

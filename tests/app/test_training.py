@@ -46,6 +46,19 @@ def job_count(client) -> int:
         return session.query(Job).count()
 
 
+def camera_dataset(client, state_dim: int) -> dict:
+    """Two 3-row JSON episodes with an 8x8 ``top`` camera, ``state_dim`` state and 1-dim actions."""
+    buf = io.BytesIO()
+    Image.new("RGB", (8, 8), (90, 90, 90)).save(buf, format="PNG")
+    episode = {"images": {"top": [base64.b64encode(buf.getvalue()).decode("ascii")] * 3},
+               "actions": [[0.1], [0.2], [0.3]]}
+    if state_dim:
+        episode["observations"] = [[0.0] * state_dim] * 3
+    r = client.post("/v1/datasets", json={"name": "cams", "episodes": [episode, episode]})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
 @pytest.fixture
 def cartpole(client) -> dict:
     """A discrete CartPole-shaped dataset (obs 4, 2 actions) whose env_id is CartPole-v1."""
@@ -136,16 +149,9 @@ class TestAccepted:
     @pytest.mark.parametrize("state_dim", [0, 2])
     def test_cameras_are_input_enough(self, client, state_dim):
         """A camera dataset without state (or with all of it masked) still has an input: accepted."""
-        buf = io.BytesIO()
-        Image.new("RGB", (8, 8), (90, 90, 90)).save(buf, format="PNG")
-        frame = base64.b64encode(buf.getvalue()).decode("ascii")
-        episode = {"images": {"top": [frame] * 3}, "actions": [[0.1], [0.2], [0.3]]}
-        if state_dim:
-            episode["observations"] = [[0.0] * state_dim] * 3
-        r = client.post("/v1/datasets", json={"name": "cams", "episodes": [episode, episode]})
-        assert r.status_code == 201, r.text
-        assert r.json()["observation_dim"] == state_dim and r.json()["images"] == {"top": [8, 8, 3]}
-        accepted = post(client, r.json()["id"], config={"observation_mask": list(range(state_dim))})
+        dataset = camera_dataset(client, state_dim)
+        assert dataset["observation_dim"] == state_dim and dataset["images"] == {"top": [8, 8, 3]}
+        accepted = post(client, dataset["id"], config={"observation_mask": list(range(state_dim))})
         assert accepted.status_code == 202, accepted.text
 
 
@@ -296,6 +302,15 @@ class TestRejected:
             "goal_dims",
         )
         assert body["errors"][0]["loc"] == ["body", "config", "observation_mask"]
+        assert job_count(client) == 0
+
+    @pytest.mark.parametrize("algorithm", ["bc", "dagger"])
+    def test_camera_data_needs_its_camera_in_the_env(self, client, algorithm):
+        """Cameras are checked up front (before: 202, then a DAgger job failed in the worker)."""
+        dataset = camera_dataset(client, 4)
+        body = assert_problem(post(client, dataset["id"], algorithm=algorithm, env_id="InvertedPendulum-v5"),
+                              422, "InvertedPendulum-v5", "images_top", "no cameras")
+        assert body["errors"][0]["loc"] == ["body", "env_id"]
         assert job_count(client) == 0
 
     @pytest.mark.parametrize(("mask", "fragment"), [([4], "4"), ([0, 1, 2, 3], "every")])
