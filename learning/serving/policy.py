@@ -92,6 +92,8 @@ class Policy:
             if image_history:
                 raise ValueError("image_history: this policy takes no frame history")
             return None
+        if image_history is None:
+            return None  # the current frame is repeated, as training pads an episode's start
         if not isinstance(image_history, dict):
             raise ValueError(f"image_history: this policy needs the last {steps} frames of each camera")
         _check_cameras("image_history", image_history, expected)

@@ -70,10 +70,12 @@ def upload_lerobot(service: Service, tmp_path: Path, name: str, **options) -> tu
     return body, data.state
 
 
-def stored_frame(service: Service, dataset_id: str, index: int) -> tuple[bytes, np.ndarray]:
-    """The dataset's ``top`` frame at row ``index`` from the frames endpoint: PNG bytes and pixels."""
+def stored_frame(
+    service: Service, dataset_id: str, index: int, camera: str = "top"
+) -> tuple[bytes, np.ndarray]:
+    """The dataset's ``camera`` frame at row ``index`` from the frames endpoint: PNG bytes and pixels."""
     with service.http() as http:
-        answer = http.get(f"/v1/datasets/{dataset_id}/frames", params={"camera": "top", "index": index})
+        answer = http.get(f"/v1/datasets/{dataset_id}/frames", params={"camera": camera, "index": index})
     assert answer.status_code == 200, answer.text
     assert answer.headers["content-type"] == "image/png" and answer.content[:4] == b"\x89PNG"
     pixels = np.asarray(Image.open(io.BytesIO(answer.content)).convert("RGB"))
@@ -81,17 +83,17 @@ def stored_frame(service: Service, dataset_id: str, index: int) -> tuple[bytes, 
     return answer.content, pixels
 
 
-def oip_actions(service: Service, policy: str, state: np.ndarray, frames: np.ndarray) -> np.ndarray:
+def oip_actions(service: Service, policy: str, tensors: dict[str, np.ndarray]) -> np.ndarray:
+    """``actions`` from OIP infer through tritonclient, every input as binary data."""
     client = triton.InferenceServerClient(url=service.url.removeprefix("http://"))
     try:
-        meta = client.get_model_metadata(policy)
-        assert {"name": "images.top", "datatype": "UINT8", "shape": [-1, 64, 64, 3]} in meta["inputs"], meta
-        inputs = [
-            triton.InferInput("observations", list(state.shape), "FP32"),
-            triton.InferInput("images.top", list(frames.shape), "UINT8"),
-        ]
-        inputs[0].set_data_from_numpy(state, binary_data=True)
-        inputs[1].set_data_from_numpy(frames, binary_data=True)
+        listed = {i["name"]: i for i in client.get_model_metadata(policy)["inputs"]}
+        inputs = []
+        for name, array in tensors.items():
+            datatype = "UINT8" if array.dtype == np.uint8 else "FP32"
+            assert listed[name]["datatype"] == datatype and listed[name]["shape"][1:] == list(array.shape[1:])
+            inputs.append(triton.InferInput(name, list(array.shape), datatype))
+            inputs[-1].set_data_from_numpy(array, binary_data=True)
         result = client.infer(
             policy, inputs, outputs=[triton.InferRequestedOutput("actions", binary_data=True)]
         )
@@ -125,22 +127,23 @@ def serve_lerobot(service: Service, tmp_path: Path, name: str, **options) -> Non
     png_actions, list_actions = (np.asarray(a.json()["actions"], np.float32) for a in answers)
     assert png_actions.shape == (len(rows), 2) and np.isfinite(png_actions).all()
     np.testing.assert_array_equal(png_actions, list_actions)
-    np.testing.assert_array_equal(oip_actions(service, name, observations, np.stack(frames)), png_actions)
+    oip = oip_actions(service, name, {"observations": observations, "images.top": np.stack(frames)})
+    np.testing.assert_array_equal(oip, png_actions)
     with service.http() as http:  # a frame missing from one camera's rows is a 422 naming it
         short = http.post("/v1/predict", json={**as_png, "images": {"top": as_png["images"]["top"][:2]}})
     assert short.status_code == 422 and "images.top" in short.text, short.text
 
 
 class TestEmbeddedBroker:
-    def test_lerobot_v30_av1_upload_train_serve(self, embedded_service, tmp_path):
+    def test_lerobot_v30_av1_tar_gz_upload_train_serve(self, embedded_service, tmp_path):
         serve_lerobot(embedded_service, tmp_path, "lerobot-v30", version="v3.0", codec="libsvtav1")
 
 
-@pytest.mark.slow
 class TestRedisBroker:
-    def test_lerobot_v21_h264_upload_train_serve(self, redis_service, tmp_path):
-        serve_lerobot(redis_service, tmp_path, "lerobot-v21", version="v2.1", codec="libx264")
+    def test_lerobot_v21_h264_zip_upload_train_serve(self, redis_service, tmp_path):
+        serve_lerobot(redis_service, tmp_path, "lerobot-v21", version="v2.1", codec="libx264", kind="zip")
 
+    @pytest.mark.slow
     def test_reacher_pixels_collect_train_evaluate_dagger(self, redis_service):
         env_id = "bcserve/ReacherPixels-v0"
         dataset = collect(redis_service, env_id, episodes=3)
@@ -178,3 +181,21 @@ class TestRedisBroker:
         result = evaluate(redis_service, "pendulum-pixels", episodes=2, env_id=env_id, seed=5, max_steps=20)
         assert len(result["returns"]) == 2 and np.isfinite(result["returns"]).all()
         assert 0 <= result["success_rate"] <= 1 and np.isfinite(result["normalized_score"]), result
+        (png0, frame0), (png1, frame1) = (stored_frame(redis_service, dataset.id, r, "side") for r in (0, 1))
+        now = {"side": [base64.b64encode(p).decode("ascii") for p in (png0, png1)]}
+        past = {"side": [[now["side"][0]], [now["side"][0]]]}  # one past frame a row: row 0's
+        with redis_service.http() as http:  # no observations: the policy has no state
+            answers = [
+                http.post("/v1/predict", json={"policy": "pendulum-pixels", "images": now, **extra})
+                for extra in ({"image_history": past}, {})
+            ]
+        for answer in answers:
+            assert answer.status_code == 200, answer.text
+        with_past, repeated = (np.asarray(a.json()["actions"], np.float32) for a in answers)
+        assert with_past.shape == (2, 1) and np.isfinite(with_past).all()
+        np.testing.assert_array_equal(with_past[0], repeated[0])  # row 0's past is its own frame repeated
+        frames, history = np.stack([frame0, frame1]), np.stack([frame0, frame0])[:, None]
+        oip = oip_actions(
+            redis_service, "pendulum-pixels", {"images.side": frames, "image_history.side": history}
+        )
+        np.testing.assert_array_equal(oip, with_past)

@@ -73,6 +73,15 @@ class TestLearnsFromFrames:
         out = policy.predict(None, images={"top": demos.images["top"][:5]})
         assert out.actions.shape == (5, 2)
 
+    def test_without_image_history_the_current_frame_is_repeated(self):
+        demos = dot_demos(n_episodes=4, state_dim=0)
+        policy = train_bc(config("act", history=1, max_steps=3), demos).policy
+        frames = demos.images["top"][:5]
+        repeated = policy.predict(None, images={"top": frames}, image_history={"top": frames[:, None]})
+        np.testing.assert_array_equal(policy.predict(None, images={"top": frames}).actions, repeated.actions)
+        older = policy.predict(None, images={"top": frames}, image_history={"top": frames[::-1, None]})
+        assert not np.array_equal(older.actions, repeated.actions)  # the history is read
+
     def test_the_encoder_learns(self):
         """The conv weights move: gradients reach the encoder through the mlp's kernel."""
         demos = dot_demos(n_episodes=4)
