@@ -287,8 +287,10 @@ class Policies(_Resource):
         if images is not None:
             extra["images"] = {c: _frames(f, single, f"images.{c}") for c, f in images.items()}
         if image_history is not None:
-            extra["image_history"] = {c: encode_frames(_rows(f, single), f"image_history.{c}", history=True)
-                                      for c, f in image_history.items()}
+            extra["image_history"] = {
+                c: encode_frames(_rows(f, single, 5), f"image_history.{c}", history=True)
+                for c, f in image_history.items()
+            }
         answer = self.http.json("POST", "/v1/predict", json={**body, **extra}, idempotent=True)
         return Prediction.from_json(answer)
 
@@ -325,13 +327,13 @@ def _frames(frames: Any, single: bool, where: str) -> list[Any]:
     """One base64 frame per row: encoded PNG or JPEG files (a list of bytes) as they are, arrays as PNG."""
     if isinstance(frames, list | tuple) and frames and all(isinstance(f, bytes) for f in frames):
         return [base64.b64encode(f).decode("ascii") for f in frames]
-    return encode_frames(_rows(frames, single), where)
+    return encode_frames(_rows(frames, single, 4), where)
 
 
-def _rows(frames: Any, single: bool) -> np.ndarray:
-    """Frames with their row axis: one observation's may come without it."""
+def _rows(frames: Any, single: bool, ndim: int) -> np.ndarray:
+    """Frames with their row axis (``ndim`` axes in all): one observation's may come without it."""
     array = np.asarray(frames)
-    return array[None] if single else array
+    return array[None] if single and array.ndim == ndim - 1 else array
 
 
 def _jsonable(value: Any) -> Any:

@@ -175,11 +175,13 @@ class TestClient:
         with server.client(READ) as client:
             got = client.policies.predict("cam", obs, images=images)
             one = client.policies.predict("cam", obs[0], images={cam: f[0] for cam, f in images.items()})
+            also = client.policies.predict("cam", obs[0], images={cam: f[:1] for cam, f in images.items()})
             side = images["top"]
             pixels = client.policies.predict("pixels", images={"side": side})
             assert client.policies.version("cam", 1).images == {"top": [16, 16, 3], "wrist": [8, 8, 1]}
         close(got.actions, policies["cam"].predict(obs, images=images).actions)
         close(one.actions, got.actions[0])
+        close(also.actions, got.actions[0])
         close(pixels.actions, policies["pixels"].predict(None, images={"side": side}).actions)
 
     def test_remote_policy_passes_frames_and_their_history(self, server, policies):
