@@ -84,9 +84,13 @@ class PixelTask:
 
 
 def _bright(model: mujoco.MjModel) -> None:
+    """A brighter headlight without glare, and spheres and capsules of 16 x 8 facets instead
+    of 28 x 16 (0.5 vs 0.8 ms a ReacherPixels frame; 64 x 64 frames differ by 0.16 on average)."""
     model.vis.headlight.ambient[:] = 0.4
     model.vis.headlight.diffuse[:] = 0.6
     model.vis.headlight.specular[:] = 0.0
+    model.vis.quality.numslices = 16
+    model.vis.quality.numstacks = 8
 
 
 def _reacher_style(model: mujoco.MjModel) -> None:
