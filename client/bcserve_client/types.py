@@ -42,6 +42,8 @@ class Dataset:
     created_at: datetime
     warnings: list[str]
     stats: dict[str, Any] = field(default_factory=dict)
+    images: dict[str, list[int]] = field(default_factory=dict)
+    """Cameras: ``{camera: [H, W, C]}`` ({} without)."""
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
 

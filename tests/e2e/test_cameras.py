@@ -2,7 +2,8 @@
 
 A real API process and a real ``bcserve worker`` (tests/e2e/conftest.py): LeRobotDataset v3.0 (AV1)
 on the embedded broker and v2.1 (H.264) on Redis go upload -> train -> predict (PNG, nested lists,
-OIP binary); ReacherPixels and InvertedPendulumPixels go collect -> train (DAgger too) -> evaluate.
+OIP binary, the ONNX artifact); a camera training job survives a SIGKILL; ReacherPixels and
+InvertedPendulumPixels go collect -> train (DAgger too) -> evaluate -> predict.
 Datasets are tiny and training short: this is behaviour, not quality (benchmarks measure that).
 """
 
@@ -10,16 +11,19 @@ from __future__ import annotations
 
 import base64
 import io
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import pytest
 import tritonclient.http as triton
 from PIL import Image
 
 from bcserve_client import Dataset
 from tests.e2e.conftest import Service
-from tests.e2e.test_service import evaluate, train
+from tests.e2e.test_service import evaluate, pool_children, running_at_epoch, train, wait_for
 from tests.lerobot_fixtures import frame_level, lerobot_archive
 
 SMALL = {"max_steps": 30, "hidden_dims": [32]}
@@ -129,6 +133,12 @@ def serve_lerobot(service: Service, tmp_path: Path, name: str, **options) -> Non
     np.testing.assert_array_equal(png_actions, list_actions)
     oip = oip_actions(service, name, {"observations": observations, "images.top": np.stack(frames)})
     np.testing.assert_array_equal(oip, png_actions)
+    with service.http() as http:
+        onnx = http.get(f"/v1/policies/{name}/versions/1/artifact", params={"format": "onnx"})
+    assert onnx.status_code == 200, onnx.text
+    session = ort.InferenceSession(onnx.content, providers=["CPUExecutionProvider"])
+    feeds = {"observations": observations, "images.top": np.stack(frames)}
+    np.testing.assert_allclose(session.run(["actions"], feeds)[0], png_actions, rtol=1e-4, atol=1e-5)
     with service.http() as http:  # a frame missing from one camera's rows is a 422 naming it
         short = http.post("/v1/predict", json={**as_png, "images": {"top": as_png["images"]["top"][:2]}})
     assert short.status_code == 422 and "images.top" in short.text, short.text
@@ -144,14 +154,32 @@ class TestRedisBroker:
         serve_lerobot(redis_service, tmp_path, "lerobot-v21", version="v2.1", codec="libx264", kind="zip")
 
     @pytest.mark.slow
+    def test_camera_training_killed_mid_way_resumes_from_its_checkpoint(self, redis_service, tmp_path):
+        dataset, _ = upload_lerobot(redis_service, tmp_path, "survivor", version="v3.0", codec="libx264")
+        steps = 300  # one step an epoch (27 training rows); ~10 s on 2 busy cores
+        with redis_service.client() as client:
+            job = client.jobs.train(dataset["id"], "survivor", config={**SMALL, "max_steps": steps})
+            wait_for(lambda: running_at_epoch(client, job.id, 40), what="40 epochs")
+            for pid in pool_children(redis_service.workers[-1].pid):
+                os.kill(pid, signal.SIGKILL)
+        final = redis_service.wait_job(job.id, timeout=240)
+        assert final.status == "succeeded", (final, redis_service.logs())
+        assert final.attempts == 2 and final.metrics["epoch"] == steps
+        (resumed_at,) = final.metrics["resumed_at_epoch"]
+        assert 1 < resumed_at < steps  # from the checkpoint, frames and all
+        print(f"\ncamera training killed after epoch 40+, resumed at epoch {resumed_at} of {steps}")
+        with redis_service.client() as client:
+            assert client.policies.version("survivor", 1).images == {"top": [64, 64, 3]}
+
+    @pytest.mark.slow
     def test_reacher_pixels_collect_train_evaluate_dagger(self, redis_service):
         env_id = "bcserve/ReacherPixels-v0"
         dataset = collect(redis_service, env_id, episodes=3)
-        assert dataset.raw["images"] == {"top": [64, 64, 3]} and dataset.observation_dim == 6
+        assert dataset.images == {"top": [64, 64, 3]} and dataset.observation_dim == 6
         assert dataset.num_transitions == 150  # Reacher's 50 steps an episode
         version = trained(redis_service, dataset.id, "reacher-pixels", **SMALL)
         assert version["images"] == {"top": [64, 64, 3]}
-        result = evaluate(redis_service, "reacher-pixels", episodes=2, env_id=env_id, seed=5)
+        result = evaluate(redis_service, "reacher-pixels", episodes=2, seed=5)  # env: the dataset's
         assert 0 <= result["success_rate"] <= 1 and np.isfinite(result["normalized_score"]), result
         assert len(result["returns"]) == 2
         with redis_service.client() as client:
@@ -174,7 +202,7 @@ class TestRedisBroker:
     def test_inverted_pendulum_pixels_act_history_without_state(self, redis_service):
         env_id = "bcserve/InvertedPendulumPixels-v0"
         dataset = collect(redis_service, env_id, episodes=2, max_steps=20)
-        assert dataset.raw["images"] == {"side": [64, 64, 3]} and dataset.observation_dim == 0
+        assert dataset.images == {"side": [64, 64, 3]} and dataset.observation_dim == 0
         version = trained(redis_service, dataset.id, "pendulum-pixels", policy_type="act", history=1, **SMALL)
         assert version["images"] == {"side": [64, 64, 3]} and version["observation_dim"] == 0
         assert version["policy_type"] == "act" and version["config"]["history"] == 1
