@@ -148,7 +148,7 @@ def test_upload_train_watch_promote_rollback_evaluate(page, service, screenshot,
     screenshot("5-evaluation")
     page.goto(f"{service.url}/ui/policies/walker")
     expect(page.locator("#evaluations .evaluation-block")).to_have_count(1)
-    assert page.locator('#versions-table tr[data-version="1"] td').nth(7).inner_text() != "—"
+    assert page.locator('#versions-table tr[data-version="1"] td').nth(8).inner_text() != "—"
     screenshot("6-policy-evaluated")
     assert uncaught(page_errors) == []
 
