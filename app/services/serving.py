@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import inspect
 from typing import Any
 
@@ -36,10 +35,14 @@ def check_batch(state: Any, rows: int) -> None:
         )
 
 
-@functools.cache
-def _parameters(cls: type) -> frozenset[str]:
+_PARAMETERS: dict[type, frozenset[str]] = {}
+
+
+def _parameters(cls: type[Policy]) -> frozenset[str]:
     """The keyword inputs ``cls.predict`` takes (``inspect.signature`` costs ~20 us a call)."""
-    return frozenset(inspect.signature(cls.predict).parameters)
+    if cls not in _PARAMETERS:
+        _PARAMETERS[cls] = frozenset(inspect.signature(cls.predict).parameters)
+    return _PARAMETERS[cls]
 
 
 def run_predict(
