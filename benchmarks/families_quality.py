@@ -1,6 +1,6 @@
 """Learning quality of every policy family in real rollouts, where plain MSE cloning fails.
 
-Run: ``python benchmarks/families_quality.py [--only bimodal,pausing,unimodal] [--families mlp,act]
+Run: ``python benchmarks/families_quality.py [--only bimodal,pausing,unimodal,pixels] [--families mlp,act]
 [--episodes 20] [--train-seeds 0,1,2] [--family-options JSON] [--also-executed JSON] [--threads 1]
 [--jobs 1]``
 
@@ -20,7 +20,12 @@ Demonstration sets, made by the project's own experts (``learning.envs.demonstra
   a random stretch mid-way;
 - ``unimodal``: the built-in experts of CartPole-v1, Pendulum-v1, InvertedPendulum-v5 and
   Reacher-v5 (today's learning-quality tasks; CartPole's actions are discrete, which only
-  ``mlp`` learns: the continuous families are left out of its rows).
+  ``mlp`` learns: the continuous families are left out of its rows);
+- ``pixels``: the built-in experts of the camera envs (``learning.envs.pixels``), acting on
+  the privileged state: ReacherPixels-v0 (arm state + a 64x64 top camera, the target only in
+  the picture) and InvertedPendulumPixels-v0 (a 64x64 side camera, no state). Camera
+  policies train on frames and state; ``mlp state only`` is plain BC on the same episodes
+  without their frames (where there is a state), to show what the camera adds.
 
 Each family trains through ``learning.algos.bc.train_bc`` (the one training loop) with
 its default options and a budget of gradient steps (``FAMILIES``; ``mlp``: the standard
@@ -42,7 +47,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -95,6 +100,13 @@ CASES = {
         Case("expert", "Pendulum-v1", 20, lambda: get_expert("Pendulum-v1")),
         Case("expert", "InvertedPendulum-v5", 10, lambda: get_expert("InvertedPendulum-v5")),
         Case("expert", "Reacher-v5", 50, lambda: get_expert("Reacher-v5")),
+    ],
+    "pixels": [
+        Case("pixels", "bcserve/ReacherPixels-v0", 100, lambda: get_expert("bcserve/ReacherPixels-v0")),
+        Case(
+            "pixels", "bcserve/InvertedPendulumPixels-v0", 10,
+            lambda: get_expert("bcserve/InvertedPendulumPixels-v0"),
+        ),
     ],
 }
 
@@ -152,6 +164,11 @@ def run_case(case: Case, plan: Plan) -> list[Row]:
                 rows.append(Row(case, label if len(plan.train_seeds) == 1 else f"{label} s{seed}", again))
             line = f"  {case.name:<9} {case.env_id:<20} {name:<10} trained in {seconds:5.1f} s"
             print(line, file=sys.stderr, flush=True)
+    if demos.images and demos.observation_dim:  # the same episodes without their frames
+        started = time.perf_counter()
+        trained = train_bc(TrainConfig(), replace(demos, images={}))
+        result = evaluate(policy_actor(trained.policy), case.env_id, episodes=episodes, seed=EVAL_SEED)
+        rows.append(Row(case, "mlp state only", result, time.perf_counter() - started))
     return rows
 
 

@@ -171,6 +171,8 @@ class Env:
     max_episode_steps: int | None = None
     has_expert: bool = False
     success_rule: str | None = None
+    images: dict[str, list[int]] = field(default_factory=dict)
+    """Cameras of a pixel env: name -> [H, W, C]; {} for a state env."""
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
