@@ -13,6 +13,8 @@ import base64
 import io
 import os
 import signal
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -21,13 +23,18 @@ import pytest
 import tritonclient.http as triton
 from PIL import Image
 
+from app.db.models import Job as JobRow
+from app.db.session import make_engine, make_sessionmaker
 from bcserve_client import Dataset
+from learning.algos import dagger_state
 from tests.e2e.conftest import Service
 from tests.e2e.test_service import evaluate, pool_children, running_at_epoch, train, wait_for
 from tests.lerobot_fixtures import frame_level, lerobot_archive
 
 SMALL = {"max_steps": 30, "hidden_dims": [32]}
 """Training that takes a second or two: every other option default (augmentation, conv encoder)."""
+PIXELS = {**SMALL, "batch_size": 32}
+"""SMALL for the pixel-env datasets (50 frames an episode): 256-frame batches took 5x as long."""
 
 
 def collect(
@@ -144,6 +151,26 @@ def serve_lerobot(service: Service, tmp_path: Path, name: str, **options) -> Non
     assert short.status_code == 422 and "images.top" in short.text, short.text
 
 
+@contextmanager
+def checkpoints(service: Service) -> Iterator[Callable[[str], bytes | None]]:
+    """``checkpoint_of(job_id)``: the job's stored checkpoint bytes (None before its first)."""
+    engine = make_engine(service.env["BCSERVE_DATABASE_URL"])
+    store = Path(service.env["BCSERVE_DATA_DIR"]) / "artifacts"
+
+    def checkpoint_of(job_id: str) -> bytes | None:
+        with make_sessionmaker(engine)() as session:
+            sha = session.get(JobRow, job_id).checkpoint_sha256
+        try:
+            return None if sha is None else (store / sha[:2] / sha[2:4] / sha).read_bytes()
+        except FileNotFoundError:  # replaced by a newer one meanwhile
+            return None
+
+    try:
+        yield checkpoint_of
+    finally:
+        engine.dispose()
+
+
 class TestEmbeddedBroker:
     def test_lerobot_v30_av1_tar_gz_upload_train_serve(self, embedded_service, tmp_path):
         serve_lerobot(embedded_service, tmp_path, "lerobot-v30", version="v3.0", codec="libsvtav1")
@@ -171,13 +198,12 @@ class TestRedisBroker:
         with redis_service.client() as client:
             assert client.policies.version("survivor", 1).images == {"top": [64, 64, 3]}
 
-    @pytest.mark.slow
     def test_reacher_pixels_collect_train_evaluate_dagger(self, redis_service):
         env_id = "bcserve/ReacherPixels-v0"
         dataset = collect(redis_service, env_id, episodes=3)
         assert dataset.images == {"top": [64, 64, 3]} and dataset.observation_dim == 6
         assert dataset.num_transitions == 150  # Reacher's 50 steps an episode
-        version = trained(redis_service, dataset.id, "reacher-pixels", **SMALL)
+        version = trained(redis_service, dataset.id, "reacher-pixels", **PIXELS)
         assert version["images"] == {"top": [64, 64, 3]}
         result = evaluate(redis_service, "reacher-pixels", episodes=2, seed=5)  # env: the dataset's
         assert 0 <= result["success_rate"] <= 1 and np.isfinite(result["normalized_score"]), result
@@ -188,7 +214,7 @@ class TestRedisBroker:
                 "reacher-dagger",
                 algorithm="dagger",
                 env_id=env_id,
-                config=SMALL,
+                config=PIXELS,
                 options={"iterations": 2, "episodes_per_iteration": 1},
             )
         job = redis_service.wait_job(started.id, timeout=180)
@@ -199,11 +225,44 @@ class TestRedisBroker:
         with redis_service.client() as client:
             assert client.policies.version("reacher-dagger", 1).images == {"top": [64, 64, 3]}
 
+    @pytest.mark.slow
+    def test_reacher_pixels_dagger_killed_after_an_aggregating_round_resumes(self, redis_service):
+        """The DAgger checkpoint holds the rolled-out frames: killed once iteration 1 (one relabelled
+        episode aggregated) is checkpointed, the job goes on from iteration 2."""
+        env_id = "bcserve/ReacherPixels-v0"
+        one = collect(redis_service, env_id, episodes=1, seed=8)
+        options = {"iterations": 4, "episodes_per_iteration": 1}
+        with redis_service.client() as client, checkpoints(redis_service) as checkpoint_of:
+            started = client.jobs.train(one.id, "dagger-survivor", algorithm="dagger", env_id=env_id,
+                                        config=PIXELS, options=options)  # fmt: skip
+
+            def iteration_1_checkpointed() -> bool:
+                job = started.refresh()
+                assert not job.done, job
+                data = checkpoint_of(started.id)
+                return data is not None and dagger_state.resume_point(data) >= 1
+
+            wait_for(iteration_1_checkpointed, what="DAgger iteration 1 checkpointed")
+        for pid in pool_children(redis_service.workers[-1].pid):
+            os.kill(pid, signal.SIGKILL)
+        job = redis_service.wait_job(started.id, timeout=180)
+        assert job.status == "succeeded", (job, redis_service.logs())
+        assert job.attempts == 2
+        (resumed_at,) = job.metrics["resumed_at_iteration"]
+        assert resumed_at >= 2, job.metrics
+        rounds = job.metrics["dagger"]
+        assert [r["iteration"] for r in rounds] == [0, 1, 2, 3]
+        assert [r["transitions"] for r in rounds] == [50, 100, 150, 200]
+        with redis_service.client() as client:
+            assert client.policies.version("dagger-survivor", 1).images == {"top": [64, 64, 3]}
+
     def test_inverted_pendulum_pixels_act_history_without_state(self, redis_service):
         env_id = "bcserve/InvertedPendulumPixels-v0"
         dataset = collect(redis_service, env_id, episodes=2, max_steps=20)
         assert dataset.images == {"side": [64, 64, 3]} and dataset.observation_dim == 0
-        version = trained(redis_service, dataset.id, "pendulum-pixels", policy_type="act", history=1, **SMALL)
+        version = trained(
+            redis_service, dataset.id, "pendulum-pixels", policy_type="act", history=1, **PIXELS
+        )
         assert version["images"] == {"side": [64, 64, 3]} and version["observation_dim"] == 0
         assert version["policy_type"] == "act" and version["config"]["history"] == 1
         result = evaluate(redis_service, "pendulum-pixels", episodes=2, env_id=env_id, seed=5, max_steps=20)
