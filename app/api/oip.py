@@ -233,7 +233,9 @@ def _cameras(tensors: dict[str, np.ndarray], policy: Policy,
     return found["images"] or None, found["image_history"] or None
 
 
-async def _infer(request: Request, name: str, version: str | None) -> Response:
+async def infer(request: Request, name: str, version: str | None) -> Response:
+    """Infer on a model's version (None: as /v1/predict resolves it); ``PredictShortcut`` calls
+    this straight for ``POST .../infer``, past FastAPI's routing."""
     start = time.perf_counter()
     decoded = decode(await request.body(), request.headers.get(HEADER))
     state = request.app.state
@@ -251,10 +253,10 @@ async def _infer(request: Request, name: str, version: str | None) -> Response:
              openapi_extra=INFER_DOC)
 async def model_infer(name: str, request: Request) -> Response:
     """JSON tensors, or the binary tensor data extension (Inference-Header-Content-Length)."""
-    return await _infer(request, name, None)
+    return await infer(request, name, None)
 
 
 @router.post("/models/{name}/versions/{version}/infer", response_model=InferenceResponse,
              responses=ERRORS, openapi_extra=INFER_DOC)
 async def model_version_infer(name: str, version: str, request: Request) -> Response:
-    return await _infer(request, name, version)
+    return await infer(request, name, version)

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import re
 import time
-from collections.abc import Iterator
+from collections.abc import Awaitable, Callable, Iterator
 
 import numpy as np
 import orjson
@@ -24,6 +25,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.routing import Route
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from app.api import oip
 from app.auth import require_key
 from app.docs import body_schema
 from app.errors import InvalidInput
@@ -212,42 +214,62 @@ async def predict(request: Request) -> Response:
 
 
 PATH = "/v1/predict"
+OIP_INFER = re.compile(r"/v2/models/([^/]+)(?:/versions/([^/]+))?/infer")
+"""Open Inference Protocol infer paths: model name and optional version (as FastAPI matches them)."""
 
 
 class PredictShortcut:
-    """ASGI middleware that answers ``POST /v1/predict`` with ``predict`` itself.
+    """ASGI middleware that answers ``POST /v1/predict`` with ``predict`` itself, and the Open
+    Inference Protocol's ``POST /v2/models/{name}[/versions/{version}]/infer`` with its infer.
 
     FastAPI's route matching and dependency resolution cost more than the forward pass of
-    a single observation; this does what they do for this one route: ``require_key`` (the
-    ``/v1`` router's dependency), the endpoint, and the app's exception handlers
-    (problem+json). Other requests go on to the app. The route stays declared for the
-    OpenAPI schema, and ``scope["route"]`` is set to it, so the HTTP metrics label it. Added
-    inside ``MetricsMiddleware`` and, like every user middleware, inside Starlette's
-    ``ServerErrorMiddleware``, which still turns an unexpected exception into the 500.
+    a single observation; this does what they do for these routes: ``require_key`` (the
+    ``/v1`` and ``/v2`` routers' dependency), the endpoint, and the app's exception handlers
+    (problem+json, or ``{"error"}`` under /v2). Other requests go on to the app. The routes stay
+    declared for the OpenAPI schema, and ``scope["route"]`` is set to the one matched, so the
+    HTTP metrics label it. Added inside ``MetricsMiddleware`` and, like every user middleware,
+    inside Starlette's ``ServerErrorMiddleware``, which still turns an unexpected exception into
+    the 500.
     """
 
     ROUTE = Route(PATH, predict, methods=["POST"])
     """What ``scope["route"]`` names (the metrics' route label): the full path, as declared."""
+    OIP_ROUTES = (
+        Route("/v2/models/{name}/infer", oip.model_infer, methods=["POST"]),
+        Route("/v2/models/{name}/versions/{version}/infer", oip.model_version_infer, methods=["POST"]),
+    )
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] != PATH or scope["method"] != "POST":
+        endpoint = self._endpoint(scope) if scope["type"] == "http" and scope["method"] == "POST" else None
+        if endpoint is None:
             await self.app(scope, receive, send)
             return
         app: FastAPI = scope["app"]
-        scope["route"] = self.ROUTE
         request = Request(scope, receive)
         try:
             await require_key(request)
-            response = await predict(request)
+            response = await endpoint(request)
         except Exception as exc:
             handler = _handler(app, exc)
             if handler is None:
                 raise
             response = await handler(request, exc)
         await response(scope, receive, send)
+
+    def _endpoint(self, scope: Scope) -> Callable[[Request], Awaitable[Response]] | None:
+        """The endpoint of a path this answers (its route set in ``scope``), else None."""
+        path = scope["path"]
+        if path == PATH:
+            scope["route"] = self.ROUTE
+            return predict
+        if not path.startswith("/v2/models/") or (match := OIP_INFER.fullmatch(path)) is None:
+            return None
+        name, version = match.groups()
+        scope["route"] = self.OIP_ROUTES[version is not None]
+        return lambda request: oip.infer(request, name, version)
 
 
 def _handler(app: FastAPI, exc: Exception):  # type: ignore[no-untyped-def]

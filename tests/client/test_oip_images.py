@@ -169,6 +169,28 @@ class TestOip:
             assert "input 'images.top': 'data' " in error and fragment in error
 
 
+def test_infer_past_fastapis_routing_keeps_auth_errors_and_route_labels(server):
+    """``PredictShortcut`` answers OIP infer itself: the /v2 router's auth and errors still apply."""
+    body = {"inputs": [{"name": "images.side", "shape": [1, 16, 16, 3], "datatype": "UINT8",
+                        "data": [0] * 768}]}
+    anonymous = httpx.post(f"{server.url}/v2/models/pixels/infer", json=body)
+    assert anonymous.status_code == 401 and "Bearer" in anonymous.json()["error"]
+    assert anonymous.headers["www-authenticate"] == "Bearer"
+    assert httpx.post(f"{server.url}/v2/models/pixels/infer", json=body, headers=AUTH).status_code == 200
+    versioned = httpx.post(f"{server.url}/v2/models/pixels/versions/1/infer", json=body, headers=AUTH)
+    assert versioned.status_code == 200 and versioned.json()["model_version"] == "1"
+    missing = httpx.post(f"{server.url}/v2/models/nosuch/versions/1/infer", json=body, headers=AUTH)
+    assert missing.status_code == 404 and "nosuch" in missing.json()["error"]
+    bad = httpx.post(f"{server.url}/v2/models/pixels/infer", content=b"{", headers=AUTH)
+    assert bad.status_code == 400 and "not valid JSON" in bad.json()["error"]
+    assert httpx.post(f"{server.url}/v2/models/pixels/infer/more", json=body, headers=AUTH).status_code == 404
+    scraped = httpx.get(f"{server.url}/metrics", headers={"Authorization": f"Bearer {ADMIN}"}).text
+    for route, status in [("/v2/models/{name}/infer", 401), ("/v2/models/{name}/infer", 200),
+                          ("/v2/models/{name}/versions/{version}/infer", 200),
+                          ("/v2/models/{name}/versions/{version}/infer", 404)]:
+        assert f'bcserve_http_requests_total{{method="POST",route="{route}",status="{status}"}}' in scraped
+
+
 class TestClient:
     def test_predict_with_numpy_frames(self, server, policies):
         obs, images = batch(4)
