@@ -46,6 +46,10 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = 8000
     max_upload_mb: float = 512.0
+    min_free_mb: float = Field(default=64.0, ge=0)
+    """Below this much free space on a volume bcserve writes to, uploads and new jobs are
+    refused with 507 (an upload whose Content-Length would go below it too) and /readyz
+    reports the store as degraded; 0 turns the floor off (a full disk is still a 507)."""
     max_predict_batch: int = 8192
     max_eval_episodes: int = 1000
     max_job_attempts: int = 3

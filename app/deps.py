@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from app.config import Settings
 from app.db.session import Transaction
 from app.storage import ArtifactStore
+from app.volumes import require_free
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -37,6 +38,18 @@ def get_store(request: Request) -> ArtifactStore:
 
 def get_celery(request: Request) -> Celery:
     return request.app.state.celery
+
+
+def require_space(request: Request) -> None:
+    """507 before anything is written when a volume is below ``BCSERVE_MIN_FREE_MB``, or an
+    upload's declared Content-Length would take it below (route dependency of the uploads and
+    of the routes that start jobs)."""
+    state = request.app.state
+    declared = request.headers.get("content-length", "")
+    need = int(declared) if declared.isascii() and declared.isdigit() else 0
+    upload = request.url.path.endswith("/datasets")
+    what = "the upload" if upload else "a new job"
+    require_free(state.volumes, state.settings.min_free_mb, what, need if upload else 0)
 
 
 Limit = Annotated[int, Query(ge=1, le=500, description="items per page")]

@@ -23,6 +23,7 @@ from app.queue import make_celery
 from app.services.artifacts import sweep_orphans
 from app.services.policies import PolicyCache
 from app.storage import open_store
+from app.volumes import volumes
 from learning.runtime import configure_torch
 
 log = logging.getLogger("bcserve")
@@ -96,6 +97,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.serving_connections = KeptConnections(reader(app.state.serving_engine))
     app.state.connect = app.state.serving_connections  # Core connections, reads only, kept open
     app.state.store = open_store(settings.artifact_url, data_dir=settings.data_dir)
+    app.state.volumes = volumes(settings)
     app.state.celery = make_celery(settings)
     app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)
 

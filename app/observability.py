@@ -2,7 +2,8 @@
 
 HTTP requests and latency by route template (a plain ASGI middleware); predictions by
 policy and version (``/v1/predict`` and the OIP's infer); loaded policies; build info;
-and the job metrics that ``app.job_metrics`` reads from the database at scrape time.
+free bytes per volume and corrupted artifacts (``StorageCollector``); and the job
+metrics that ``app.job_metrics`` reads from the database at scrape time.
 
 With several API processes (``bcserve api --processes N``) the counters and histograms go
 through prometheus_client's multiprocess files (``PROMETHEUS_MULTIPROC_DIR``, set by the
@@ -28,12 +29,13 @@ from prometheus_client import (
     Histogram,
     generate_latest,
 )
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.multiprocess import MultiProcessCollector, mark_process_dead
 from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.job_metrics import JobsCollector
+from app.storage import CORRUPTIONS
 
 PREDICT_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5)
 
@@ -125,6 +127,44 @@ class ProcessCollector(Collector):
         yield info
 
 
+class StorageCollector(Collector):
+    """Free bytes on each volume bcserve writes to, and corrupted artifacts, at scrape time.
+
+    ``bcserve_artifacts_corrupted_total`` counts what this process found; the quarantined
+    count is the store's (every process's finds, until an operator clears them)."""
+
+    def __init__(self, app: FastAPI) -> None:
+        self.app = app
+
+    def collect(self) -> Iterator[GaugeMetricFamily | CounterMetricFamily]:
+        state = self.app.state
+        free = GaugeMetricFamily(
+            "bcserve_volume_free_bytes", "Bytes free on each volume bcserve writes to",
+            labels=["volume", "mount"],
+        )
+        for volume in state.volumes:
+            try:
+                free.add_metric([volume.name, str(volume.mount)], volume.free_bytes())
+            except OSError:  # unmounted meanwhile: left out of this scrape
+                continue
+        yield free
+        floor = GaugeMetricFamily("bcserve_volume_min_free_bytes", "BCSERVE_MIN_FREE_MB, in bytes")
+        floor.add_metric([], state.settings.min_free_mb * 2**20)
+        yield floor
+        corrupted = CounterMetricFamily(
+            "bcserve_artifacts_corrupted", "Artifacts found not to match their sha256 (this process)"
+        )
+        corrupted.add_metric([], CORRUPTIONS["detected"])
+        yield corrupted
+        try:
+            quarantined = len(state.store.quarantined())
+        except Exception:  # the store is away: /readyz says so
+            return
+        gauge = GaugeMetricFamily("bcserve_artifacts_quarantined", "Artifacts moved aside as corrupted")
+        gauge.add_metric([], quarantined)
+        yield gauge
+
+
 def cache_gauge(registry: CollectorRegistry) -> Gauge:
     """Policies loaded in the policy caches, set by each cache when it changes.
 
@@ -165,6 +205,7 @@ def install_metrics(app: FastAPI) -> None:
         scraped = CollectorRegistry()
         MultiProcessCollector(scraped)
     scraped.register(ProcessCollector(app))
+    scraped.register(StorageCollector(app))
     scraped.register(JobsCollector(lambda: app.state.connect()))
     app.add_middleware(MetricsMiddleware, requests=requests, latency=latency)
 

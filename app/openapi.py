@@ -38,8 +38,9 @@ WHY = {
     422: "The request is invalid; `errors` names each field",
     500: "An unexpected error; nothing was stored",
     503: "The database, broker or artifact store is unavailable; nothing was stored, retry shortly",
+    507: "A volume is full or below BCSERVE_MIN_FREE_MB (the detail names it, with its free space)",
 }
-V1_PROBLEMS = (401, 403, 404, 422, 500, 503)
+V1_PROBLEMS = (401, 403, 404, 422, 500, 503, 507)
 """What every /v1 route may answer besides its success."""
 
 

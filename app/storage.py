@@ -13,6 +13,12 @@ Readers that need a file on disk (numpy/h5py parsing, file downloads) call
 :meth:`ArtifactStore.local_path`: the stored file itself for the local store, a copy in a
 bounded local cache for S3.
 
+Every read for use is checked against the sha256 it is stored under: :meth:`ArtifactStore.read_bytes`
+hashes what it read; :meth:`ArtifactStore.local_path` hashes the file once per process and
+file state (its inode, size and mtime), so a cached or repeated load does not re-hash. A
+mismatch moves the file aside (``quarantine/<sha256>``, never served again), is logged and
+counted (``CORRUPTIONS``), and raises :class:`ArtifactCorrupted`.
+
 Removal (:meth:`ArtifactStore.remove_unless`) sets an artifact aside before it asks whether
 a row still needs it, so an upload that deduplicates onto it at that moment cannot lose it.
 """
@@ -20,6 +26,7 @@ a row still needs it, so an upload that deduplicates onto it at that moment cann
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import shutil
 import tempfile
@@ -29,6 +36,8 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 from urllib.parse import urlparse
+
+log = logging.getLogger(__name__)
 
 CHUNK = 1 << 20
 _HEX = frozenset("0123456789abcdef")
@@ -40,8 +49,16 @@ class ArtifactNotFound(LookupError):
     pass
 
 
-class ArtifactCorrupted(ValueError):
-    """What was read back does not hash to the name it is stored under."""
+class ArtifactCorrupted(Exception):
+    """What was read back does not hash to the name it is stored under (it is quarantined)."""
+
+    def __init__(self, sha256: str, detail: str = "its bytes do not hash to its name") -> None:
+        super().__init__(f"artifact {sha256} is corrupted: {detail}; it was moved aside and is not served")
+        self.sha256 = sha256
+
+
+CORRUPTIONS = {"detected": 0}
+"""Corrupted artifacts this process found (``/metrics``: bcserve_artifacts_corrupted_total)."""
 
 
 def check_sha256(sha256: str) -> str:
@@ -62,6 +79,57 @@ class ArtifactStore:
     ``put_file``, ``exists``, ``open``, ``local_path``, ``delete``, ``check``, ``total_bytes``."""
 
     tmp_dir: Path
+    _verified: dict[str, tuple[int, int, int]]
+    """sha256 -> (inode, size, mtime_ns) of a local file already hashed and found intact."""
+
+    # --- integrity ----------------------------------------------------------------------
+
+    def _verify_file(self, sha256: str, path: Path) -> bool:
+        """Whether ``path`` hashes to ``sha256``; hashed once per file state (inode, size, mtime)."""
+        st = path.stat()
+        state = (st.st_ino, st.st_size, st.st_mtime_ns)
+        verified = self._verified
+        if verified.get(sha256) == state:
+            return True
+        if hash_file(path) != sha256:
+            verified.pop(sha256, None)
+            return False
+        verified[sha256] = state
+        return True
+
+    def _corrupted(self, sha256: str, detail: str = "its bytes do not hash to its name") -> ArtifactCorrupted:
+        """Quarantine the stored artifact, log and count it; the error to raise."""
+        CORRUPTIONS["detected"] += 1
+        self._verified.pop(sha256, None)
+        try:
+            self._quarantine(sha256)
+        except Exception:  # still refused: the caller raises ArtifactCorrupted either way
+            log.exception("artifact %s could not be moved to quarantine", sha256)
+        log.error("artifact %s is corrupted (%s): moved to quarantine", sha256, detail)
+        return ArtifactCorrupted(sha256, detail)
+
+    def _quarantine(self, sha256: str) -> None:
+        """Move the stored artifact out of reach, kept for inspection."""
+        raise NotImplementedError
+
+    def is_quarantined(self, sha256: str) -> bool:
+        raise NotImplementedError
+
+    def quarantined(self) -> list[str]:
+        """The sha256 of every quarantined artifact."""
+        raise NotImplementedError
+
+    def _missing(self, sha256: str) -> Exception:
+        """Absent: ArtifactCorrupted if it was quarantined, else ArtifactNotFound."""
+        if self.is_quarantined(sha256):
+            return ArtifactCorrupted(sha256, "it failed its integrity check earlier")
+        return ArtifactNotFound(sha256)
+
+    def verify(self, sha256: str) -> None:
+        """Hash the stored artifact (always, not from the memo): ArtifactNotFound if absent,
+        ArtifactCorrupted (quarantined) if its bytes do not match (``bcserve fsck``)."""
+        self._verified.pop(sha256, None)
+        self.local_path(sha256)
 
     # --- writing ------------------------------------------------------------------------
 
@@ -110,13 +178,18 @@ class ArtifactStore:
         raise NotImplementedError
 
     def read_bytes(self, sha256: str) -> bytes:
+        """The artifact's bytes, hashed as read: ArtifactCorrupted (quarantined) on a mismatch."""
         with self.open(sha256) as f:
-            return f.read()
+            data = f.read()
+        if hashlib.sha256(data).hexdigest() != sha256:
+            raise self._corrupted(sha256)
+        return data
 
     def local_path(self, sha256: str) -> Path:
-        """A complete local file with the artifact's bytes, to be read, never written.
+        """A complete local file with the artifact's bytes, to be read, never written; checked
+        against its sha256 (once per file state).
 
-        ArtifactNotFound if the store has no such artifact."""
+        ArtifactNotFound if the store has no such artifact, ArtifactCorrupted if it does not match."""
         raise NotImplementedError
 
     # --- housekeeping -------------------------------------------------------------------
@@ -216,6 +289,8 @@ class LocalArtifactStore(ArtifactStore):
         self.tmp_dir = self.root / "tmp"
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
         self.aside_dir = self.root / "aside"
+        self.quarantine_dir = self.root / "quarantine"
+        self._verified = {}
 
     def _path(self, sha256: str) -> Path:
         return self.root / shard(sha256)
@@ -224,16 +299,36 @@ class LocalArtifactStore(ArtifactStore):
         return self._path(sha256).is_file()
 
     def open(self, sha256: str) -> BinaryIO:
+        """The stored file, unchecked (``read_bytes`` and ``local_path`` check it)."""
         try:
             return self._path(sha256).open("rb")
         except FileNotFoundError:
-            raise ArtifactNotFound(sha256) from None
+            raise self._missing(sha256) from None
 
     def local_path(self, sha256: str) -> Path:
         path = self._path(sha256)
-        if not path.is_file():
-            raise ArtifactNotFound(sha256)
+        try:
+            intact = self._verify_file(sha256, path)
+        except FileNotFoundError:
+            raise self._missing(sha256) from None
+        if not intact:
+            raise self._corrupted(sha256)
         return path
+
+    def _quarantine(self, sha256: str) -> None:
+        self.quarantine_dir.mkdir(exist_ok=True)
+        try:
+            os.replace(self._path(sha256), self.quarantine_dir / sha256)
+        except FileNotFoundError:  # quarantined by another reader meanwhile
+            pass
+
+    def is_quarantined(self, sha256: str) -> bool:
+        return (self.quarantine_dir / check_sha256(sha256)).is_file()
+
+    def quarantined(self) -> list[str]:
+        if not self.quarantine_dir.is_dir():
+            return []
+        return sorted(p.name for p in self.quarantine_dir.iterdir() if len(p.name) == 64)
 
     def put_file(self, staged: Path, sha256: str | None = None, *, keep: bool = False) -> str:
         staged = Path(staged)

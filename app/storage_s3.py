@@ -16,12 +16,15 @@ Objects are ``prefix/ab/cd/<sha256>``. Writes are staged in a local directory an
 first; an existing key is never uploaded again, and S3 only ever makes complete objects
 visible. Readers that need a file get a copy in a local cache, downloaded once per sha256
 into a temporary name and renamed into place, so no reader ever sees a partial file.
-Everything read back is checked against its sha256.
+Everything read back is checked against its sha256: an object that does not match is moved
+to ``prefix/quarantine/<sha256>`` (never served); a cached copy that no longer matches is
+dropped and fetched again.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import re
 import tempfile
@@ -33,13 +36,13 @@ from typing import Any, BinaryIO
 from urllib.parse import parse_qs, urlparse
 
 from app.storage import (
-    ArtifactCorrupted,
-    ArtifactNotFound,
     ArtifactStore,
     check_sha256,
     hash_file,
     shard,
 )
+
+log = logging.getLogger(__name__)
 
 DEFAULT_CACHE_MB = 4096
 QUERY_KEYS = ("endpoint_url", "region", "addressing_style", "cache_mb")
@@ -105,6 +108,7 @@ class S3ArtifactStore(ArtifactStore):
         self._lock = threading.Lock()
         self._clients: dict[str, Any] = {}
         self._pid = os.getpid()
+        self._verified = {}
 
     @classmethod
     def from_url(cls, url: str, data_dir: Path) -> S3ArtifactStore:
@@ -206,7 +210,7 @@ class S3ArtifactStore(ArtifactStore):
             return self._client().get_object(Bucket=self.bucket, Key=self.key(sha256))["Body"]
         except Exception as exc:
             if _not_found(exc):
-                raise ArtifactNotFound(sha256) from None
+                raise self._missing(sha256) from None
             raise
 
     def open(self, sha256: str) -> BinaryIO:
@@ -218,12 +222,20 @@ class S3ArtifactStore(ArtifactStore):
     def read_bytes(self, sha256: str) -> bytes:
         cached = self._cached(sha256)
         if cached is not None:
-            return cached.read_bytes()
+            data = cached.read_bytes()
+            if hashlib.sha256(data).hexdigest() == sha256:
+                return data
+            self._drop_cached(sha256)  # the local copy went bad; the object may be fine
         with self._get(sha256) as body:
             data = body.read()
         if hashlib.sha256(data).hexdigest() != sha256:
-            raise ArtifactCorrupted(f"artifact {sha256} read back with other content")
+            raise self._corrupted(sha256, "the object read back with other content")
         return data
+
+    def _drop_cached(self, sha256: str) -> None:
+        log.warning("cached copy of artifact %s does not match its sha256: fetched again", sha256)
+        self._verified.pop(sha256, None)
+        self._cache_path(sha256).unlink(missing_ok=True)
 
     def _cache_path(self, sha256: str) -> Path:
         return self.cache_dir / shard(sha256)
@@ -239,7 +251,12 @@ class S3ArtifactStore(ArtifactStore):
     def local_path(self, sha256: str) -> Path:
         cached = self._cached(sha256)
         if cached is not None:
-            return cached
+            try:
+                if self._verify_file(sha256, cached):
+                    return cached
+            except FileNotFoundError:  # evicted meanwhile
+                pass
+            self._drop_cached(sha256)
         final = self._cache_path(sha256)
         fd, name = tempfile.mkstemp(dir=self.cache_dir / "tmp", prefix="fetch-")
         os.close(fd)
@@ -249,12 +266,14 @@ class S3ArtifactStore(ArtifactStore):
                 self._client().download_file(self.bucket, self.key(sha256), str(partial))
             except Exception as exc:
                 if _not_found(exc):
-                    raise ArtifactNotFound(sha256) from None
+                    raise self._missing(sha256) from None
                 raise
             if hash_file(partial) != sha256:
-                raise ArtifactCorrupted(f"artifact {sha256} downloaded with other content")
+                raise self._corrupted(sha256, "the object downloaded with other content")
             final.parent.mkdir(parents=True, exist_ok=True)
             os.replace(partial, final)  # atomic: readers see the whole file or none
+            st = final.stat()
+            self._verified[sha256] = (st.st_ino, st.st_size, st.st_mtime_ns)
         finally:
             partial.unlink(missing_ok=True)
         self._evict(keep=final)
@@ -285,6 +304,37 @@ class S3ArtifactStore(ArtifactStore):
         check_sha256(sha256)
         self._client().delete_object(Bucket=self.bucket, Key=self.key(sha256))
         self._cache_path(sha256).unlink(missing_ok=True)
+
+    def _quarantine_key(self, sha256: str) -> str:
+        check_sha256(sha256)
+        return f"{self.prefix}/quarantine/{sha256}" if self.prefix else f"quarantine/{sha256}"
+
+    def _quarantine(self, sha256: str) -> None:
+        source = {"Bucket": self.bucket, "Key": self.key(sha256)}
+        try:
+            key = self._quarantine_key(sha256)
+            self._client().copy_object(Bucket=self.bucket, Key=key, CopySource=source)
+        except Exception as exc:
+            if not _not_found(exc):  # else quarantined by another reader meanwhile
+                raise
+        self.delete(sha256)
+
+    def is_quarantined(self, sha256: str) -> bool:
+        try:
+            self._client().head_object(Bucket=self.bucket, Key=self._quarantine_key(sha256))
+        except Exception as exc:
+            if _not_found(exc):
+                return False
+            raise
+        return True
+
+    def quarantined(self) -> list[str]:
+        paginator = self._client().get_paginator("list_objects_v2")
+        prefix = f"{self.prefix}/quarantine/" if self.prefix else "quarantine/"
+        keys = []
+        for page in paginator.paginate(Bucket=self.bucket, Prefix=prefix):
+            keys.extend(obj["Key"][len(prefix):] for obj in page.get("Contents", []))
+        return sorted(k for k in keys if len(k) == 64)
 
     def _aside_key(self, token: str) -> str:
         return f"{self.prefix}/aside/{token}" if self.prefix else f"aside/{token}"

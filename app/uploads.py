@@ -121,7 +121,11 @@ class _FormSink:
 
     def close(self) -> None:
         if self.out is not None:
-            self.out.close()
+            out, self.out = self.out, None
+            try:
+                out.close()
+            except OSError:  # its last write failed too (a full disk): the file is discarded
+                pass
 
 
 async def stage_multipart(request: Request, store: ArtifactStore, limit: int) -> StagedUpload:
@@ -142,7 +146,7 @@ async def stage_multipart(request: Request, store: ArtifactStore, limit: int) ->
                 raise PayloadTooLarge(_too_large(limit))
             parser.write(chunk)
         parser.finalize()
-    except (PayloadTooLarge, InvalidInput):
+    except (PayloadTooLarge, InvalidInput, OSError):  # OSError: e.g. no space left (a 507)
         sink.close()
         staged.discard()
         raise

@@ -6,7 +6,7 @@ import json
 import re
 from typing import Any
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import FileResponse, Response
 from pydantic import ValidationError
 from sqlalchemy import func, select
@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Dataset
-from app.deps import Limit, Offset, SessionDep, SettingsDep, StoreDep
+from app.deps import Limit, Offset, SessionDep, SettingsDep, StoreDep, require_space
 from app.docs import body_schema
 from app.errors import InvalidInput, Unavailable, UnsupportedMediaType
 from app.openapi import binary, problems
@@ -58,7 +58,11 @@ async def _stage_json(request: Request, store, limit: int) -> service.Upload:  #
         raise InvalidInput(where, errors=errors) from None
     lines = "\n".join(json.dumps(e.model_dump(exclude_none=True)) for e in payload.episodes)
     staged = store.temp_file()
-    staged.write_text(lines + "\n")
+    try:
+        staged.write_text(lines + "\n")
+    except OSError:  # e.g. no space left: a 507, and nothing half-written stays
+        staged.unlink(missing_ok=True)
+        raise
     sha = hash_file(staged)
     return service.Upload(staged, sha, staged.stat().st_size, payload.name, payload.env_id, payload.goal_dims)
 
@@ -107,7 +111,8 @@ def _create(
 
 
 @router.post(
-    "", status_code=201, response_model=DatasetPublic, openapi_extra=UPLOAD_DOC, responses=problems(413, 415)
+    "", status_code=201, response_model=DatasetPublic, openapi_extra=UPLOAD_DOC,
+    responses=problems(413, 415), dependencies=[Depends(require_space)],
 )
 async def upload_dataset(
     request: Request, session: SessionDep, store: StoreDep, settings: SettingsDep

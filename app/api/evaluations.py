@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 from starlette.concurrency import run_in_threadpool
 
 from app.db.models import Job
-from app.deps import CeleryDep, SessionDep, SettingsDep, StoreDep
+from app.deps import CeleryDep, SessionDep, SettingsDep, StoreDep, require_space
 from app.errors import InvalidInput
 from app.schemas.evaluations import CollectCreate, EvaluationCreate
 from app.schemas.job_params import CollectJobParams, EvaluateJobParams
@@ -34,7 +34,9 @@ def _check_episodes(episodes: int, limit: int) -> None:
         )
 
 
-@router.post("/evaluations", status_code=202, response_model=JobPublic)
+@router.post(
+    "/evaluations", status_code=202, response_model=JobPublic, dependencies=[Depends(require_space)]
+)
 def create_evaluation(
     body: EvaluationCreate, session: SessionDep, celery: CeleryDep, settings: SettingsDep, store: StoreDep
 ) -> Job:
@@ -80,7 +82,10 @@ def _check_execution(body: EvaluationCreate, config: dict) -> None:
         raise InvalidInput(f"{field}: {problem}", errors=[{"loc": ["body", field], "msg": problem}])
 
 
-@router.post("/datasets/collect", status_code=202, response_model=JobPublic, tags=["datasets"])
+@router.post(
+    "/datasets/collect", status_code=202, response_model=JobPublic, tags=["datasets"],
+    dependencies=[Depends(require_space)],
+)
 def collect_dataset(
     body: CollectCreate, session: SessionDep, celery: CeleryDep, settings: SettingsDep
 ) -> Job:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 from pydantic import ValidationError
 
 from app.db.models import Dataset, Job
-from app.deps import CeleryDep, SessionDep
+from app.deps import CeleryDep, SessionDep, require_space
 from app.errors import InvalidInput
 from app.schemas.job_params import TrainJobParams
 from app.schemas.jobs import JobPublic
@@ -75,7 +75,9 @@ def _config_loc(message: str) -> list[str]:
     return ["body", "config", field] if field.isidentifier() else ["body", "config"]
 
 
-@router.post("/training-jobs", status_code=202, response_model=JobPublic)
+@router.post(
+    "/training-jobs", status_code=202, response_model=JobPublic, dependencies=[Depends(require_space)]
+)
 def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: CeleryDep) -> Job:
     """Train a policy version from a dataset; watch it at /v1/jobs/{id}."""
     dataset = get_dataset(session, body.dataset_id)

@@ -14,8 +14,12 @@ class Health(BaseModel):
 
 
 class Ready(BaseModel):
-    status: Literal["ready"]
-    checks: dict[str, Literal["ok"]]
+    status: Literal["ready", "degraded"]
+    """``degraded``: serving works, but a volume is below BCSERVE_MIN_FREE_MB or full, so
+    uploads and new jobs are refused (507) until space is freed."""
+    checks: dict[str, Literal["ok", "degraded"]]
+    degraded: dict[str, str] = {}
+    """Why each degraded check is, e.g. ``artifact_store``: the volume and its free space."""
 
 
 class ObservationSpace(BaseModel):

@@ -15,6 +15,7 @@ import logging
 import time
 from dataclasses import dataclass
 from itertools import islice
+from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -51,6 +52,31 @@ def is_referenced(session: Session, sha256: str) -> bool:
             ):
                 return True
     return False
+
+
+def users_of(session: Session, sha256: str) -> list[str]:
+    """What uses an artifact, e.g. ``policy p v3 (weights)``, ``dataset 1f2e… (arrays)``."""
+    users = []
+    for table in Base.metadata.sorted_tables:
+        if table.name == "api_keys":
+            continue
+        for column in table.columns:
+            if not column.name.endswith("sha256"):
+                continue
+            role = column.name.removesuffix("_sha256").removesuffix("sha256") or "file"
+            for row in session.execute(select(table).where(column == sha256).limit(20)).mappings():
+                users.append(f"{_row_name(table.name, row)} ({role})")
+    return users
+
+
+def _row_name(table: str, row: Any) -> str:
+    if table == "policy_versions":
+        return f"policy {row['policy_name']} v{row['version']}"
+    if table == "datasets":
+        return f"dataset {row['id']} {row['name']!r}"
+    if table == "jobs":
+        return f"job {row['id']}"
+    return f"{table} {row.get('id', '')}".strip()
 
 
 def remove_unreferenced(session: Session, store: ArtifactStore, sha256: str) -> bool:
