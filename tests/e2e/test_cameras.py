@@ -2,8 +2,8 @@
 
 A real API process and a real ``bcserve worker`` (tests/e2e/conftest.py): LeRobotDataset v3.0 (AV1)
 on the embedded broker and v2.1 (H.264) on Redis go upload -> train -> predict (PNG, nested lists,
-OIP binary, the ONNX artifact); a camera training job survives a SIGKILL; ReacherPixels and
-InvertedPendulumPixels go collect -> train (DAgger too) -> evaluate -> predict.
+OIP binary, the ONNX artifact); ReacherPixels and InvertedPendulumPixels go collect -> train
+(DAgger too) -> evaluate -> predict; camera BC and DAgger jobs survive a SIGKILL of their process.
 Datasets are tiny and training short: this is behaviour, not quality (benchmarks measure that).
 """
 
@@ -59,8 +59,8 @@ def trained(service: Service, dataset_id: str, policy: str, **config) -> dict:
 
 
 def upload_lerobot(service: Service, tmp_path: Path, name: str, **options) -> tuple[dict, np.ndarray]:
-    """A LeRobot archive whose actions follow the frame brightness and the state; its dataset answer
-    and the actions written."""
+    """A LeRobot archive whose actions follow the frame brightness and the state, uploaded; the
+    dataset answer and the state written."""
     rng = np.random.default_rng(1)
     episodes, length = 3, 10
     total = episodes * length
@@ -182,10 +182,12 @@ class TestRedisBroker:
 
     @pytest.mark.slow
     def test_camera_training_killed_mid_way_resumes_from_its_checkpoint(self, redis_service, tmp_path):
-        dataset, _ = upload_lerobot(redis_service, tmp_path, "survivor", version="v3.0", codec="libx264")
-        steps = 300  # one step an epoch (27 training rows); ~10 s on 2 busy cores
+        dataset, _ = upload_lerobot(
+            redis_service, tmp_path, "camera-survivor", version="v3.0", codec="libx264"
+        )
+        steps = 300  # one step an epoch (a batch holds every training row); ~10 s on 2 busy cores
         with redis_service.client() as client:
-            job = client.jobs.train(dataset["id"], "survivor", config={**SMALL, "max_steps": steps})
+            job = client.jobs.train(dataset["id"], "camera-survivor", config={**SMALL, "max_steps": steps})
             wait_for(lambda: running_at_epoch(client, job.id, 40), what="40 epochs")
             for pid in pool_children(redis_service.workers[-1].pid):
                 os.kill(pid, signal.SIGKILL)
@@ -196,7 +198,7 @@ class TestRedisBroker:
         assert 1 < resumed_at < steps  # from the checkpoint, frames and all
         print(f"\ncamera training killed after epoch 40+, resumed at epoch {resumed_at} of {steps}")
         with redis_service.client() as client:
-            assert client.policies.version("survivor", 1).images == {"top": [64, 64, 3]}
+            assert client.policies.version("camera-survivor", 1).images == {"top": [64, 64, 3]}
 
     def test_reacher_pixels_collect_train_evaluate_dagger(self, redis_service):
         env_id = "bcserve/ReacherPixels-v0"
