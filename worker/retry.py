@@ -9,13 +9,19 @@ from typing import TypeVar
 
 from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 
+from app.volumes import is_no_space
+
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
 def is_transient(exc: BaseException) -> bool:
     """True for errors that a retry on a new connection may cure: the server went away,
-    refused the connection, or (SQLite) the file was locked. Constraint errors are not."""
+    refused the connection, or (SQLite) the file was locked. Constraint errors are not, and
+    nor is a full disk (SQLite's "database or disk is full"): waiting on it would only stall
+    the job, which skips the checkpoint or fails naming the volume (``worker.runner``)."""
+    if is_no_space(exc):
+        return False
     if isinstance(exc, OperationalError | InterfaceError):
         return True
     return isinstance(exc, DBAPIError) and exc.connection_invalidated

@@ -9,6 +9,11 @@ job reaper (``worker.reaper``) re-sends a job only once its heartbeat has stoppe
 While a job runs, a thread refreshes its heartbeat every ``heartbeat_every_s``, whatever
 the handler is doing. Every write waits out a short database outage (``worker.retry``);
 progress reports that cannot be stored are skipped instead, so training goes on.
+
+A full disk: a checkpoint that cannot be stored is skipped (the next one tries again, and
+the job's metrics count it: ``checkpoints_failed``, ``checkpoint_error``); a checkpoint
+that does not match its sha256 is discarded and the job starts over; a job fails only
+when its result cannot be stored, with ``no space left on <volume>`` as its error.
 """
 
 from __future__ import annotations
@@ -31,7 +36,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db.models import FINISHED_STATUSES, Job, utcnow
-from app.storage import ArtifactStore
+from app.storage import ArtifactCorrupted, ArtifactStore
+from app.volumes import full_volume, is_no_space, no_space_message, volumes
 from worker.retry import is_transient, with_retries
 
 log = logging.getLogger(__name__)
@@ -63,12 +69,24 @@ class JobContext:
     lost: bool = False
     """Set by the heartbeat when a newer delivery took the job over."""
     finished: bool = False
+    storage_notes: dict[str, Any] = field(default_factory=dict)
+    """Checkpoints skipped or discarded, added to every metrics report."""
     _last_report: float = field(default=0.0, repr=False)
 
     def load_checkpoint(self) -> bytes | None:
+        """The job's checkpoint (checked against its sha256), or None: none, or a corrupted
+        one (quarantined by the store; the job starts over and its metrics say so)."""
         if self.checkpoint_sha256 and self.store.exists(self.checkpoint_sha256):
-            return self.store.read_bytes(self.checkpoint_sha256)
+            try:
+                return self.store.read_bytes(self.checkpoint_sha256)
+            except ArtifactCorrupted as exc:
+                log.error("job %s: %s; starting over", self.job_id, exc)
+                self.storage_notes["checkpoint_discarded"] = f"{self.checkpoint_sha256}: corrupted"
         return None
+
+    def no_space(self, exc: BaseException) -> str:
+        """``no space left on <mount> (<volume>): <n> free`` for a full-disk error."""
+        return no_space_message(full_volume(exc, volumes(self.settings)))
 
     def _update(self, session: Session, **values: Any) -> None:
         result = session.execute(
@@ -86,7 +104,8 @@ class JobContext:
     def report(self, progress: float, metrics: dict[str, Any] | None = None, *, force: bool = False) -> None:
         """Store progress and metrics (throttled), refresh the heartbeat, honour cancel.
 
-        A report that is not forced is skipped while the database is unreachable."""
+        A report that is not forced is skipped while the database is unreachable, and any
+        report while its disk is full."""
         if self.lost:
             raise LeaseLost(self.job_id)
         now = time.monotonic()
@@ -98,34 +117,50 @@ class JobContext:
             "heartbeat_at": utcnow(),
         }
         if metrics is not None:
-            values["metrics"] = metrics
+            values["metrics"] = {**metrics, **self.storage_notes} if self.storage_notes else metrics
 
         def write(session: Session) -> bool:
             self._update(session, **values)
             return bool(session.scalar(select(Job.cancel_requested).where(Job.id == self.job_id)))
 
-        if force:
-            cancelled = self.transaction("progress", write)
-        else:
-            try:
+        try:
+            if force:
+                cancelled = self.transaction("progress", write)
+            else:
                 with self.factory.begin() as session:
                     cancelled = write(session)
-            except DBAPIError as exc:
-                if not is_transient(exc):
-                    raise
-                return  # the heartbeat says the database is away; the next report tries again
+        except DBAPIError as exc:
+            if is_no_space(exc):  # the job goes on; its result is what must be stored
+                log.warning("job %s: progress not stored (%s)", self.job_id, self.no_space(exc))
+                return
+            if force or not is_transient(exc):
+                raise
+            return  # the heartbeat says the database is away; the next report tries again
         if cancelled:
             raise JobCancelled(self.job_id)
 
-    def save_checkpoint(self, data: bytes) -> None:
-        sha = self.store.put_bytes(data)
+    def save_checkpoint(self, data: bytes) -> bool:
+        """Store a checkpoint and point the job at it; False if the disk was full (skipped:
+        the job goes on from the previous checkpoint, and the next one tries again)."""
         old = self.checkpoint_sha256
-        self.transaction(
-            "checkpoint", lambda session: self._update(session, checkpoint_sha256=sha, heartbeat_at=utcnow())
-        )
+        try:
+            sha = self.store.put_bytes(data)
+            self.transaction(
+                "checkpoint",
+                lambda session: self._update(session, checkpoint_sha256=sha, heartbeat_at=utcnow()),
+            )
+        except Exception as exc:  # one stored but not recorded is an orphan for the sweep
+            if not is_no_space(exc):
+                raise
+            error = self.no_space(exc)
+            failed = self.storage_notes.get("checkpoints_failed", 0) + 1
+            self.storage_notes.update(checkpoints_failed=failed, checkpoint_error=error)
+            log.warning("job %s: checkpoint skipped (%s)", self.job_id, error)
+            return False
         self.checkpoint_sha256 = sha
         if old and old != sha:
             self.store.delete(old)
+        return True
 
     def finish(self, write: Callable[[Session], dict[str, Any]]) -> dict[str, Any]:
         """Run ``write`` and mark the job succeeded in one transaction; returns the result.
@@ -293,7 +328,10 @@ def run_job(
 
 def _fail(ctx: JobContext, exc: BaseException) -> None:
     log.error("job %s failed:\n%s", ctx.job_id, traceback.format_exc())
+    error = ctx.no_space(exc) if is_no_space(exc) else f"{type(exc).__name__}: {exc}"
     try:
-        _end(ctx, "failed", f"{type(exc).__name__}: {exc}")
+        _end(ctx, "failed", error)
     except LeaseLost:
         pass
+    except DBAPIError as write_error:  # e.g. SQLite full too: the reaper re-sends it later
+        log.error("job %s: its failure could not be stored either: %s", ctx.job_id, write_error.orig)
