@@ -34,8 +34,11 @@ class TrainingTerms(Protocol):
     """What a family's model reads of the training config while training (``TrainConfig``
     has these fields; a served model gets None)."""
 
-    dropout: float
-    action_reg_coef: float
+    @property
+    def dropout(self) -> float: ...
+
+    @property
+    def action_reg_coef(self) -> float: ...
 
 
 @dataclass(frozen=True)

@@ -120,7 +120,7 @@ def metric_text(value: Any) -> str:
         return "; ".join(value)
     if isinstance(value, list) and value and isinstance(value[-1], int | float):
         return f"{len(value)} values, last {text(value[-1])}"
-    return compact(value) if isinstance(value, list | dict) else text(value)
+    return json.dumps(value, separators=(", ", ": ")) if isinstance(value, list | dict) else text(value)
 
 
 def indent(block: str) -> str:

@@ -136,12 +136,12 @@ class CameraEncoders(nn.Module):
     ) -> None:
         super().__init__()
         self.names = sorted(images)
-        self.shapes = {cam: tuple(images[cam]) for cam in self.names}
         with torch.random.fork_rng():
             if generator is not None:
                 torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
-            self.encoders = nn.ModuleDict({cam: ImageEncoder(self.shapes[cam], kind) for cam in self.names})
-        self.output_dim = sum(e.output_dim for e in self.encoders.values())
+            encoders = {cam: ImageEncoder(images[cam], kind) for cam in self.names}
+        self.encoders = nn.ModuleDict(encoders)
+        self.output_dim = sum(e.output_dim for e in encoders.values())
 
     def forward(self, images: dict[str, Tensor]) -> Tensor:
         features = []

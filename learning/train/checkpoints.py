@@ -32,7 +32,7 @@ def training_fingerprint(config: TrainConfig, demos: Demonstrations, goal_dims: 
         h.update(np.ascontiguousarray(arr).tobytes())
     for cam in sorted(demos.images):
         h.update(cam.encode())
-        h.update(memoryview(np.ascontiguousarray(demos.images[cam])).cast("B"))
+        h.update(np.ascontiguousarray(demos.images[cam]).data)
     return h.hexdigest()
 
 
