@@ -11,7 +11,7 @@ cli = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
-for command in (server.migrate, server.api, server.worker, server.up, *client.VERBS):
+for command in (server.migrate, server.fsck, server.api, server.worker, server.up, *client.VERBS):
     cli.command()(command)  # type: ignore[type-var]
 for name, command in client.KEY_VERBS.items():
     server.keys_cli.command(name)(command)

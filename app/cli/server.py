@@ -1,4 +1,4 @@
-"""Server commands: ``migrate``, ``api``, ``worker``, ``up`` and ``keys``."""
+"""Server commands: ``migrate``, ``fsck``, ``api``, ``worker``, ``up`` and ``keys``."""
 
 from __future__ import annotations
 
@@ -80,6 +80,32 @@ def migrate(data_dir: Annotated[Path | None, typer.Option()] = None) -> None:
 
     upgrade(settings.database_url)
     typer.echo("database is at the newest schema")
+
+
+def fsck(
+    repair: Annotated[bool, typer.Option(help="remove orphans, tag versions whose files are gone")] = False,
+    min_age_s: Annotated[
+        float, typer.Option(help="an unreferenced artifact younger than this may be an upload in progress")
+    ] = 600.0,
+    data_dir: Annotated[Path | None, typer.Option()] = None,
+) -> None:
+    """Verify every stored artifact against its sha256 and every row's references; print a report.
+
+    Exits 1 when something is missing, corrupted (it is quarantined) or orphaned."""
+    settings = _settings(_env(data_dir))
+    from app.db.session import Transaction, make_engine, make_sessionmaker
+    from app.services.fsck import fsck as check
+    from app.storage import open_store
+
+    engine = make_engine(settings.database_url)
+    store = open_store(settings.artifact_url, data_dir=settings.data_dir)
+    with Transaction(make_sessionmaker(engine)) as session:
+        report = check(session, store, repair=repair, min_age_s=min_age_s)
+    engine.dispose()
+    for line in report.lines():
+        typer.echo(line)
+    if not report.clean and not repair:
+        raise typer.Exit(1)
 
 
 def _metrics_dir(directory: Path) -> None:

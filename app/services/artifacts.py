@@ -65,11 +65,11 @@ def users_of(session: Session, sha256: str) -> list[str]:
                 continue
             role = column.name.removesuffix("_sha256").removesuffix("sha256") or "file"
             for row in session.execute(select(table).where(column == sha256).limit(20)).mappings():
-                users.append(f"{_row_name(table.name, row)} ({role})")
+                users.append(f"{row_name(table.name, row)} ({role})")
     return users
 
 
-def _row_name(table: str, row: Any) -> str:
+def row_name(table: str, row: Any) -> str:
     if table == "policy_versions":
         return f"policy {row['policy_name']} v{row['version']}"
     if table == "datasets":
