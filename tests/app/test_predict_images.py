@@ -286,3 +286,10 @@ class TestPredictWithFrames:
         assert answer.status_code == 200, answer.text
         close(answer.json()["actions"], expected.actions)
         close(answer.json()["action_chunks"], expected.action_chunks)
+        without = client.post("/v1/predict", json={  # the current frame stands in for the past ones
+            "policy": "chunky", "observations": obs.tolist(), "history": obs[:, None].tolist(),
+            "images": {"top": [png(f) for f in top]}})
+        assert without.status_code == 200, without.text
+        repeated = policy.predict(obs, history=obs[:, None], images={"top": top},
+                                  image_history={"top": top[:, None]})
+        close(without.json()["actions"], repeated.actions)
