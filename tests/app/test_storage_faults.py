@@ -190,3 +190,41 @@ class TestCorruptedArtifacts:
             flip_byte(live.root / "var" / "artifacts" / shard(created["sha256"]), offset=200)
             r = live.http.get(f"/v1/datasets/{created['id']}/download")
             assert_problem(r, 500, created["sha256"], f"dataset {created['id']}", "(file)")
+
+
+class TestEveryWriteRoute:
+    def test_on_a_full_disk_every_write_route_answers_507_or_succeeds(self, tmp_path):
+        with live_on_tmpfs(tmp_path) as live:
+            dataset = live.upload(npz(100)).json()["id"]
+            register_version(live.app, name="p", demos=_cartpole(),
+                             config=TrainConfig(hidden_dims=(8,), epochs=1), env_id="CartPole-v1")
+            job = live.http.post("/v1/training-jobs", json={"dataset_id": dataset, "policy_name": "q"}).json()
+            fill(live.root, leave=0)
+            requests = {
+                "upload": lambda: live.upload(npz(10, seed=5), "x"),
+                "upload json": lambda: live.http.post("/v1/datasets", json={"name": "j", "episodes": [
+                    {"observations": [[0.0] * 4] * 5, "actions": [0] * 5}]}),
+                "train": lambda: live.http.post("/v1/training-jobs",
+                                                json={"dataset_id": dataset, "policy_name": "p"}),
+                "evaluate": lambda: live.http.post(
+                    "/v1/evaluations", json={"policy": "p", "env_id": "CartPole-v1", "episodes": 1}),
+                "collect": lambda: live.http.post("/v1/datasets/collect",
+                                                  json={"name": "c", "env_id": "CartPole-v1", "episodes": 1}),
+                "cancel": lambda: live.http.post(f"/v1/jobs/{job['id']}/cancel"),
+                "key": lambda: live.http.post("/v1/keys", json={"name": "k", "role": "read"}),
+                "alias": lambda: live.http.put("/v1/policies/p/aliases/staging", json={"version": 1}),
+                "describe": lambda: live.http.patch("/v1/policies/p/versions/1",
+                                                    json={"description": "d" * 5000}),
+                "delete alias": lambda: live.http.delete("/v1/policies/p/aliases/staging"),
+                "delete dataset": lambda: live.http.delete(f"/v1/datasets/{dataset}"),
+            }
+            answers = {}
+            for name, request in requests.items():
+                r = request()
+                answers[name] = r.status_code
+                assert r.status_code < 500 or r.status_code == 507, (name, r.text)
+                if r.status_code == 507:
+                    _volume_named(assert_problem(r, 507, "free"), live)
+            predict = live.http.post("/v1/predict", json={"policy": "p", "observations": [[0.0] * 4]})
+            assert predict.status_code == 200, predict.text  # serving goes on
+            assert {answers[k] for k in ("upload", "train", "evaluate", "collect")} == {507}, answers
