@@ -151,7 +151,7 @@ def corrupted(request: Request, exc: Exception) -> ServiceError:
 
 
 def install_handlers(app: FastAPI) -> None:
-    from app.storage import ArtifactCorrupted
+    from app.storage import ArtifactCorrupted, StoreUnavailable
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
@@ -165,6 +165,12 @@ def install_handlers(app: FastAPI) -> None:
         # ENOSPC/EDQUOT wherever a request writes: the same answer as a ServiceError
         full = no_space(request, exc)
         return await (_service_error(request, full) if full else _unexpected(request, exc))
+
+    @app.exception_handler(StoreUnavailable)
+    async def _store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
+        log.warning("artifact store unavailable on %s %s: %s", request.method, request.url.path, exc)
+        detail = f"the artifact store is unavailable ({exc}); nothing was stored, retry shortly"
+        return await _service_error(request, Unavailable(detail))
 
     @app.exception_handler(ArtifactCorrupted)
     async def _artifact_corrupted(request: Request, exc: ArtifactCorrupted) -> JSONResponse:

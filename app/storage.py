@@ -57,6 +57,10 @@ class ArtifactCorrupted(Exception):
         self.sha256 = sha256
 
 
+class StoreUnavailable(Exception):
+    """The store could not take a write (S3: unreachable, no such bucket, access denied): a 503."""
+
+
 CORRUPTIONS = {"detected": 0}
 """Corrupted artifacts this process found (``/metrics``: bcserve_artifacts_corrupted_total)."""
 

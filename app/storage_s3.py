@@ -37,6 +37,7 @@ from urllib.parse import parse_qs, urlparse
 
 from app.storage import (
     ArtifactStore,
+    StoreUnavailable,
     check_sha256,
     hash_file,
     shard,
@@ -183,13 +184,18 @@ class S3ArtifactStore(ArtifactStore):
         staged = Path(staged)
         if sha256 is None:
             sha256 = hash_file(staged)
-        if not self.exists(sha256):
-            self._client().upload_file(
-                str(staged),
-                self.bucket,
-                self.key(sha256),
-                ExtraArgs={"ContentType": "application/octet-stream", "Metadata": {"sha256": sha256}},
-            )
+        try:
+            if not self.exists(sha256):
+                self._client().upload_file(
+                    str(staged),
+                    self.bucket,
+                    self.key(sha256),
+                    ExtraArgs={"ContentType": "application/octet-stream", "Metadata": {"sha256": sha256}},
+                )
+        except OSError:  # the local staged file (e.g. read back from a failing disk)
+            raise
+        except Exception as exc:  # botocore/boto3: refused, unreachable, no such bucket
+            raise StoreUnavailable(f"{self!r} did not take artifact {sha256}: {exc}") from exc
         if not keep:
             staged.unlink(missing_ok=True)
         return sha256

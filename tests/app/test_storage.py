@@ -20,6 +20,7 @@ from app.storage import (
     ArtifactNotFound,
     LocalArtifactStore,
     open_store,
+    shard,
 )
 from tests.app.test_datasets import discrete_arrays, npz_bytes, upload
 from tests.helpers import assert_problem
@@ -373,6 +374,37 @@ class TestApiOnS3:
             assert list(client.app.state.store.tmp_dir.iterdir()) == []
             assert not client.delete(f"/v1/datasets/{created['id']}").json()["artifact_kept"]
             assert object_keys(bucket) == []
+
+    def test_failing_puts_are_a_503_and_nothing_is_stored(self, s3_app, bucket):
+        from fastapi.testclient import TestClient
+
+        name, raw = bucket
+        with TestClient(s3_app(), raise_server_exceptions=False) as client:
+            raw.delete_bucket(Bucket=name)  # every put now fails: NoSuchBucket
+            r = upload(client, npz_bytes(**discrete_arrays()))
+            assert_problem(r, 503, "artifact store is unavailable", "NoSuchBucket", "nothing was stored")
+            assert client.get("/v1/datasets").json()["count"] == 0
+            assert list(client.app.state.store.tmp_dir.iterdir()) == []
+        raw.create_bucket(Bucket=name)  # for the fixture's next user
+
+    def test_corrupted_object_is_a_500_and_quarantined(self, s3_app, bucket):
+        from fastapi.testclient import TestClient
+
+        name, raw = bucket
+        content = npz_bytes(**discrete_arrays())
+        with TestClient(s3_app(), raise_server_exceptions=False) as client:
+            created = upload(client, content).json()
+            key = f"bcserve/{shard(created['sha256'])}"
+            raw.put_object(Bucket=name, Key=key, Body=content[:-1] + b"!")
+            store = client.app.state.store
+            (store.cache_dir / shard(created["sha256"])).unlink(missing_ok=True)
+            for _ in range(2):
+                r = client.get(f"/v1/datasets/{created['id']}/download")
+                body = assert_problem(r, 500, created["sha256"], f"dataset {created['id']}")
+                assert body["type"].endswith("/artifact-corrupted")
+            assert key not in object_keys(bucket)
+            assert f"bcserve/quarantine/{created['sha256']}" in object_keys(bucket)
+            assert store.quarantined() == [created["sha256"]]
 
     def test_readyz_names_the_unreachable_store(self, s3_app):
         from fastapi.testclient import TestClient
