@@ -19,6 +19,7 @@ from app.storage import (
     ArtifactCorrupted,
     ArtifactNotFound,
     LocalArtifactStore,
+    StoreUnavailable,
     open_store,
     shard,
 )
@@ -298,8 +299,9 @@ class TestS3:
         )
         with pytest.raises(EndpointConnectionError, match=r"127\.0\.0\.1"):
             store.check()
-        with pytest.raises(EndpointConnectionError, match=r"127\.0\.0\.1"):
+        with pytest.raises(StoreUnavailable, match=r"127\.0\.0\.1") as refused:  # a 503 in the API
             store.put_bytes(DATA)
+        assert isinstance(refused.value.__cause__, EndpointConnectionError)
         assert list(store.tmp_dir.iterdir()) == []  # the staged copy is cleaned up
 
     def test_missing_bucket_fails_the_check(self, s3_endpoint, aws_env, tmp_path):
