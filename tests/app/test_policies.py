@@ -164,8 +164,10 @@ class TestPredict:
         with client.app.state.sessionmaker() as session:
             sha = session.query(PolicyVersion).one().weights_sha256
         client.app.state.store.local_path(sha).write_bytes(b"not safetensors")
-        assert_problem(client.post("/v1/predict", json={"policy": "p", "observation": OBS}), 503,
-                       "corrupted")
+        # issue 23: the bytes no longer hash to their name: 500 artifact-corrupted, quarantined
+        body = assert_problem(client.post("/v1/predict", json={"policy": "p", "observation": OBS}), 500,
+                              "corrupted", sha, "policy p v1 (weights)")
+        assert body["type"].endswith("/artifact-corrupted")
 
 
 class TestArtifacts:
