@@ -7,6 +7,7 @@ reaches through boto3 over real sockets, exactly as it would reach AWS S3 or Min
 
 import hashlib
 import logging
+import os
 import socket
 import threading
 import time
@@ -24,6 +25,7 @@ from app.storage import (
     shard,
 )
 from tests.app.test_datasets import discrete_arrays, npz_bytes, upload
+from tests.faults import flip_byte
 from tests.helpers import assert_problem
 
 DATA = b"demonstrations " * 1000
@@ -215,6 +217,24 @@ class TestBothStores:
         first = store.local_path(digest)
         assert first.is_file() and first.read_bytes() == DATA
         assert store.local_path(digest) == first
+
+    def test_a_verified_file_is_hashed_again_only_when_it_changes(self, store):
+        digest = store.put_bytes(DATA)
+        path = store.local_path(digest)
+        st = path.stat()
+        flip_byte(path)  # other bytes, same size, same mtime: only hashing again could tell
+        os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert store.local_path(digest) == path  # a cached load: not hashed again
+        os.utime(path)  # the file changed: hashed on its next load
+        if isinstance(store, LocalArtifactStore):  # the stored file itself: quarantined, refused
+            with pytest.raises(ArtifactCorrupted):
+                store.local_path(digest)
+            assert store.is_quarantined(digest) and not store.exists(digest)
+            with pytest.raises(ArtifactCorrupted):
+                store.read_bytes(digest)
+        else:  # a bad cached copy: dropped, and fetched again from the intact object
+            assert store.local_path(digest).read_bytes() == DATA
+            assert store.read_bytes(digest) == DATA and store.quarantined() == []
 
 
 # --- what only S3 has --------------------------------------------------------------------

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from app.db.models import Evaluation, Job, PolicyVersion
+from app.db.models import Dataset, Evaluation, Job, PolicyVersion
 from app.db.session import make_engine, make_sessionmaker
 from app.services.datasets import add_dataset, store_arrays
 from app.storage import open_store, shard
@@ -22,7 +22,7 @@ from learning.envs.experts import get_expert
 from learning.envs.rollout import collect
 from tests.conftest import make_database
 from tests.faults import fill, flip_byte, tmpfs
-from worker.handlers import evaluate_policy, train_policy
+from worker.handlers import collect_demos, evaluate_policy, train_policy
 from worker.runner import run_job
 
 CARTPOLE = "CartPole-v1"
@@ -154,8 +154,6 @@ def test_corrupted_dataset_arrays_fail_the_training_job(settings_factory, tmp_pa
     url, _ = make_database("sqlite", tmp_path)
     settings, engine, factory, store = _env(settings_factory, tmp_path, url)
     dataset_id = _dataset(factory, store)
-    from app.db.models import Dataset
-
     with factory() as session:
         arrays = session.get_one(Dataset, dataset_id).arrays_sha256
     flip_byte(store.root / shard(arrays))
@@ -165,3 +163,23 @@ def test_corrupted_dataset_arrays_fail_the_training_job(settings_factory, tmp_pa
     assert job.status == "failed" and f"artifact {arrays} is corrupted" in job.error, job.error
     assert store.is_quarantined(arrays) and not store.exists(arrays)
     engine.dispose()
+
+
+def test_a_collection_that_cannot_store_its_arrays_fails_naming_the_volume(settings_factory, tmp_path):
+    url, _ = make_database("sqlite", tmp_path)
+    with tmpfs(tmp_path / "disk") as root:
+        settings, engine, factory, store = _env(settings_factory, root, url)
+        params = {"name": "c", "env_id": CARTPOLE, "episodes": 2, "seed": 0, "max_steps": 60}
+        job_id = _job(factory, "collect", params)
+
+        def collect_on_a_full_disk(ctx):
+            fill(root)
+            return collect_demos(ctx)
+
+        run_job(job_id, collect_on_a_full_disk, factory=factory, store=store, settings=settings)
+        job = _get(factory, job_id)
+        assert job.status == "failed" and job.error.startswith(f"no space left on {root} (data)"), job.error
+        with factory() as session:
+            assert session.scalar(select(func.count()).select_from(Dataset)) == 0
+        assert list(store.tmp_dir.glob("upload-*")) == [] and list(store.root.glob("??/??/*")) == []
+        engine.dispose()
