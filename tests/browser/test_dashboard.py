@@ -18,6 +18,8 @@ from tests.browser.conftest import ADMIN_KEY, READ_KEY
 
 pytestmark = pytest.mark.slow
 JOB_TIMEOUT_MS = 180_000
+TRAIN_EPOCHS = 400
+"""Epochs of the watched training job: it must run for longer than a few dashboard polls."""
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +82,8 @@ def test_upload_train_watch_promote_rollback_evaluate(page, service, screenshot,
 
     # train, and watch it run without reloading
     page.fill("#train-form input[name=policy_name]", "walker")
-    page.fill("#train-form input[name=epochs]", "150")
+    # long enough that a poll sees it running on a loaded box (150 epochs once ran between two)
+    page.fill("#train-form input[name=epochs]", str(TRAIN_EPOCHS))
     page.fill("#train-form textarea[name=config]", '{"hidden_dims": [128, 128], "batch_size": 32}')
     page.click("#train-form button[type=submit]")
     page.wait_for_url(re.compile(r"/ui/jobs/[0-9a-f]{32}$"))
@@ -92,9 +95,9 @@ def test_upload_train_watch_promote_rollback_evaluate(page, service, screenshot,
     wait_job(page)
     with api(service) as client:
         metrics = client.get(f"/v1/jobs/{job_id}").json()["metrics"]
-    assert running_epoch < metrics["epoch"] == 150
+    assert running_epoch < metrics["epoch"] == TRAIN_EPOCHS
     loss = page.locator('figure[data-metric=loss] polyline[data-series="validation"]')
-    assert int(loss.get_attribute("data-points")) == len(metrics["val_loss"]) == 150  # every point
+    assert int(loss.get_attribute("data-points")) == len(metrics["val_loss"]) == TRAIN_EPOCHS  # every point
     expect(page.locator('figure[data-metric=accuracy]')).to_be_visible()  # discrete actions
     screenshot("3-training-done")
 
