@@ -7,8 +7,8 @@ running statistics, so ensembles, checkpoints and served policies need no batch 
 spatial softmax that turns each of ``KEYPOINTS`` feature maps into the expected (x, y) of its
 activation - the keypoint read-out robomimic and Diffusion Policy use for manipulation.
 
-- ``conv`` (default): three 3x3 conv layers of 32 channels (stride 4); about 11 MFLOP a
-  64x64 frame, so a CPU trains on thousands of frames in minutes.
+- ``conv`` (default): two 3x3 conv layers of 32 channels, keypoints on half-resolution
+  maps; about 21 MFLOP a 64x64 frame, so a CPU trains on thousands of frames in minutes.
 - ``resnet18``: ResNet-18's conv trunk as torchvision builds it (as robomimic's
   ``ResNet18Conv``), GroupNorm for BatchNorm, trained from scratch (no pretrained weights
   can be fetched here); for frames of about 84 px and more.
@@ -54,19 +54,18 @@ def _group_norm(channels: int) -> nn.GroupNorm:
 
 
 def _conv_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
-    """(module, output channels, stride): three 3x3 convs of 32 channels, stride 4 in all."""
+    """(module, output channels, stride): two 3x3 convs of 32 channels, stride 2 in all, so
+    the keypoints are read from half-resolution maps (see ``benchmarks/families_quality.py``'s
+    pixels set: stride 4 left ReacherPixels' fingertip 2-3 cm from the target)."""
     layers = nn.Sequential(
         nn.Conv2d(in_channels, 32, kernel_size=3, stride=2, padding=1),
-        _group_norm(32),
-        nn.ReLU(),
-        nn.Conv2d(32, 32, kernel_size=3, stride=2, padding=1),
         _group_norm(32),
         nn.ReLU(),
         nn.Conv2d(32, 32, kernel_size=3, stride=1, padding=1),
         _group_norm(32),
         nn.ReLU(),
     )
-    return layers, 32, 4
+    return layers, 32, 2
 
 
 class _BasicBlock(nn.Module):
