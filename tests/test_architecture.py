@@ -17,11 +17,11 @@ FORBIDDEN = {
     "worker": {"fastapi", "starlette"},
 }
 WORKER_MAY_IMPORT_FROM_APP = {
-    "app.config", "app.db.models", "app.db.session", "app.services", "app.storage", "app.queue",
-    "app.schemas.job_params",
+    "app.config", "app.db.models", "app.db.session", "app.services", "app.storage", "app.volumes",
+    "app.queue", "app.schemas.job_params",
 }  # fmt: skip
-"""The worker reaches the app only through its settings, tables, services, stores and the
-typed parameters of its jobs."""
+"""The worker reaches the app only through its settings, tables, services, stores (and their
+volumes' free space) and the typed parameters of its jobs."""
 ROW_BUILDING_METHODS = {"add", "add_all", "merge"}
 
 
