@@ -162,7 +162,7 @@ def run_case(case: Case, plan: Plan) -> list[Row]:
                 again = evaluate(actor, case.env_id, episodes=episodes, seed=EVAL_SEED)
                 label = execution_label(family, execution)
                 rows.append(Row(case, label if len(plan.train_seeds) == 1 else f"{label} s{seed}", again))
-            line = f"  {case.name:<9} {case.env_id:<20} {name:<10} trained in {seconds:5.1f} s"
+            line = f"  {case.name:<9} {case.env_id:<33} {name:<10} trained in {seconds:5.1f} s"
             print(line, file=sys.stderr, flush=True)
     if demos.images and demos.observation_dim:  # the same episodes without their frames
         started = time.perf_counter()
@@ -174,7 +174,7 @@ def run_case(case: Case, plan: Plan) -> list[Row]:
 
 def _fmt_table(rows: list[Row]) -> str:
     header = (
-        f"{'set':<9} {'env':<20} {'demos':>5} {'policy':<17} {'return mean +- std':>21} "
+        f"{'set':<9} {'env':<33} {'demos':>5} {'policy':<17} {'return mean +- std':>21} "
         f"{'success':>7} {'norm':>6} {'train s':>7}"
     )
     lines = [header, "-" * len(header)]
@@ -189,7 +189,7 @@ def _fmt_table(rows: list[Row]) -> str:
         score = normalized_score(row.result.mean_return, base["random"], base["demonstrator"])
         success = row.result.success_rate
         lines.append(
-            f"{row.case.name if first else '':<9} {row.case.env_id if first else '':<20} "
+            f"{row.case.name if first else '':<9} {row.case.env_id if first else '':<33} "
             f"{row.case.demos if first else '':>5} {row.policy:<17} "
             f"{row.result.mean_return:>9.2f} +- {row.result.std_return:<8.2f}"
             f"{'-' if success is None else f'{success:.2f}':>7} "
