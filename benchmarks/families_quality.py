@@ -27,14 +27,14 @@ Demonstration sets, made by the project's own experts (``learning.envs.demonstra
   policies train on frames and state; ``mlp state only`` is plain BC on the same episodes
   without their frames (where there is a state), to show what the camera adds.
 
-Each family trains through ``learning.algos.bc.train_bc`` (the one training loop) with
-its default options and a budget of gradient steps (``FAMILIES``; ``mlp``: the standard
-preset's 100 epochs, as plain BC); every policy is evaluated on ``--episodes`` (20) episodes on reset seeds
-disjoint from the demos', chunked families executing chunks by their stored default
-(both re-plan every step), and once more with the execution of ``ALSO_EXECUTED``
-(``act te0.01``: ACT's temporal ensembling; ``diffusion x4``: 4 steps per chunk). Printed per row: mean +-
-std return, success rate (Reacher: final fingertip distance < 2 cm), normalised score
-(policy - random) / (demonstrator - random) and the training wall time.
+Each family trains through ``learning.algos.bc.train_bc`` (the one training loop) with the
+service's defaults only (``FAMILIES``: the standard preset's 100 epochs); every policy is
+evaluated on ``--episodes`` (20) episodes on reset seeds disjoint from the demos', chunked
+families executing chunks by their stored default (both re-plan every step), and once more
+with the execution of ``ALSO_EXECUTED`` (``act te0.01``: ACT's temporal ensembling;
+``diffusion x4``: 4 steps per chunk). Printed per row: mean +- std return, success rate
+(Reacher: final fingertip distance < 2 cm), normalised score (policy - random) /
+(demonstrator - random) and the training wall time.
 """
 
 from __future__ import annotations
@@ -67,14 +67,11 @@ DEMO_SEED = 0
 EVAL_SEED = 1000
 EVAL_EPISODES = 20
 FAMILIES: dict[str, dict[str, Any]] = {
-    "mlp": {},
-    "gmm": {"policy_type": "gmm", "max_steps": 2000},
-    "act": {"policy_type": "act", "max_steps": 1500},
-    "diffusion": {"policy_type": "diffusion", "max_steps": 10000},
+    name: {"policy_type": name} for name in ("mlp", "gmm", "act", "diffusion")
 }
-"""Config overrides per family: default options, a budget of gradient steps. diffusion's
-10000: at 5000, bimodal success over training seeds 0/1/2 was 0.70/0.70/0.80, at 10000
-0.85/0.80/0.80 (unimodal sets >= 0.979 both ways)."""
+"""Each family with the service's defaults and nothing else, as a user who sends only
+``policy_type`` gets them (figures taken with per-family step budgets do not count: an
+option a family needs belongs in its defaults). ``--family-options`` tries others."""
 ALSO_EXECUTED: dict[str, Execution] = {
     "act": Execution(temporal_ensemble=0.01),
     "diffusion": Execution(execute_steps=4),
