@@ -337,7 +337,7 @@ class S3ArtifactStore(ArtifactStore):
     def quarantined(self) -> list[str]:
         paginator = self._client().get_paginator("list_objects_v2")
         prefix = f"{self.prefix}/quarantine/" if self.prefix else "quarantine/"
-        keys = []
+        keys: list[str] = []
         for page in paginator.paginate(Bucket=self.bucket, Prefix=prefix):
             keys.extend(obj["Key"][len(prefix):] for obj in page.get("Contents", []))
         return sorted(k for k in keys if len(k) == 64)

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import islice
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import Column, Table, select
 from sqlalchemy.orm import Session
 
 from app.db.models import Base
@@ -54,18 +55,24 @@ def is_referenced(session: Session, sha256: str) -> bool:
     return False
 
 
-def users_of(session: Session, sha256: str) -> list[str]:
-    """What uses an artifact, e.g. ``policy p v3 (weights)``, ``dataset 1f2e… (arrays)``."""
-    users = []
+def artifact_columns() -> Iterator[tuple[Table, Column, str]]:
+    """(table, column, role) of every column naming an artifact by its sha256 (``api_keys``'
+    hash column names a key, not an artifact); the role is the column's name less ``sha256``
+    (``weights``, ``config``), ``file`` for a bare ``sha256``."""
     for table in Base.metadata.sorted_tables:
         if table.name == "api_keys":
             continue
         for column in table.columns:
-            if not column.name.endswith("sha256"):
-                continue
-            role = column.name.removesuffix("_sha256").removesuffix("sha256") or "file"
-            for row in session.execute(select(table).where(column == sha256).limit(20)).mappings():
-                users.append(f"{row_name(table.name, row)} ({role})")
+            if column.name.endswith("sha256"):
+                yield table, column, column.name.removesuffix("_sha256").removesuffix("sha256") or "file"
+
+
+def users_of(session: Session, sha256: str) -> list[str]:
+    """What uses an artifact, e.g. ``policy p v3 (weights)``, ``dataset 1f2e… (arrays)``."""
+    users = []
+    for table, column, role in artifact_columns():
+        for row in session.execute(select(table).where(column == sha256).limit(20)).mappings():
+            users.append(f"{row_name(table.name, row)} ({role})")
     return users
 
 

@@ -13,11 +13,11 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 
-from sqlalchemy import select
+from sqlalchemy import RowMapping, select
 from sqlalchemy.orm import Session
 
-from app.db.models import FINISHED_STATUSES, Base, PolicyVersion, utcnow
-from app.services.artifacts import remove_unreferenced, row_name
+from app.db.models import FINISHED_STATUSES, PolicyVersion, utcnow
+from app.services.artifacts import artifact_columns, remove_unreferenced, row_name
 from app.storage import ArtifactCorrupted, ArtifactNotFound, ArtifactStore
 
 BROKEN_TAG = "bcserve.broken"
@@ -54,21 +54,15 @@ class Report:
         return out
 
 
-def references(session: Session) -> dict[str, list[tuple[str, str, object]]]:
+def references(session: Session) -> dict[str, list[tuple[str, str, RowMapping]]]:
     """sha256 -> [(table, role, row)] for every row naming an artifact; a finished job's
     checkpoint is not a reference (the store drops it when the job ends)."""
-    refs: dict[str, list[tuple[str, str, object]]] = defaultdict(list)
-    for table in Base.metadata.sorted_tables:
-        if table.name == "api_keys":
-            continue
-        for column in table.columns:
-            if not column.name.endswith("sha256"):
+    refs: dict[str, list[tuple[str, str, RowMapping]]] = defaultdict(list)
+    for table, column, role in artifact_columns():
+        for row in session.execute(select(table).where(column.is_not(None))).mappings():
+            if table.name == "jobs" and row["status"] in FINISHED_STATUSES:
                 continue
-            role = column.name.removesuffix("_sha256").removesuffix("sha256") or "file"
-            for row in session.execute(select(table).where(column.is_not(None))).mappings():
-                if table.name == "jobs" and row["status"] in FINISHED_STATUSES:
-                    continue
-                refs[row[column.name]].append((table.name, role, row))
+            refs[row[column.name]].append((table.name, role, row))
     return refs
 
 
