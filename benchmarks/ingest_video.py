@@ -30,6 +30,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 import numpy as np
+from ingest import _reset_peak, _status_kib  # the peak-RSS probes of the state-data ingest benchmark
 
 MB = 1_000_000
 
@@ -78,20 +79,6 @@ def naive(source: Path, work: Path) -> dict[str, float]:
     np.savez(work / "naive.npz", observations=state, actions=actions, images_top=images,
              episode_ids=table["episode_index"].to_numpy())  # fmt: skip
     return {"total": time.perf_counter() - start}
-
-
-def _status_kib(field: str) -> int:
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
-
-
-def _reset_peak() -> bool:
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
 
 
 def run_case(kind: str, source: Path, work: Path) -> dict:
