@@ -84,7 +84,7 @@ class Policy:
                 raise ValueError("images: this policy takes no camera frames")
             return None
         _check_cameras("images", images if isinstance(images, dict) else {}, expected)
-        return {cam: _frames(f"images.{cam}", images[cam], (batch, *expected[cam])) for cam in expected}
+        return {cam: _frame_tensor(f"images.{cam}", images[cam], (batch, *expected[cam])) for cam in expected}
 
     def _image_history(self, image_history: Any, batch: int) -> dict[str, torch.Tensor] | None:
         steps, expected = self.model.history, self.spec.images
@@ -98,7 +98,7 @@ class Policy:
             raise ValueError(f"image_history: this policy needs the last {steps} frames of each camera")
         _check_cameras("image_history", image_history, expected)
         return {
-            cam: _frames(f"image_history.{cam}", image_history[cam], (batch, steps, *expected[cam]))
+            cam: _frame_tensor(f"image_history.{cam}", image_history[cam], (batch, steps, *expected[cam]))
             for cam in expected
         }
 
@@ -155,7 +155,7 @@ def _check_cameras(name: str, given: dict, expected: dict[str, tuple[int, int, i
         raise ValueError(f"{name}: unknown camera {unknown[0]!r} (expected: {', '.join(expected)})")
 
 
-def _frames(name: str, values: Any, shape: tuple[int, ...]) -> torch.Tensor:
+def _frame_tensor(name: str, values: Any, shape: tuple[int, ...]) -> torch.Tensor:
     """A uint8 array of exactly ``shape``, as a tensor; ValueError naming ``name`` otherwise."""
     try:
         arr = np.asarray(values)
