@@ -25,123 +25,52 @@ from app.services.policies import (
     training_dataset,
     version_by_id,
 )
-from learning.algos import dagger_state
-from learning.algos.bc import TrainResult, train_bc
-from learning.algos.bco import train_bco
-from learning.algos.dagger import train_dagger
-from learning.algos.options import BcoOptions, DaggerOptions
-from learning.data.demonstrations import Demonstrations
+from learning.algos.jobs import RunInputs
+from learning.algos.registry import get_algorithm
 from learning.envs import rollout
 from learning.envs.experts import get_expert
 from learning.serving.actor import policy_actor
-from learning.train.config import TrainConfig
 from worker.runner import JobContext
 
 # --- training --------------------------------------------------------------------------
 
 
-class EpochReporter:
-    """Turns per-epoch numbers into job metrics, progress and periodic checkpoints."""
+class JobHooks:
+    """``learning.algos.jobs.JobHooks`` on a ``JobContext``: an algorithm's progress, metrics
+    and checkpoints go to its job row."""
 
-    def __init__(self, ctx: JobContext, planned: int, by_steps: bool) -> None:
-        self.ctx, self.planned, self.by_steps = ctx, planned, by_steps
+    def __init__(self, ctx: JobContext) -> None:
+        self.ctx = ctx
+        self.metrics: dict[str, Any] = dict(ctx.metrics)  # a redelivered job continues its metrics
         self.last_checkpoint = time.monotonic()
-        self.metrics: dict[str, Any] = {}
-        self.round, self.rounds = 0, 1  # DAgger iterations: each trains all epochs again
-        self.checkpointing = True
-        self.first_epoch: int | None = None
 
-    def __call__(self, epoch_metrics: Any, state: Any) -> None:
-        row = dataclasses.asdict(epoch_metrics)
-        if self.first_epoch is None:
-            self.first_epoch = row["epoch"]
-            if self.first_epoch > 1 and self.rounds == 1:  # continued from a checkpoint
-                self.metrics.setdefault("resumed_at_epoch", []).append(self.first_epoch)
-        for key, value in row.items():
-            if key in ("epoch", "step", "best_val_loss", "best_epoch", "samples_per_s") or value is None:
-                continue
-            series = self.metrics.setdefault(key, [])
-            del series[row["epoch"] - 1 :]  # after a resume, replace the replayed epochs
-            series.append(value)
-        self.metrics.update(
-            epoch=row["epoch"],
-            step=row.get("step"),
-            best_val_loss=row.get("best_val_loss"),
-            best_epoch=row.get("best_epoch"),
-            samples_per_s=row.get("samples_per_s"),
-        )
-        done = row.get("step", 0) if self.by_steps else row["epoch"]
-        fraction = (self.round + min(done / max(self.planned, 1), 1.0)) / self.rounds
-        now = time.monotonic()
-        checkpoint = self.checkpointing and now - self.last_checkpoint >= self.ctx.settings.checkpoint_every_s
-        # Metrics are stored before the checkpoint, so they never lag behind what a resume replays.
-        self.ctx.report(0.98 * fraction, self.metrics, force=checkpoint)
-        if checkpoint:
-            self.ctx.save_checkpoint(state.to_bytes())
-            self.last_checkpoint = now
+    def report(self, fraction: float, *, force: bool = False) -> None:
+        self.ctx.report(fraction, self.metrics, force=force)
 
+    def checkpoint_due(self) -> bool:
+        return time.monotonic() - self.last_checkpoint >= self.ctx.settings.checkpoint_every_s
 
-def _fit(
-    ctx: JobContext, params: TrainJobParams, demos: Demonstrations, goal_dims: tuple[int, ...],
-    reporter: EpochReporter,
-) -> TrainResult:
-    """Run the job's algorithm, resuming from the job's checkpoint if it has one (BC and BCO
-    at the last checkpointed epoch, DAgger after its last finished iteration)."""
-    config, options, env_id = params.config, params.options, params.env_id or ""
-    if isinstance(options, BcoOptions):  # the route requires an env_id for bco and dagger
-        return train_bco(
-            config, demos, env_id, options, seed=config.seed, on_epoch=reporter, resume=ctx.load_checkpoint()
-        )
-    if isinstance(options, DaggerOptions):
-        return _dagger(ctx, config, demos, env_id, options, reporter)
-    return train_bc(config, demos, goal_dims=goal_dims, on_epoch=reporter, resume=ctx.load_checkpoint())
+    def save_checkpoint(self, data: bytes) -> None:
+        self.ctx.save_checkpoint(data)
+        self.last_checkpoint = time.monotonic()
 
-
-def _dagger(
-    ctx: JobContext, config: TrainConfig, demos: Demonstrations, env_id: str, options: DaggerOptions,
-    reporter: EpochReporter,
-) -> TrainResult:
-    """DAgger, checkpointed after every iteration (not within one: each retrains from scratch)."""
-    reporter.rounds, reporter.checkpointing = options.iterations, False
-    resume = ctx.load_checkpoint()
-    if resume is not None:
-        reporter.round = dagger_state.resume_point(resume) + 1
-        reporter.metrics.setdefault("resumed_at_iteration", []).append(reporter.round)
-
-    def on_iteration(figures: dict[str, Any]) -> None:
-        done = [f for f in reporter.metrics.get("dagger", []) if f["iteration"] < figures["iteration"]]
-        reporter.metrics["dagger"] = [*done, figures]  # a rerun iteration replaces its old figures
-        reporter.round = figures["iteration"] + 1
-
-    def on_checkpoint(data: bytes) -> None:
-        # Metrics are stored before the checkpoint, so they never lag behind what a resume replays.
-        ctx.report(0.98 * reporter.round / reporter.rounds, reporter.metrics, force=True)
-        ctx.save_checkpoint(data)
-
-    return train_dagger(
-        config,
-        demos,
-        env_id,
-        options,
-        seed=config.seed,
-        on_epoch=reporter,
-        on_iteration=on_iteration,
-        on_checkpoint=on_checkpoint,
-        resume=resume,
-    )
+    def load_checkpoint(self) -> bytes | None:
+        return self.ctx.load_checkpoint()
 
 
 def train_policy(ctx: JobContext) -> dict[str, Any]:
+    """Any registered algorithm (``learning.algos.registry``), from claim to published version."""
     params = TrainJobParams.model_validate(ctx.params)
     dataset = ctx.transaction("load dataset", lambda session: get_dataset(session, params.dataset_id))
     demos = load_demonstrations(ctx.store, dataset)
-    config = params.config
-    by_steps = config.max_steps is not None
-    reporter = EpochReporter(ctx, config.max_steps or config.epochs, by_steps)
-    reporter.metrics = dict(ctx.metrics)  # a redelivered job continues its metrics
-    result = _fit(ctx, params, demos, tuple(dataset.goal_dims), reporter)
+    hooks = JobHooks(ctx)
+    inputs = RunInputs(
+        config=params.config, options=params.options, demos=demos, env_id=params.env_id,
+        goal_dims=tuple(dataset.goal_dims),
+    )
+    result = get_algorithm(params.algorithm).run(inputs, hooks)
     metrics = {
-        **reporter.metrics,
+        **hooks.metrics,
         "best_val_loss": result.best_val_loss,
         "best_epoch": result.best_epoch,  # the kept epoch: the curves mark it
         "notes": result.notes,

@@ -14,7 +14,7 @@ from app.schemas.training import OPTIONS, TrainingJobCreate
 from app.services.datasets import get_dataset
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
-from learning.algos.options import options_for
+from learning.algos.registry import get_algorithm, options_for
 from learning.models.registry import get_family
 from learning.train.config import TrainConfig
 
@@ -22,25 +22,38 @@ router = APIRouter(tags=["jobs"])
 
 
 def _check_algorithm(body: TrainingJobCreate, dataset: Dataset) -> str | None:
-    """The env the job will use (if any), after checking it fits algorithm and data."""
+    """The env the job will use (if any), after checking it fits the algorithm's requirements
+    (``learning.algos.registry``) and the data."""
+    needs = get_algorithm(body.algorithm).requires
     action_type = dataset.action["type"]
     env_id = body.env_id or dataset.env_id
-    if body.algorithm == "bc" and action_type == "none":
+    if needs.actions == "required" and action_type == "none":
         raise InvalidInput(
             f"dataset {dataset.id} has no actions: use algorithm 'bco' with an env_id",
-            errors=[{"loc": ["body", "algorithm"], "msg": "bc needs actions"}],
+            errors=[{"loc": ["body", "algorithm"], "msg": f"{body.algorithm} needs actions"}],
         )
-    if body.algorithm in ("bco", "dagger") and not env_id:
+    if needs.actions == "none" and action_type != "none":
+        raise InvalidInput(
+            f"algorithm {body.algorithm!r} takes an observation-only dataset; dataset {dataset.id} "
+            f"has {action_type} actions (train those with 'bc')",
+            errors=[{"loc": ["body", "algorithm"], "msg": "needs a dataset without actions"}],
+        )
+    if needs.continuous_actions and action_type != "continuous":
+        raise InvalidInput(
+            f"algorithm {body.algorithm!r} needs continuous actions; dataset {dataset.id} has {action_type}",
+            errors=[{"loc": ["body", "algorithm"], "msg": f"{body.algorithm} needs continuous actions"}],
+        )
+    if needs.env and not env_id:
         raise InvalidInput(
             f"algorithm {body.algorithm!r} needs an env_id to interact with",
             errors=[{"loc": ["body", "env_id"], "msg": "required"}],
         )
-    if body.algorithm != "bc" and dataset.goal_dims:
+    if not needs.goals and dataset.goal_dims:
         raise InvalidInput(
             f"goal-conditioned datasets train with algorithm 'bc' only, not {body.algorithm!r}",
             errors=[{"loc": ["body", "algorithm"], "msg": "goal_dims need bc"}],
         )
-    if body.algorithm == "dagger":
+    if needs.expert:
         require_expert(env_id)
     if env_id:
         require_env(
@@ -86,14 +99,14 @@ def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: Ce
         get_family(config.policy_type).check_actions(config.policy_type, dataset.action["type"])
     except ValueError as exc:
         raise InvalidInput(str(exc), errors=[{"loc": _config_loc(str(exc)), "msg": str(exc)}]) from None
-    _check_mask(config.observation_mask, dataset)
-    env_id = _check_algorithm(body, dataset)
     try:
         options = OPTIONS[body.algorithm].model_validate(body.options).model_dump()
     except ValidationError as exc:
         errors = [{"loc": ["body", "options", *e["loc"]], "msg": e["msg"]} for e in exc.errors()]
         where = "; ".join(f"options.{'.'.join(map(str, e['loc'][2:]))}: {e['msg']}" for e in errors)
         raise InvalidInput(f"invalid {body.algorithm} options: {where}", errors=errors) from None
+    _check_mask(config.observation_mask, dataset)
+    env_id = _check_algorithm(body, dataset)
     params = TrainJobParams(
         dataset_id=dataset.id,
         policy_name=body.policy_name,

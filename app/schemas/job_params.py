@@ -21,7 +21,7 @@ from pydantic import (
 )
 
 from app.schemas.evaluations import CollectCreate
-from learning.algos.options import AlgorithmOptions, options_for
+from learning.algos.registry import ALGORITHMS, get_algorithm, options_for
 from learning.envs.chunk_execution import Execution
 from learning.train.config import TrainConfig
 
@@ -52,25 +52,25 @@ class TrainJobParams(JobParams):
 
     dataset_id: str
     policy_name: str
-    algorithm: Literal["bc", "bco", "dagger"] = "bc"
+    algorithm: Literal[tuple(ALGORITHMS)] = "bc"  # type: ignore[valid-type]
     preset: Literal["conservative", "standard", "aggressive"] | None = None
     env_id: str | None = None
-    """The env BCO explores and DAgger rolls out in (required for those, checked at POST)."""
+    """The env the algorithm interacts with (required for those that do, checked at POST)."""
     config: StoredTrainConfig
-    options: Annotated[AlgorithmOptions, PlainSerializer(asdict, return_type=dict)] = Field(
+    options: Annotated[Any, PlainSerializer(asdict, return_type=dict)] = Field(
         default_factory=dict, validate_default=True  # jobs stored before options: the defaults
     )
-    """The algorithm's options (``learning.algos.options``)."""
+    """The algorithm's options dataclass (``learning.algos.registry``)."""
 
     @field_validator("options", mode="plain")
     @classmethod
-    def _options(cls, value: Any, info: ValidationInfo) -> AlgorithmOptions:
+    def _options(cls, value: Any, info: ValidationInfo) -> Any:
         values = value if isinstance(value, dict) else asdict(value)
         return options_for(info.data.get("algorithm", "bc"), values)
 
     @property
     def kind(self) -> str:
-        return "dagger" if self.algorithm == "dagger" else "train"
+        return get_algorithm(self.algorithm).job_kind
 
 
 class EvaluateJobParams(JobParams):

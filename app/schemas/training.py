@@ -7,7 +7,7 @@ from typing import Any, Literal, get_type_hints
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from learning.algos.options import OPTIONS as ALGORITHM_OPTIONS
+from learning.algos.registry import ALGORITHMS
 
 POLICY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$"
 
@@ -29,21 +29,21 @@ def _described(algorithm: str, options: type) -> str:
     return f"{algorithm}: {', '.join(described) or 'none'}"
 
 
-OPTIONS: dict[str, type[BaseModel]] = {name: options_model(cls) for name, cls in ALGORITHM_OPTIONS.items()}
+OPTIONS: dict[str, type[BaseModel]] = {name: options_model(a.options) for name, a in ALGORITHMS.items()}
 """The request model of each algorithm's options."""
 
 
 class TrainingJobCreate(BaseModel):
     dataset_id: str
     policy_name: str = Field(pattern=POLICY_NAME)
-    algorithm: Literal["bc", "bco", "dagger"] = "bc"
+    algorithm: Literal[tuple(ALGORITHMS)] = Field(  # type: ignore[valid-type]
+        "bc", description="; ".join(f"{a.name}: {a.summary}" for a in ALGORITHMS.values())
+    )
     preset: Literal["conservative", "standard", "aggressive"] | None = None
     env_id: str | None = None
     config: dict[str, Any] = Field(default_factory=dict)
     options: dict[str, Any] = Field(
         default_factory=dict,
         description="Algorithm options (default, bounds). "
-        + "; ".join(_described(name, cls) for name, cls in ALGORITHM_OPTIONS.items())
-        + ". DAgger's expert acts with probability beta**i in iteration i (iteration 0 is plain BC); "
-        "BCO's iterations are BCO(alpha) rounds.",
+        + "; ".join(_described(name, a.options) for name, a in ALGORITHMS.items()),
     )

@@ -1,1 +1,2 @@
-"""What a job runs: ``bc`` (``train_bc``), ``bco`` (``train_bco``), ``dagger`` (``train_dagger``)."""
+"""What a training job runs: one module per algorithm (options, run, resume), listed in
+``learning.algos.registry``."""

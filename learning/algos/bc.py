@@ -10,15 +10,20 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import torch
 
+from learning.algos.jobs import Algorithm, EpochReporter, JobHooks, Requirements, RunInputs
 from learning.data.demonstrations import Demonstrations
 from learning.serving.policy import Policy
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
 from learning.train.loop import EpochMetrics, Trainer, TrainState
 from learning.train.preparation import check_inputs, prepare
+
+if TYPE_CHECKING:
+    from learning.irl.reward import LearnedReward
 
 
 @dataclass(frozen=True)
@@ -37,7 +42,13 @@ class TrainResult:
     """Gradient steps taken."""
     notes: tuple[str, ...]
     """Decisions worth telling the user (split fallback, constant features, early stop...)."""
+    reward: LearnedReward | None = None
+    """The reward an inverse RL algorithm learnt, stored beside the policy."""
 
+
+@dataclass(frozen=True)
+class BcOptions:
+    """Plain BC takes no options."""
 
 
 def train_bc(
@@ -78,3 +89,22 @@ def train_bc(
         steps=trainer.step,
         notes=notes,
     )
+
+
+def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
+    """A BC job: checkpointed every few seconds of epochs, resumed at the last checkpoint."""
+    assert inputs.demos is not None  # the route checked
+    return train_bc(
+        inputs.config, inputs.demos, goal_dims=inputs.goal_dims,
+        on_epoch=EpochReporter(hooks, inputs.config), resume=hooks.load_checkpoint(),
+    )
+
+
+ALGORITHM = Algorithm(
+    name="bc",
+    summary="Behavioural cloning: supervised learning of the dataset's actions (any family, "
+    "goal-conditioned datasets included).",
+    options=BcOptions,
+    requires=Requirements(goals=True),
+    run=run,
+)

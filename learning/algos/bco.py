@@ -20,7 +20,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from learning.algos.bc import TrainResult, train_bc
-from learning.algos.options import BcoOptions
+from learning.algos.jobs import Algorithm, EpochReporter, JobHooks, Requirements, RunInputs
+from learning.algos.options import bounded, check_bounds
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.interactive import aggregate, check_demonstrations
 from learning.envs.registry import check_env_id
@@ -42,6 +43,19 @@ _NO_PAIRS = (
 )
 NUM_ENVS = 8
 """Lock-step envs per exploration rollout (fixed: the random draws depend on the batching)."""
+
+
+@dataclass(frozen=True)
+class BcoOptions:
+    """BCO(alpha): exploration, inverse dynamics, relabelling, cloning, ``iterations`` times."""
+
+    exploration_episodes: int = bounded(20, 1, 10_000)
+    """Episodes explored per iteration (a random policy first, then the last iteration's)."""
+    iterations: int = bounded(1, 1, 50)
+    """BCO(alpha) rounds; 1 is plain BCO(0)."""
+
+    def __post_init__(self) -> None:
+        check_bounds(self)
 
 
 @dataclass(frozen=True)
@@ -237,3 +251,22 @@ def _idm_note(idm: InverseDynamics, iterations: int, exploration_episodes: int) 
         f"bco: inverse dynamics model {figures} on held-out exploration episodes; trained on "
         f"{idm.transitions} transitions from {iterations} x {exploration_episodes} episodes"
     )
+
+
+def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
+    """A BCO job: the final policy training checkpoints and resumes like BC's."""
+    assert inputs.demos is not None and inputs.env_id is not None  # the route checked
+    return train_bco(
+        inputs.config, inputs.demos, inputs.env_id, inputs.options, seed=inputs.config.seed,
+        on_epoch=EpochReporter(hooks, inputs.config), resume=hooks.load_checkpoint(),
+    )
+
+
+ALGORITHM = Algorithm(
+    name="bco",
+    summary="Behavioural cloning from observation: an inverse dynamics model learnt by exploring "
+    "env_id labels an observation-only dataset, then BC (BCO(alpha) with iterations > 1).",
+    options=BcoOptions,
+    requires=Requirements(actions="none", env=True),
+    run=run,
+)

@@ -18,7 +18,7 @@ datasets DAgger is used with, retraining costs little next to the rollouts it re
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -26,7 +26,8 @@ import numpy as np
 from learning.algos import dagger_state
 from learning.algos.bc import TrainResult, train_bc
 from learning.algos.dagger_state import DaggerState
-from learning.algos.options import DaggerOptions
+from learning.algos.jobs import Algorithm, EpochReporter, JobHooks, Requirements, RunInputs
+from learning.algos.options import bounded, check_bounds
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
 from learning.envs.interactive import aggregate, check_demonstrations
@@ -43,6 +44,22 @@ ROLLOUT_SEED_OFFSET = 10_000
 not train on the episodes an evaluation with a small seed measures."""
 NUM_ENVS = 8
 """Lock-step envs per rollout (fixed: the expert-or-learner draws depend on the batching)."""
+
+
+
+@dataclass(frozen=True)
+class DaggerOptions:
+    """DAgger: train, roll the expert/learner mixture out, relabel by the expert, aggregate."""
+
+    iterations: int = bounded(5, 1, 50)
+    """Training rounds, iteration 0 (plain BC on the demonstrations) included; 1 is plain BC."""
+    episodes_per_iteration: int = bounded(10, 1, 1000)
+    """Episodes rolled out in each iteration after the first."""
+    beta: float = bounded(0.5, 0.0, 1.0)
+    """The expert acts with probability beta**i in iteration i."""
+
+    def __post_init__(self) -> None:
+        check_bounds(self)
 
 
 def train_dagger(
@@ -196,3 +213,42 @@ def _figures(
 def _report(on_iteration: Callable[[dict[str, Any]], None] | None, figures: dict[str, Any]) -> None:
     if on_iteration is not None:
         on_iteration(figures)
+
+
+def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
+    """A DAgger job, checkpointed after every iteration (not within one: each retrains from
+    scratch) and resumed after the last finished one."""
+    assert inputs.demos is not None and inputs.env_id is not None  # the route checked
+    options: DaggerOptions = inputs.options
+    reporter = EpochReporter(hooks, inputs.config)
+    reporter.rounds, reporter.checkpointing = options.iterations, False
+    resume = hooks.load_checkpoint()
+    if resume is not None:
+        reporter.round = dagger_state.resume_point(resume) + 1
+        hooks.metrics.setdefault("resumed_at_iteration", []).append(reporter.round)
+
+    def on_iteration(figures: dict[str, Any]) -> None:
+        done = [f for f in hooks.metrics.get("dagger", []) if f["iteration"] < figures["iteration"]]
+        hooks.metrics["dagger"] = [*done, figures]  # a rerun iteration replaces its old figures
+        reporter.round = figures["iteration"] + 1
+
+    def on_checkpoint(data: bytes) -> None:
+        # Metrics are stored before the checkpoint, so they never lag behind what a resume replays.
+        hooks.report(0.98 * reporter.round / reporter.rounds, force=True)
+        hooks.save_checkpoint(data)
+
+    return train_dagger(
+        inputs.config, inputs.demos, inputs.env_id, options, seed=inputs.config.seed,
+        on_epoch=reporter, on_iteration=on_iteration, on_checkpoint=on_checkpoint, resume=resume,
+    )
+
+
+ALGORITHM = Algorithm(
+    name="dagger",
+    summary="DAgger: BC, then rounds of rollouts in env_id relabelled by its built-in expert and "
+    "aggregated (needs an env with an expert).",
+    options=DaggerOptions,
+    requires=Requirements(env=True, expert=True),
+    run=run,
+    job_kind="dagger",
+)

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from app.db.models import Job
-from learning.algos.options import OPTIONS as ALGORITHM_OPTIONS
+from learning.algos.registry import ALGORITHMS
 from tests.helpers import assert_problem
 
 
@@ -210,13 +210,13 @@ class TestRejected:
     @pytest.mark.parametrize(
         ("algorithm", "field", "value"),
         [(name, f.name, f.metadata[bound] + step)
-         for name, cls in ALGORITHM_OPTIONS.items() for f in fields(cls)
+         for name, a in ALGORITHMS.items() for f in fields(a.options)
          for bound, step in (("ge", -1), ("le", 1))],
     )
     def test_options_outside_the_learning_cores_bounds(self, client, cartpole, algorithm, field, value):
-        """The POST refuses exactly what ``learning.algos.options`` refuses, naming the field."""
+        """The POST refuses exactly what the algorithm's options dataclass refuses, naming the field."""
         with pytest.raises(ValueError, match=field):
-            ALGORITHM_OPTIONS[algorithm](**{field: value})
+            ALGORITHMS[algorithm].options(**{field: value})
         body = assert_problem(
             post(client, cartpole["id"], algorithm=algorithm, options={field: value}), 422, f"options.{field}"
         )

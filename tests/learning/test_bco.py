@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from learning.algos.bco import (
+    BcoOptions,
     consecutive_pairs,
     explore,
     inverse_dynamics_config,
@@ -15,7 +16,6 @@ from learning.algos.bco import (
     train_bco,
     train_inverse_dynamics,
 )
-from learning.algos.options import BcoOptions
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import get_expert
 from learning.envs.registry import action_spec

@@ -9,8 +9,7 @@ import torch
 
 from learning.algos import dagger_state
 from learning.algos.bc import train_bc
-from learning.algos.dagger import MixturePolicy, aggregate, relabel, train_dagger
-from learning.algos.options import DaggerOptions
+from learning.algos.dagger import DaggerOptions, MixturePolicy, aggregate, relabel, train_dagger
 from learning.data.demonstrations import ActionSpec
 from learning.envs.experts import get_expert
 from learning.envs.rollout import collect, evaluate

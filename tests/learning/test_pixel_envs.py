@@ -11,8 +11,7 @@ import pytest
 
 from learning.algos import dagger_state
 from learning.algos.bc import train_bc
-from learning.algos.dagger import ROLLOUT_SEED_OFFSET, train_dagger
-from learning.algos.options import DaggerOptions
+from learning.algos.dagger import ROLLOUT_SEED_OFFSET, DaggerOptions, train_dagger
 from learning.data.demonstrations import Demonstrations
 from learning.data.errors import DataError
 from learning.envs.chunk_execution import ChunkExecutor, Execution

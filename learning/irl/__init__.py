@@ -1,0 +1,1 @@
+"""Inverse RL: adversarial reward learning (AIRL, GAIL) with an off-policy RL learner (SAC)."""
