@@ -6,6 +6,7 @@ Each raises ``ValueError("<field>: must be <allowed>, got <value>")`` naming the
 from __future__ import annotations
 
 import math
+from dataclasses import field, fields
 from typing import Any
 
 
@@ -60,3 +61,43 @@ def int_tuple(name: str, value: Any) -> tuple[int, ...]:
     if not all(is_int(v) for v in items):
         fail(name, "a list of integers", value)
     return items
+
+
+def bounded(
+    default: Any,
+    ge: float | None = None,
+    le: float | None = None,
+    *,
+    gt: float | None = None,
+    lt: float | None = None,
+    integer: bool | None = None,
+) -> Any:
+    """A dataclass field with its default and bounds, kept in the field's metadata: ``check_bounds``
+    enforces them and the API's request schema (``app.schemas.configs``) documents them.
+    ``ge``/``le`` are closed bounds, ``gt``/``lt`` open ones; ``integer`` defaults to whether
+    the default (or, for a None default, every bound given) is an int."""
+    if integer is None:
+        given = [b for b in (ge, le, gt, lt) if b is not None]
+        integer = is_int(default) if default is not None else all(is_int(b) for b in given)
+    limits = {"ge": ge, "le": le, "gt": gt, "lt": lt}
+    return field(default=default, metadata={k: v for k, v in limits.items() if v is not None} | {"integer": integer})
+
+
+def check_bounds(config: Any, prefix: str = "") -> None:
+    """ValueError naming the first ``bounded`` field of ``config`` (as ``prefix`` + its name)
+    outside its type or bounds (a None default allows None). Metadata without ``integer``
+    describes a check the config makes in code (a bound that depends on another field)."""
+    for f in fields(config):
+        meta = f.metadata
+        if "integer" not in meta:
+            continue
+        value = getattr(config, f.name)
+        if value is None and f.default is None:
+            continue
+        name = prefix + f.name
+        if meta["integer"]:
+            check_int(name, value, meta.get("ge", -(2**63)), meta.get("le"))
+        else:
+            high = meta.get("le", meta.get("lt"))
+            check_real(name, value, meta.get("gt", meta.get("ge", -math.inf)), high,
+                       low_open="gt" in meta, high_open=high is None or "lt" in meta)

@@ -5,9 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal
 
+from learning.checks import bounded, check_bounds
 from learning.checks import check_bool as _check_bool
-from learning.checks import check_int as _check_int
-from learning.checks import check_real as _check_real
 from learning.checks import fail as _fail
 from learning.checks import int_tuple as _int_tuple
 from learning.models.base import FamilyConfig
@@ -24,14 +23,13 @@ MAX_LAYERS = 16
 class Augmentation:
     """Static data augmentation: noisy copies of the training transitions."""
 
-    copies: int = 0
+    copies: int = bounded(0, 0, 100)
     """Extra copies of every training transition (0 turns augmentation off)."""
-    noise_std: float = 0.0
+    noise_std: float = bounded(0.0, 0.0)
     """Std of the Gaussian noise added to the copies' normalised observations."""
 
     def __post_init__(self) -> None:
-        _check_int("augmentation.copies", self.copies, 0, 100)
-        _check_real("augmentation.noise_std", self.noise_std, 0.0)
+        check_bounds(self, prefix="augmentation.")
 
     def to_dict(self) -> dict[str, Any]:
         return {"copies": self.copies, "noise_std": self.noise_std}
@@ -52,46 +50,48 @@ class Augmentation:
 class TrainConfig:
     """Everything that decides how a BC policy is trained. Defaults are the `standard` preset."""
 
-    hidden_dims: tuple[int, ...] = (256, 256)
+    hidden_dims: tuple[int, ...] = field(
+        default=(256, 256), metadata={"max_items": MAX_LAYERS, "item_ge": 1, "item_le": MAX_LAYER_WIDTH}
+    )
     """Widths of the hidden layers of every ensemble member; () gives a linear policy."""
     activation: Activation = "relu"
     """Hidden-layer non-linearity: relu, tanh or elu."""
-    lr: float = 1e-3
+    lr: float = bounded(1e-3, gt=0.0, le=1.0)
     """AdamW learning rate."""
-    batch_size: int = 256
+    batch_size: int = bounded(256, 1, 1 << 20)
     """Transitions per gradient step (per ensemble member); capped at the training-set size."""
-    epochs: int = 100
+    epochs: int = bounded(100, 1, 100_000)
     """Passes over the training split (ignored when max_steps is set)."""
-    max_steps: int | None = None
+    max_steps: int | None = bounded(None, 1, 100_000_000)
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial)."""
-    val_split: float = 0.1
+    val_split: float = bounded(0.1, 0.0, lt=1.0)
     """Fraction of episodes held out for validation (0 keeps the last weights, no validation)."""
-    dropout: float = 0.0
+    dropout: float = bounded(0.0, 0.0, lt=1.0)
     """Dropout probability after every hidden activation, during training only."""
-    weight_decay: float = 0.0
+    weight_decay: float = bounded(0.0, 0.0)
     """Decoupled (AdamW) weight decay, applied to all weights and biases."""
-    ensemble_size: int = 1
+    ensemble_size: int = bounded(1, 1, MAX_ENSEMBLE_SIZE)
     """Number of members; >1 trains each on its own bootstrap resample and reports uncertainty."""
     augmentation: Augmentation = field(default_factory=Augmentation)
     """Noisy copies of the training transitions, made once before training."""
-    noise_injection_std: float = 0.0
+    noise_injection_std: float = bounded(0.0, 0.0)
     """Std of Gaussian noise added to the normalised observations at every step."""
-    action_reg_coef: float = 0.0
+    action_reg_coef: float = bounded(0.0, 0.0)
     """Weight of an L2 penalty on predicted (standardised) actions or on logits."""
     normalize_observations: bool = True
     """Standardise inputs (and continuous targets; the served policy un-standardises)."""
     bound_actions: bool = False
     """Squash continuous actions into the action box [low, high] with tanh."""
-    observation_mask: tuple[int, ...] = ()
+    observation_mask: tuple[int, ...] = field(default=(), metadata={"item_ge": 0, "unique": True})
     """Observation indices dropped from the input (against causal confusion)."""
-    early_stopping_patience: int | None = None
+    early_stopping_patience: int | None = bounded(None, 1)
     """Stop after this many epochs without a better validation loss; None trains all epochs."""
-    seed: int = 0
+    seed: int = bounded(0, 0, 2**63 - 1)
     """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout."""
     image_encoder: ImageEncoder = "conv"
     """Per-camera image encoder for datasets with cameras: conv (small conv net + spatial
     softmax) or resnet18 (ResNet-18's trunk, trained from scratch); ignored without cameras."""
-    random_shift: int = 4
+    random_shift: int = bounded(4, 0, 32)
     """Camera frames are shifted by up to this many pixels each way per training sample
     (DrQ's random shift, border replicated); 0 turns it off; ignored without cameras."""
     policy_type: str = DEFAULT_POLICY_TYPE
@@ -119,34 +119,21 @@ class TrainConfig:
             )
         if self.activation not in ACTIVATIONS:
             _fail("activation", " | ".join(ACTIVATIONS), self.activation)
-        _check_real("lr", self.lr, 0.0, 1.0, low_open=True, high_open=False)
-        _check_int("batch_size", self.batch_size, 1, 1 << 20)
-        _check_int("epochs", self.epochs, 1, 100_000)
-        if self.max_steps is not None:
-            _check_int("max_steps", self.max_steps, 1, 100_000_000)
-        _check_real("val_split", self.val_split, 0.0, 1.0)
-        _check_real("dropout", self.dropout, 0.0, 1.0)
-        _check_real("weight_decay", self.weight_decay, 0.0)
-        _check_int("ensemble_size", self.ensemble_size, 1, MAX_ENSEMBLE_SIZE)
-        _check_real("noise_injection_std", self.noise_injection_std, 0.0)
-        _check_real("action_reg_coef", self.action_reg_coef, 0.0)
+        check_bounds(self)  # the bounded fields: lr, batch_size, epochs, ...
         _check_bool("normalize_observations", self.normalize_observations)
         _check_bool("bound_actions", self.bound_actions)
         mask = self.observation_mask
         if any(i < 0 for i in mask) or len(set(mask)) != len(mask):
             _fail("observation_mask", "distinct non-negative observation indices", list(mask))
         if self.early_stopping_patience is not None:
-            _check_int("early_stopping_patience", self.early_stopping_patience, 1)
             if self.val_split == 0:
                 _fail(
                     "early_stopping_patience",
                     "null when val_split is 0 (nothing to watch)",
                     self.early_stopping_patience,
                 )
-        _check_int("seed", self.seed, 0, 2**63 - 1)
         if self.image_encoder not in IMAGE_ENCODERS:
             _fail("image_encoder", " | ".join(IMAGE_ENCODERS), self.image_encoder)
-        _check_int("random_shift", self.random_shift, 0, 32)
         get_family(self.policy_type).check_common(
             self.policy_type,
             ensemble_size=self.ensemble_size,
