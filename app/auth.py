@@ -28,16 +28,18 @@ BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]
 
 READ_ONLY_WRITES = {
     ("POST", "/v1/predict"),
+    ("POST", "/v1/rewards"),
     ("POST", "/v2/models/{name}/infer"),
     ("POST", "/v2/models/{name}/versions/{version}/infer"),
 }
-"""The writes read keys may make: predict calls (templates of the paths ``_is_inference`` matches)."""
+"""The writes read keys may make: predict and reward scoring (templates of the paths
+``_is_inference`` matches)."""
 
 
 def _is_inference(method: str, path: str) -> bool:
-    """Predict calls, which read keys may make: /v1/predict and the OIP's .../infer."""
+    """Predict calls, which read keys may make: /v1/predict, /v1/rewards and the OIP's .../infer."""
     oip_infer = path.startswith("/v2/models/") and path.endswith("/infer")
-    return method == "POST" and (path == "/v1/predict" or oip_infer)
+    return method == "POST" and (path in ("/v1/predict", "/v1/rewards") or oip_infer)
 
 
 def hash_key(key: str) -> str:

@@ -9,7 +9,7 @@ from functools import cache
 
 from fastapi import APIRouter, Depends, FastAPI
 
-from app.api import datasets, evaluations, health, jobs, keys, oip, policies, predict, training
+from app.api import datasets, evaluations, health, jobs, keys, oip, policies, predict, rewards, training
 from app.auth import require_key
 from app.config import Settings, get_settings
 from app.dashboard.routes import install_dashboard
@@ -22,6 +22,7 @@ from app.openapi import V1_PROBLEMS, install_problem_schema, problems
 from app.queue import make_celery
 from app.services.artifacts import sweep_orphans
 from app.services.policies import PolicyCache
+from app.services.rewards import RewardCache
 from app.storage import open_store
 from app.volumes import volumes
 from learning.runtime import configure_torch
@@ -38,6 +39,7 @@ def v1_router() -> APIRouter:
     # call is matched at once instead of after every other route (a third of its time).
     v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)], responses=problems(*V1_PROBLEMS))
     v1.include_router(predict.router)
+    v1.include_router(rewards.router)
     v1.include_router(evaluations.router)  # before datasets: /datasets/collect
     v1.include_router(datasets.router)
     v1.include_router(jobs.router)
@@ -100,6 +102,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.volumes = volumes(settings)
     app.state.celery = make_celery(settings)
     app.state.policy_cache = PolicyCache(app.state.store, settings.policy_cache_size)
+    app.state.reward_cache = RewardCache(app.state.store, settings.policy_cache_size)
 
     install_handlers(app)
     app.include_router(v1_router())

@@ -25,6 +25,7 @@ from app.services.policies import (
     training_dataset,
     version_by_id,
 )
+from app.services.rewards import load_reward
 from learning.algos.jobs import RunInputs
 from learning.algos.registry import get_algorithm
 from learning.envs import rollout
@@ -61,12 +62,19 @@ class JobHooks:
 def train_policy(ctx: JobContext) -> dict[str, Any]:
     """Any registered algorithm (``learning.algos.registry``), from claim to published version."""
     params = TrainJobParams.model_validate(ctx.params)
-    dataset = ctx.transaction("load dataset", lambda session: get_dataset(session, params.dataset_id))
-    demos = load_demonstrations(ctx.store, dataset)
+    dataset = demos = reward = None
+    if params.dataset_id is not None:  # ``rl`` trains on a stored reward, with no dataset
+        dataset = ctx.transaction("load dataset", lambda session: get_dataset(session, params.dataset_id))
+        demos = load_demonstrations(ctx.store, dataset)
+    if params.reward_version_id is not None:
+        reward_version = ctx.transaction(
+            "load reward", lambda session: version_by_id(session, params.reward_version_id)
+        )
+        reward = load_reward(ctx.store, reward_version)
     hooks = JobHooks(ctx)
     inputs = RunInputs(
         config=params.config, options=params.options, demos=demos, env_id=params.env_id,
-        goal_dims=tuple(dataset.goal_dims),
+        goal_dims=() if dataset is None else tuple(dataset.goal_dims), reward=reward,
     )
     result = get_algorithm(params.algorithm).run(inputs, hooks)
     metrics = {
@@ -80,7 +88,7 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
     def publish(session: Session) -> dict[str, Any]:
         version = add_trained_version(
             session, store=ctx.store, params=params, job_id=ctx.job_id, dataset=dataset,
-            policy=result.policy, metrics=metrics,
+            policy=result.policy, metrics=metrics, reward=result.reward,
         )
         return {"policy": version.policy_name, "version": version.version}
 

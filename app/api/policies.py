@@ -13,7 +13,7 @@ from app.auth import key_name
 from app.db.models import Policy, PolicyAlias, PolicyVersion
 from app.deps import SessionDep, StoreDep
 from app.errors import InvalidInput
-from app.openapi import binary
+from app.openapi import binary, problems
 from app.schemas.policies import (
     ALIAS,
     AliasChangePublic,
@@ -24,6 +24,7 @@ from app.schemas.policies import (
     VersionUpdate,
 )
 from app.services.policies import alias_history, get_policy, get_version, set_alias, version_public
+from app.services.rewards import require_reward, with_config
 from learning.serving.export import to_onnx
 
 router = APIRouter(prefix="/policies", tags=["policies"])
@@ -133,4 +134,31 @@ async def get_artifact(
         onnx_bytes,
         media_type="application/octet-stream",
         headers={"Content-Disposition": f'attachment; filename="{filename}.onnx"'},
+    )
+
+
+@router.get(
+    "/{name}/versions/{version}/reward",
+    response_class=Response,
+    responses={
+        **binary("application/octet-stream", "application/json", description="Reward weights or spec"),
+        **problems(404, s404="Unknown policy or version, or a version without a learned reward"),
+    },
+)
+def get_reward(
+    name: str, version: str, session: SessionDep, store: StoreDep,
+    format: Literal["safetensors", "json"] = "safetensors",
+) -> Response:
+    """The version's learned reward (airl, gail): safetensors whose metadata carries the JSON
+    spec under ``bcserve_reward_config`` (one file: ``LearnedReward.from_files``), or the spec."""
+    row = get_version(session, name, version)
+    require_reward(row)
+    assert row.reward_weights_sha256 and row.reward_config_sha256
+    config = store.read_bytes(row.reward_config_sha256)
+    if format == "json":
+        return Response(config, media_type="application/json")
+    return Response(
+        with_config(store.read_bytes(row.reward_weights_sha256), config.decode()),
+        media_type="application/octet-stream",
+        headers={"Content-Disposition": f'attachment; filename="{name}-v{row.version}-reward.safetensors"'},
     )

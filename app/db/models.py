@@ -162,6 +162,10 @@ class PolicyVersion(Base):
     metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     weights_sha256: Mapped[str] = mapped_column(String(64))
     config_sha256: Mapped[str] = mapped_column(String(64))
+    reward_weights_sha256: Mapped[str | None] = mapped_column(String(64))
+    """The learned reward's safetensors (AIRL/GAIL versions); None for the others."""
+    reward_config_sha256: Mapped[str | None] = mapped_column(String(64))
+    """The learned reward's JSON spec (``learning.irl.reward.RewardSpec``)."""
     description: Mapped[str | None] = mapped_column(Text)
     tags: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     """Free-form ``{key: value}`` labels (MLflow's model-version tags)."""

@@ -48,9 +48,11 @@ StoredTrainConfig = Annotated[
 
 
 class TrainJobParams(JobParams):
-    """A train or dagger job: the dataset, the policy to add a version to, how to train it."""
+    """A training job: the dataset (or the stored reward, for ``rl``), the policy to add a version
+    to, how to train it."""
 
-    dataset_id: str
+    dataset_id: str | None = None
+    """None for algorithms that take no dataset (``rl``)."""
     policy_name: str
     algorithm: Literal[tuple(ALGORITHMS)] = "bc"  # type: ignore[valid-type]
     preset: Literal["conservative", "standard", "aggressive"] | None = None
@@ -61,6 +63,10 @@ class TrainJobParams(JobParams):
         default_factory=dict, validate_default=True  # jobs stored before options: the defaults
     )
     """The algorithm's options dataclass (``learning.algos.registry``)."""
+    reward_version_id: int | None = None
+    """The policy version whose learned reward the algorithm trains on (``rl``)."""
+    reward: dict[str, Any] | None = None
+    """That version as the request named it, resolved: ``{"policy", "version"}`` (for people)."""
 
     @field_validator("options", mode="plain")
     @classmethod
@@ -71,6 +77,14 @@ class TrainJobParams(JobParams):
     @property
     def kind(self) -> str:
         return get_algorithm(self.algorithm).job_kind
+
+    def to_json(self) -> dict[str, Any]:
+        """As stored; jobs without a reward store no reward keys (as before ``rl``)."""
+        out = super().to_json()
+        for key in ("reward_version_id", "reward"):
+            if out[key] is None:
+                del out[key]
+        return out
 
 
 class EvaluateJobParams(JobParams):

@@ -7,6 +7,8 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
+from app.schemas.rewards import RewardSummary
+
 ALIAS = r"^[A-Za-z][A-Za-z0-9_-]{0,63}$"
 TAG_KEY = r"^[A-Za-z0-9][A-Za-z0-9_.:/-]{0,63}$"
 TagKey = Annotated[str, StringConstraints(pattern=TAG_KEY)]
@@ -42,6 +44,9 @@ class PolicyVersionPublic(BaseModel):
     metrics: dict[str, Any]
     description: str | None
     tags: dict[str, str]
+    reward: RewardSummary | None = Field(
+        default=None, description="The learned reward stored with the version (airl, gail); null without."
+    )
     evaluations: list[dict[str, Any]]
 
 

@@ -16,7 +16,9 @@ from app.db.models import AliasChange, Dataset, Evaluation, Policy, PolicyAlias,
 from app.db.registry import add_policy_version
 from app.errors import NotFound, ServiceError
 from app.schemas.job_params import EvaluateJobParams, TrainJobParams
+from app.services.rewards import reward_files, reward_summary
 from app.storage import ArtifactNotFound, ArtifactStore
+from learning.irl.reward import LearnedReward
 from learning.serving.policy import Policy as LoadedPolicy
 
 DEFAULT_ALIAS = "production"
@@ -94,28 +96,31 @@ def add_trained_version(
     store: ArtifactStore,
     params: TrainJobParams,
     job_id: str,
-    dataset: Dataset,
+    dataset: Dataset | None,
     policy: LoadedPolicy,
     metrics: dict[str, Any],
+    reward: LearnedReward | None = None,
 ) -> PolicyVersion:
-    """Store a trained policy's files and add it as the next version of ``params.policy_name``."""
+    """Store a trained policy's files (and its learned reward's) and add it as the next version
+    of ``params.policy_name``; without a dataset (``rl``) its shape comes from the policy spec."""
     weights, config_json = policy.to_files()
     return add_policy_version(
         session,
         policy_name=params.policy_name,
         job_id=job_id,
-        dataset_id=dataset.id,
-        dataset_arrays_sha256=dataset.arrays_sha256,
+        dataset_id=None if dataset is None else dataset.id,
+        dataset_arrays_sha256=None if dataset is None else dataset.arrays_sha256,
         algorithm=params.algorithm,
         config={**params.config.to_dict(), "preset": params.preset},
-        observation_dim=dataset.observation_dim,
+        observation_dim=policy.spec.observation_dim if dataset is None else dataset.observation_dim,
         action=policy.spec.action.to_dict(),
-        goal_dims=list(dataset.goal_dims),
+        goal_dims=list(policy.spec.goal_dims if dataset is None else dataset.goal_dims),
         ensemble_size=policy.spec.ensemble_size,
         env_id=params.env_id,
         metrics=metrics,
         weights_sha256=store.put_bytes(weights),
         config_sha256=store.put_bytes(config_json.encode()),
+        **reward_files(store, reward),
     )
 
 
@@ -192,6 +197,7 @@ def version_public(session: Session, version: PolicyVersion, store: ArtifactStor
         "policy_type": (version.config or {}).get("policy_type", "mlp"),  # versions before families: mlp
         "tags": version.tags or {},
         "images": {} if store is None else policy_cameras(store, version.config_sha256),
+        "reward": reward_summary(store, version),
         "evaluations": evaluations_of(session, version),
     }
 
