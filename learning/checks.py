@@ -79,8 +79,8 @@ def bounded(
     if integer is None:
         given = [b for b in (ge, le, gt, lt) if b is not None]
         integer = is_int(default) if default is not None else all(is_int(b) for b in given)
-    limits = {"ge": ge, "le": le, "gt": gt, "lt": lt}
-    return field(default=default, metadata={k: v for k, v in limits.items() if v is not None} | {"integer": integer})
+    limits = {k: v for k, v in {"ge": ge, "le": le, "gt": gt, "lt": lt}.items() if v is not None}
+    return field(default=default, metadata=limits | {"integer": integer})
 
 
 def check_bounds(config: Any, prefix: str = "") -> None:

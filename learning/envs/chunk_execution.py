@@ -36,9 +36,9 @@ with cameras also keywords ``images`` {cam: (n, h, w, c) uint8} and ``image_hist
 class Execution:
     """How a rollout executes chunks; ``temporal_ensemble`` set means ACT's ensembling."""
 
-    execute_steps: int = 1
+    execute_steps: int = field(default=1, metadata={"ge": 1})  # at most the chunk size: check
     """Receding horizon: actions of each chunk executed before re-planning (1..chunk size)."""
-    temporal_ensemble: float | None = None
+    temporal_ensemble: float | None = field(default=None, metadata={"ge": 0.0, "le": 10.0})
     """ACT's weight m in exp(-m * i); None uses the receding horizon instead."""
 
     def check(self, chunk_size: int) -> Execution:

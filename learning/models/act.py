@@ -23,13 +23,13 @@ Use ``gmm`` or an ``mlp`` ensemble where a spread is needed, ``diffusion`` for s
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import torch
 from torch import Tensor, nn
 
-from learning.checks import check_bool, check_choice, check_int, check_real, fail
+from learning.checks import bounded, check_bool, check_bounds, check_choice, check_int, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
 from learning.models.windows import window_batch
@@ -48,25 +48,25 @@ class ACTConfig(FamilyConfig):
     The default sizes train in a couple of minutes on 2 CPU cores and predict in a few
     milliseconds; presets change the common options only (sizes, lr, batch)."""
 
-    chunk_size: int = 10
+    chunk_size: int = bounded(10, 1, MAX_CHUNK)
     """Future actions predicted per observation."""
-    history: int = 0
+    history: int = bounded(0, 0, MAX_HISTORY)
     """Past observations the transformer sees next to the current one."""
-    d_model: int = 32
+    d_model: int = bounded(32, 8, 1024)
     """Token width."""
-    num_layers: int = 1
+    num_layers: int = bounded(1, 1, 12)
     """Transformer encoder layers."""
-    num_heads: int = 2
+    num_heads: int = bounded(2, 1, 64)
     """Attention heads (must divide d_model)."""
-    feedforward_dim: int = 64
+    feedforward_dim: int = bounded(64, 8, 8192)
     """Hidden width of each layer's feed-forward block."""
     cvae: bool = False
     """Condition on a CVAE latent (ACT's style variable, 0 at predict time)."""
-    latent_dim: int = 16
+    latent_dim: int = bounded(16, 1, 256)
     """Size of the CVAE latent."""
-    kl_weight: float = 10.0
+    kl_weight: float = bounded(10.0, 0.0)
     """Weight of the KL term with cvae."""
-    loss: str = "mse"
+    loss: Literal["mse", "l1"] = "mse"
     """Chunk loss on standardised actions: mse | l1 (ACT's). L1 fits the conditional median
     with sign-only gradients: on scripted experts (saturated, bang-bang torques, most actions
     near 0) it underfits the rare large actions and Pendulum-v1 never swings up (again with
@@ -78,9 +78,9 @@ class ACTConfig(FamilyConfig):
     InvertedPendulum-v5's narrow LQR feedback training seeds 1 / 2 scored 0.40 / 0.72
     normalised (1500 steps, 20 episodes), Pendulum-v1 0.79; with it 1.00 / 1.00 and 0.96.
     (Weighting the loss towards the first chunk steps instead: 0.74 and 0.77.)"""
-    execute_steps: int = 1
+    execute_steps: int = field(default=1, metadata={"ge": 1})  # at most chunk_size: checked below
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning."""
-    temporal_ensemble: float | None = None
+    temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's
     0.01 averages chunks predicted up to chunk_size steps ago, which lags behind a fast
     feedback task (Pendulum-v1 0.60 normalised against 1.03 re-planning every step)."""
@@ -92,22 +92,13 @@ class ACTConfig(FamilyConfig):
     STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"direct_head": False}
 
     def __post_init__(self) -> None:
-        check_int("chunk_size", self.chunk_size, 1, MAX_CHUNK)
-        check_int("history", self.history, 0, MAX_HISTORY)
-        check_int("d_model", self.d_model, 8, 1024)
-        check_int("num_layers", self.num_layers, 1, 12)
-        check_int("num_heads", self.num_heads, 1, 64)
+        check_bounds(self)
         if self.d_model % self.num_heads:
             fail("num_heads", f"a divisor of d_model {self.d_model}", self.num_heads)
-        check_int("feedforward_dim", self.feedforward_dim, 8, 8192)
         check_bool("cvae", self.cvae)
-        check_int("latent_dim", self.latent_dim, 1, 256)
-        check_real("kl_weight", self.kl_weight, 0.0)
         check_choice("loss", self.loss, ("mse", "l1"))
         check_bool("direct_head", self.direct_head)
         check_int("execute_steps", self.execute_steps, 1, self.chunk_size)
-        if self.temporal_ensemble is not None:
-            check_real("temporal_ensemble", self.temporal_ensemble, 0.0, 10.0, high_open=False)
 
 
 class ACTModel(PolicyModel):

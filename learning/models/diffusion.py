@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor, nn
 
-from learning.checks import check_int, check_real, fail
+from learning.checks import bounded, check_bounds, check_int, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
 from learning.models.windows import window_batch
@@ -49,21 +49,21 @@ action range). A fixed +-5 std cut off InvertedPendulum-v5's corrective first ac
 class DiffusionConfig(FamilyConfig):
     """Options of ``diffusion``; the denoiser MLP takes the common hidden_dims."""
 
-    horizon: int = 8
+    horizon: int = bounded(8, 1, MAX_HORIZON)
     """Actions per denoised chunk."""
-    history: int = 1
+    history: int = bounded(1, 0, MAX_HISTORY)
     """Past observations the denoiser is conditioned on, next to the current one."""
-    diffusion_steps: int = 100
+    diffusion_steps: int = bounded(100, 2, 1000)
     """DDPM noise levels in training."""
-    sampling_steps: int = 10
+    sampling_steps: int = bounded(10, 1, 1000)
     """DDIM steps at predict time (at most diffusion_steps)."""
-    num_samples: int = 4
+    num_samples: int = bounded(4, 1, 64)
     """Chunks drawn per observation at predict time; their spread is the uncertainty."""
-    execute_steps: int = 1
+    execute_steps: int = field(default=1, metadata={"ge": 1})  # at most horizon: checked below
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning.
     1 re-plans every step (Pendulum-v1: 1.01 normalised, 0.87 executing 4 open-loop); an
     evaluation may choose more (Diffusion Policy executes 8 of 16)."""
-    temporal_ensemble: float | None = None
+    temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
@@ -72,16 +72,10 @@ class DiffusionConfig(FamilyConfig):
     }
 
     def __post_init__(self) -> None:
-        check_int("horizon", self.horizon, 1, MAX_HORIZON)
-        check_int("history", self.history, 0, MAX_HISTORY)
-        check_int("diffusion_steps", self.diffusion_steps, 2, 1000)
-        check_int("sampling_steps", self.sampling_steps, 1, 1000)
+        check_bounds(self)
         if self.sampling_steps > self.diffusion_steps:
             fail("sampling_steps", f"at most diffusion_steps ({self.diffusion_steps})", self.sampling_steps)
-        check_int("num_samples", self.num_samples, 1, 64)
         check_int("execute_steps", self.execute_steps, 1, self.horizon)
-        if self.temporal_ensemble is not None:
-            check_real("temporal_ensemble", self.temporal_ensemble, 0.0, 10.0, high_open=False)
 
 
 def squared_cosine_alphas_cumprod(steps: int, s: float = 0.008) -> Tensor:

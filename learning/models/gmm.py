@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import torch
 from torch import Tensor
 
-from learning.checks import check_int, check_real
+from learning.checks import bounded, check_bounds
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.mlp import EnsembleMLP
 from learning.models.normalizer import Normalizer
@@ -38,11 +38,11 @@ away, e.g. Pendulum's bang-bang swing-up, instead of fitting them)."""
 class GMMConfig(FamilyConfig):
     """Options of ``gmm``; the trunk takes the common hidden_dims, activation, dropout, ensemble_size."""
 
-    num_modes: int = 3
+    num_modes: int = bounded(3, 1, MAX_MODES)
     """Mixture components K per ensemble member. 3 rather than 5: on Pendulum-v1's swing-up
     (2000 steps, 20 episodes, training seeds 0/1/2) 5 modes scored 0.919/0.993/0.997
     normalised, 3 scored 0.996/0.997/0.991 (``benchmarks/families_quality.py``)."""
-    nll_beta: float = 1.0
+    nll_beta: float = bounded(1.0, 0.0, 1.0)
     """beta-NLL (Seitzer et al. 2022) per component: a component's log-likelihood term is
     weighted by its (detached) variance ** beta, so narrow components (actions that barely
     vary) do not drown the mean gradients of broad ones and hard samples are fitted rather
@@ -54,8 +54,7 @@ class GMMConfig(FamilyConfig):
     }
 
     def __post_init__(self) -> None:
-        check_int("num_modes", self.num_modes, 1, MAX_MODES)
-        check_real("nll_beta", self.nll_beta, 0.0, 1.0, high_open=False)
+        check_bounds(self)
 
 
 class GMMModel(PolicyModel):
