@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 from fastapi import APIRouter, Depends
 from pydantic import ValidationError
+from sqlalchemy.orm import Session
 
-from app.db.models import Dataset, Job
-from app.deps import CeleryDep, SessionDep, require_space
+from app.db.models import Dataset, Job, PolicyVersion
+from app.deps import CeleryDep, SessionDep, StoreDep, require_space
 from app.errors import InvalidInput
 from app.schemas.job_params import TrainJobParams
 from app.schemas.jobs import JobPublic
@@ -14,6 +18,10 @@ from app.schemas.training import OPTIONS, TrainingJobCreate
 from app.services.datasets import get_dataset
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
+from app.services.policies import get_version
+from app.services.rewards import training_reward_spec
+from app.storage import ArtifactStore
+from learning.algos.jobs import Requirements
 from learning.algos.registry import get_algorithm, options_for
 from learning.models.registry import get_family
 from learning.train.config import TrainConfig
@@ -82,6 +90,66 @@ def _check_mask(mask: tuple[int, ...], dataset: Dataset) -> None:
     )
 
 
+@dataclass(frozen=True)
+class _Spaces:
+    """What a job without a dataset trains for: its reward's spaces (else its env's)."""
+
+    observation_dim: int
+    action: dict[str, Any]
+    reward_version: PolicyVersion | None = None
+
+
+def _check_sources(body: TrainingJobCreate, needs: Requirements) -> None:
+    """A dataset and a reward are sent exactly when the algorithm takes them."""
+    for field, takes, sent in (("dataset_id", needs.dataset, body.dataset_id is not None),
+                               ("reward", needs.reward, body.reward is not None)):
+        if takes and not sent:
+            problem = f"algorithm {body.algorithm!r} needs {field}"
+        elif sent and not takes:
+            problem = f"algorithm {body.algorithm!r} takes no {field}"
+        else:
+            continue
+        raise InvalidInput(problem, errors=[{"loc": ["body", field], "msg": problem}])
+
+
+def _spaces_without_dataset(body: TrainingJobCreate, session: Session, store: ArtifactStore) -> _Spaces:
+    if not body.env_id:  # the spaces, and what the job interacts with
+        raise InvalidInput(f"algorithm {body.algorithm!r} needs an env_id to interact with",
+                           errors=[{"loc": ["body", "env_id"], "msg": "required"}])
+    if body.reward is None:
+        env = require_env(body.env_id)
+        return _Spaces(env["observation"]["dim"], env["action"])
+    version = get_version(session, body.reward.policy, body.reward.version)
+    spec = training_reward_spec(store, version)
+    return _Spaces(spec.observation_dim, spec.action.to_dict(), version)
+
+
+def _check_without_dataset(
+    body: TrainingJobCreate, needs: Requirements, spaces: _Spaces, mask: tuple[int, ...]
+) -> str:
+    """The env of a job without a dataset, once it fits the reward and the algorithm."""
+    assert body.env_id
+    if needs.continuous_actions and spaces.action["type"] != "continuous":
+        kind = spaces.action["type"]
+        problem = f"algorithm {body.algorithm!r} needs continuous actions; the reward's are {kind}"
+        raise InvalidInput(problem, errors=[{"loc": ["body", "reward"], "msg": problem}])
+    if needs.expert:
+        require_expert(body.env_id)
+    if any(i >= spaces.observation_dim for i in mask) or len(mask) >= spaces.observation_dim:
+        problem = f"indices must be < {spaces.observation_dim} and leave some input; got {list(mask)}"
+        raise InvalidInput(f"observation_mask: {problem}",
+                           errors=[{"loc": ["body", "config", "observation_mask"], "msg": problem}])
+    try:
+        require_env(body.env_id, observation_dim=spaces.observation_dim, action=spaces.action)
+    except InvalidInput as exc:
+        version = spaces.reward_version
+        if version is None:
+            raise
+        exc.detail = f"the reward of policy {version.policy_name!r} version {version.version}: {exc.detail}"
+        raise
+    return body.env_id
+
+
 def _config_loc(message: str) -> list[str]:
     """The error location of a config ValueError, whose message starts with the field's name."""
     field = message.split(":", 1)[0].split(".", 1)[0]
@@ -91,24 +159,41 @@ def _config_loc(message: str) -> list[str]:
 @router.post(
     "/training-jobs", status_code=202, response_model=JobPublic, dependencies=[Depends(require_space)]
 )
-def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: CeleryDep) -> Job:
-    """Train a policy version from a dataset; watch it at /v1/jobs/{id}."""
-    dataset = get_dataset(session, body.dataset_id)
-    try:
-        config = TrainConfig.from_dict(body.config, preset=body.preset)
-        get_family(config.policy_type).check_actions(config.policy_type, dataset.action["type"])
-    except ValueError as exc:
-        raise InvalidInput(str(exc), errors=[{"loc": _config_loc(str(exc)), "msg": str(exc)}]) from None
+def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: CeleryDep,
+                        store: StoreDep) -> Job:
+    """Train a policy version from a dataset (``rl``: on a stored learned reward, in ``env_id``);
+    watch it at /v1/jobs/{id}."""
     try:
         options = OPTIONS[body.algorithm].model_validate(body.options).model_dump()
     except ValidationError as exc:
         errors = [{"loc": ["body", "options", *e["loc"]], "msg": e["msg"]} for e in exc.errors()]
         where = "; ".join(f"options.{'.'.join(map(str, e['loc'][2:]))}: {e['msg']}" for e in errors)
         raise InvalidInput(f"invalid {body.algorithm} options: {where}", errors=errors) from None
-    _check_mask(config.observation_mask, dataset)
-    env_id = _check_algorithm(body, dataset)
+    needs = get_algorithm(body.algorithm).requires
+    _check_sources(body, needs)
+    dataset, spaces = None, None
+    if body.dataset_id is not None:
+        dataset = get_dataset(session, body.dataset_id)
+        action_type = dataset.action["type"]
+    else:
+        spaces = _spaces_without_dataset(body, session, store)
+        action_type = spaces.action["type"]
+    try:
+        config = TrainConfig.from_dict(body.config, preset=body.preset)
+        get_family(config.policy_type).check_actions(config.policy_type, action_type)
+    except ValueError as exc:
+        raise InvalidInput(str(exc), errors=[{"loc": _config_loc(str(exc)), "msg": str(exc)}]) from None
+    if dataset is not None:
+        _check_mask(config.observation_mask, dataset)
+        env_id = _check_algorithm(body, dataset)
+    else:
+        assert spaces is not None
+        env_id = _check_without_dataset(body, needs, spaces, config.observation_mask)
+    reward = spaces.reward_version if spaces else None
     params = TrainJobParams(
-        dataset_id=dataset.id,
+        dataset_id=None if dataset is None else dataset.id,
+        reward_version_id=None if reward is None else reward.id,
+        reward=None if reward is None else {"policy": reward.policy_name, "version": reward.version},
         policy_name=body.policy_name,
         algorithm=body.algorithm,
         preset=body.preset,

@@ -20,7 +20,9 @@ class RewardSummary(BaseModel):
     )
 
 
-REWARDS_EXAMPLE: dict[str, Any] = {"policy": "pendulum-airl", "observations": [[1.0, 0.0, 0.1], [0.0, 1.0, -2.0]]}
+REWARDS_EXAMPLE: dict[str, Any] = {
+    "policy": "pendulum-airl", "observations": [[1.0, 0.0, 0.1], [0.0, 1.0, -2.0]],
+}
 
 
 class RewardsRequest(BaseModel):
@@ -45,4 +47,15 @@ class RewardsResponse(BaseModel):
     rewards: list[float] = Field(description="The learned reward of each row.")
     shaped: list[float] | None = Field(
         default=None, description="AIRL's f(s, a, s') per row, when next_observations were sent."
+    )
+
+
+class RewardRef(BaseModel):
+    """A stored learned reward: the policy version that carries it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    policy: str = Field(description="Policy name.")
+    version: int | str | None = Field(
+        default=None, description="A version number or an alias; default production, else latest."
     )

@@ -7,6 +7,7 @@ from typing import Any, Literal, get_type_hints
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from app.schemas.rewards import RewardRef
 from learning.algos.registry import ALGORITHMS
 
 POLICY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$"
@@ -34,13 +35,18 @@ OPTIONS: dict[str, type[BaseModel]] = {name: options_model(a.options) for name, 
 
 
 class TrainingJobCreate(BaseModel):
-    dataset_id: str
+    dataset_id: str | None = Field(
+        None, description="The demonstrations to learn from (every algorithm but rl, which takes none)."
+    )
     policy_name: str = Field(pattern=POLICY_NAME)
     algorithm: Literal[tuple(ALGORITHMS)] = Field(  # type: ignore[valid-type]
         "bc", description="; ".join(f"{a.name}: {a.summary}" for a in ALGORITHMS.values())
     )
     preset: Literal["conservative", "standard", "aggressive"] | None = None
     env_id: str | None = None
+    reward: RewardRef | None = Field(
+        None, description="rl: the stored learned reward to train on (a version of an airl or gail job)."
+    )
     config: dict[str, Any] = Field(default_factory=dict)
     options: dict[str, Any] = Field(
         default_factory=dict,

@@ -14,7 +14,7 @@ import numpy as np
 from app.db.models import PolicyVersion
 from app.errors import InvalidInput, NotFound, ServiceError
 from app.storage import ArtifactNotFound, ArtifactStore
-from learning.irl.reward import LearnedReward
+from learning.irl.reward import LearnedReward, RewardSpec
 
 CONFIG_METADATA_KEY = "bcserve_reward_config"
 """The safetensors metadata key a downloaded reward carries its JSON spec under."""
@@ -94,6 +94,24 @@ def load_reward(store: ArtifactStore, version: PolicyVersion) -> LearnedReward:
     except ArtifactNotFound:
         raise RewardUnavailable(f"{where} is missing from the store") from None
     except (ValueError, UnicodeDecodeError) as exc:
+        raise RewardUnavailable(f"{where} is corrupted: {exc}") from None
+
+
+def training_reward_spec(store: ArtifactStore, version: PolicyVersion) -> RewardSpec:
+    """The spec of the reward a job will train on (``rl``): 422 at ``body.reward`` when the
+    version carries none, RewardUnavailable when its spec cannot be read."""
+    try:
+        require_reward(version)
+    except NoReward as exc:
+        errors = [{"loc": ["body", "reward"], "msg": "no learned reward"}]
+        raise InvalidInput(exc.detail, errors=errors) from None
+    assert version.reward_config_sha256
+    where = f"the learned reward of policy {version.policy_name!r} version {version.version}"
+    try:
+        return RewardSpec.from_dict(json.loads(store.read_bytes(version.reward_config_sha256)))
+    except ArtifactNotFound:
+        raise RewardUnavailable(f"{where} is missing from the store") from None
+    except (ValueError, TypeError, AttributeError) as exc:
         raise RewardUnavailable(f"{where} is corrupted: {exc}") from None
 
 

@@ -224,8 +224,10 @@ class TestRejected:
         assert job_count(client) == 0
 
     def test_missing_fields(self, client):
-        problem = assert_problem(client.post("/v1/training-jobs", json={}), 422, "dataset_id", "policy_name")
-        assert len(problem["errors"]) == 2
+        problem = assert_problem(client.post("/v1/training-jobs", json={}), 422, "policy_name")
+        assert len(problem["errors"]) == 1  # dataset_id is optional in the schema (rl takes none)
+        missing = client.post("/v1/training-jobs", json={"policy_name": "p"})
+        assert assert_problem(missing, 422, "needs dataset_id")["errors"][0]["loc"] == ["body", "dataset_id"]
 
     def test_unknown_dataset(self, client):
         assert_problem(post(client, "nosuchdataset"), 404, "nosuchdataset")
