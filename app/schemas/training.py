@@ -8,6 +8,14 @@ from typing import Any, Literal, get_type_hints
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from app.schemas.rewards import RewardRef
+from app.schemas.configs import (
+    CONFIG_DESCRIPTION,
+    TrainConfigSchema,
+    documented_object,
+    options_field,
+    options_models,
+    options_schema,
+)
 from learning.algos.registry import ALGORITHMS
 
 POLICY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$"
@@ -30,7 +38,7 @@ def _described(algorithm: str, options: type) -> str:
     return f"{algorithm}: {', '.join(described) or 'none'}"
 
 
-OPTIONS: dict[str, type[BaseModel]] = {name: options_model(a.options) for name, a in ALGORITHMS.items()}
+OPTIONS: dict[str, type[BaseModel]] = options_models(ALGORITHMS)
 """The request model of each algorithm's options."""
 
 
@@ -47,9 +55,7 @@ class TrainingJobCreate(BaseModel):
     reward: RewardRef | None = Field(
         None, description="rl: the stored learned reward to train on (a version of an airl or gail job)."
     )
-    config: dict[str, Any] = Field(default_factory=dict)
-    options: dict[str, Any] = Field(
-        default_factory=dict,
-        description="Algorithm options (default, bounds). "
-        + "; ".join(_described(name, a.options) for name, a in ALGORITHMS.items()),
+    config: documented_object(TrainConfigSchema) = Field(  # type: ignore[valid-type]
+        default_factory=dict, description=CONFIG_DESCRIPTION
     )
+    options: documented_object(options_schema(OPTIONS)) = options_field(OPTIONS)  # type: ignore[valid-type]
