@@ -32,12 +32,13 @@ from bcserve_client.types import (
     Policy,
     PolicyVersion,
     Prediction,
+    RewardScores,
 )
 
 __all__ = [
     "Alias", "AliasChange", "ApiError", "ApiKey", "BadRequest", "BcserveError", "Client", "ClientError",
     "Conflict", "ConnectionFailed", "Dataset", "Env", "Forbidden", "InvalidInput", "Job", "JobTimeout",
     "NotFound", "Page", "PayloadTooLarge", "Policy", "PolicyVersion", "Prediction", "ProgressBar",
-    "RateLimited", "RemotePolicy", "ServerError", "ServiceUnavailable", "Unauthorized",
+    "RateLimited", "RemotePolicy", "RewardScores", "ServerError", "ServiceUnavailable", "Unauthorized",
     "UnsupportedMediaType",
 ]

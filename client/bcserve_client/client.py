@@ -6,7 +6,7 @@ import os
 
 import httpx
 
-from bcserve_client.resources import Datasets, Envs, Evaluations, Jobs, Keys, Policies
+from bcserve_client.resources import Datasets, Envs, Evaluations, Jobs, Keys, Policies, Rewards
 from bcserve_client.transport import Transport
 
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -35,6 +35,7 @@ class Client:
         self.datasets = Datasets(self)
         self.jobs = Jobs(self)
         self.policies = Policies(self)
+        self.rewards = Rewards(self)
         self.evaluations = Evaluations(self)
         self.envs = Envs(self)
         self.keys = Keys(self)

@@ -1,4 +1,4 @@
-"""The resource namespaces of ``Client``: datasets, jobs, policies, evaluations, envs."""
+"""The resource namespaces of ``Client``: datasets, jobs, policies, rewards, evaluations, envs."""
 
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ from bcserve_client.types import (
     Policy,
     PolicyVersion,
     Prediction,
+    RewardScores,
     build,
 )
 
@@ -166,7 +167,7 @@ class Jobs(_Resource):
 
     def train(
         self,
-        dataset_id: str,
+        dataset_id: str | None,
         policy: str,
         *,
         algorithm: str = "bc",
@@ -174,10 +175,16 @@ class Jobs(_Resource):
         env_id: str | None = None,
         config: dict[str, Any] | None = None,
         options: dict[str, Any] | None = None,
+        reward: tuple[str, Version] | dict[str, Any] | None = None,
     ) -> Job:
-        """Queue a training job (``POST /v1/training-jobs``); its result names the new version."""
+        """Queue a training job (``POST /v1/training-jobs``); its result names the new version.
+
+        ``algorithm="rl"`` takes no dataset (``dataset_id=None``) but a stored learned reward:
+        ``reward=(policy, version)`` (version None: production, else latest) and an ``env_id``."""
+        if isinstance(reward, tuple):
+            reward = _drop_none(policy=reward[0], version=reward[1])
         body = _drop_none(dataset_id=dataset_id, policy_name=policy, algorithm=algorithm, preset=preset,
-                          env_id=env_id, config=config or {}, options=options)
+                          env_id=env_id, config=config or {}, options=options, reward=reward)
         return build(Job, self.http.json("POST", "/v1/training-jobs", json=body), client=self.client)
 
     def cancel(self, job_id: str) -> Job:
@@ -249,6 +256,18 @@ class Policies(_Resource):
         path = f"/v1/policies/{_seg(name)}/versions/{_seg(version)}/artifact"
         return self.http.request("GET", path, params={"format": format}).content
 
+    def reward(self, name: str, version: Version = None, format: str = "safetensors") -> bytes:
+        """A version's learned reward (airl, gail): ``safetensors`` (its JSON spec in the file's
+        metadata under ``bcserve_reward_config``) or the ``json`` spec; version None: production,
+        else the latest."""
+        if version is None:
+            policy = self.get(name)
+            version = policy.aliases.get("production") or policy.latest_version
+            if version is None:
+                raise ValueError(f"policy {name!r} has no versions yet")
+        path = f"/v1/policies/{_seg(name)}/versions/{_seg(version)}/reward"
+        return self.http.request("GET", path, params={"format": format}).content
+
     def predict(
         self,
         name: str,
@@ -293,6 +312,26 @@ class Policies(_Resource):
             }
         answer = self.http.json("POST", "/v1/predict", json={**body, **extra}, idempotent=True)
         return Prediction.from_json(answer)
+
+
+class Rewards(_Resource):
+    """Stored learned rewards (``POST /v1/rewards``); download one with ``policies.reward``."""
+
+    def score(self, policy: str, observations: Any, actions: Any = None, next_observations: Any = None,
+              *, version: Version = None) -> np.ndarray:
+        """The learned reward of each row of ``observations`` (N, obs_dim), as (N,) float32."""
+        return self.scores(policy, observations, actions, next_observations, version=version).rewards
+
+    def scores(self, policy: str, observations: Any, actions: Any = None, next_observations: Any = None,
+               *, version: Version = None) -> RewardScores:
+        """The whole answer: ``rewards``, the version that gave them, and (AIRL, with
+        ``next_observations``) ``shaped``. Retried like a read: scoring has no side effect."""
+        def rows(values: Any) -> Any:
+            return None if values is None else np.asarray(values, dtype=np.float32).tolist()
+
+        body = _drop_none(policy=policy, version=version, observations=rows(observations),
+                          actions=rows(actions), next_observations=rows(next_observations))
+        return RewardScores.from_json(self.http.json("POST", "/v1/rewards", json=body, idempotent=True))
 
 
 class Evaluations(_Resource):

@@ -128,6 +128,9 @@ class PolicyVersion:
     evaluations: list[dict[str, Any]] = field(default_factory=list)
     description: str | None = None
     tags: dict[str, str] = field(default_factory=dict)
+    reward: dict[str, Any] | None = None
+    """The learned reward stored with the version (airl, gail): ``{"kind", "state_only",
+    "observation_dim", "action", "env_id", "shaped"}``; None without."""
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
@@ -211,4 +214,25 @@ class Prediction:
             agreement=array(uncertainty.get("agreement"), np.float32),
             action_chunks=array(body.get("action_chunks"), arr.dtype.type),
             raw=body,
+        )
+
+
+@dataclass
+class RewardScores:
+    """``/v1/rewards``' answer as arrays: one learned reward per row (and AIRL's shaped one)."""
+
+    policy: str
+    version: int
+    rewards: np.ndarray
+    shaped: np.ndarray | None = None
+    """AIRL's f(s, a, s') per row, when next observations were sent."""
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def from_json(cls, body: dict[str, Any]) -> RewardScores:
+        shaped = body.get("shaped")
+        return cls(
+            policy=body["policy"], version=body["version"],
+            rewards=np.asarray(body["rewards"], dtype=np.float32),
+            shaped=None if shaped is None else np.asarray(shaped, dtype=np.float32), raw=body,
         )

@@ -18,11 +18,13 @@ import pytest
 from app.db.migrate import upgrade
 from app.db.registry import add_policy_version
 from app.db.session import make_engine, make_sessionmaker
+from app.services.rewards import reward_files
 from app.storage import open_store
 from bcserve_client import Client
 from bcserve_client.transport import tls_context
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.irl.reward import LearnedReward
 from learning.serving.policy import Policy
 from learning.train.config import TrainConfig
 from tests.e2e.conftest import ROOT, _free_port
@@ -62,7 +64,9 @@ def act_policy() -> Policy:
     return train_bc(config, demos).policy
 
 
-def register(database_url: str, artifact_url: str, name: str, policy: Policy, *, lose_weights: bool = False):
+def register(database_url: str, artifact_url: str, name: str, policy: Policy, *, lose_weights: bool = False,
+             reward: LearnedReward | None = None):
+    """``policy`` as the next version of ``name`` (with ``reward``'s files, as an airl job's)."""
     store = open_store(artifact_url)
     weights, config_json = policy.to_files()
     engine = make_engine(database_url)
@@ -74,7 +78,7 @@ def register(database_url: str, artifact_url: str, name: str, policy: Policy, *,
             observation_dim=policy.spec.observation_dim, action=policy.spec.action.to_dict(),
             goal_dims=list(policy.spec.goal_dims), ensemble_size=policy.spec.ensemble_size, metrics={},
             weights_sha256="0" * 64 if lose_weights else store.put_bytes(weights),
-            config_sha256=store.put_bytes(config_json.encode()),
+            config_sha256=store.put_bytes(config_json.encode()), **reward_files(store, reward),
         )
     engine.dispose()
 

@@ -1,0 +1,65 @@
+"""bcserve_client's learned rewards against a real API process: download, score, rl requests."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from safetensors import safe_open
+
+from bcserve_client import InvalidInput, NotFound, RewardScores
+from learning.data.demonstrations import ActionSpec
+from learning.irl.reward import LearnedReward, RewardSpec
+from tests.client.conftest import READ, register
+
+ARM = ActionSpec("continuous", 2, None, [-1.0, -1.0], [1.0, 1.0])
+OBS = np.random.default_rng(4).normal(size=(5, 5)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def reward(server, policies) -> LearnedReward:
+    """Policy "irl" v1: the arm policy with an AIRL state-only reward, registered as a job would."""
+    made = LearnedReward(RewardSpec(kind="airl", observation_dim=5, action=ARM, hidden_dims=(8,)))
+    data_dir = server.env["BCSERVE_DATA_DIR"]
+    register(server.env["BCSERVE_DATABASE_URL"], f"file://{data_dir}/artifacts", "irl", policies["arm"],
+             reward=made)
+    return made
+
+
+def test_score_matches_the_reward_in_process(server, reward):
+    with server.client(READ) as client:  # read keys may score
+        rewards = client.rewards.score("irl", OBS)
+        assert rewards.dtype == np.float32 and rewards.shape == (5,)
+        np.testing.assert_allclose(rewards, reward.score(OBS)["rewards"], rtol=1e-6)
+        answer = client.rewards.scores("irl", OBS, next_observations=OBS[::-1], version=1)
+        assert isinstance(answer, RewardScores) and answer.version == 1
+        np.testing.assert_allclose(answer.shaped, reward.score(OBS, None, OBS[::-1])["shaped"],
+                                   rtol=1e-5, atol=1e-6)
+        assert client.policies.version("irl", 1).reward["kind"] == "airl"
+        assert client.policies.version("arm", 1).reward is None
+
+
+def test_download_is_one_file_that_rebuilds_the_reward(server, reward, tmp_path):
+    with server.client(READ) as client:
+        data = client.policies.reward("irl")  # production, else the latest
+        spec = json.loads(client.policies.reward("irl", 1, format="json"))
+    path = tmp_path / "irl.safetensors"
+    path.write_bytes(data)
+    with safe_open(str(path), "np") as f:
+        config = f.metadata()["bcserve_reward_config"]
+    assert json.loads(config) == spec
+    np.testing.assert_array_equal(LearnedReward.from_files(data, config).score(OBS)["rewards"],
+                                  reward.score(OBS)["rewards"])
+
+
+def test_errors_carry_the_problem(server, reward):
+    with server.client() as client:
+        with pytest.raises(NotFound, match="no learned reward"):
+            client.rewards.score("arm", OBS)
+        with pytest.raises(NotFound, match="no learned reward"):
+            client.policies.reward("arm", 1)
+        with pytest.raises(InvalidInput, match=r"observations\[0\]: expected 5 numbers, got 4") as caught:
+            client.rewards.score("irl", OBS[:, :4])
+        assert caught.value.problem["errors"][0]["loc"] == ["body", "observations", 0]
+
