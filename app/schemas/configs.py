@@ -253,3 +253,44 @@ def _models_in(annotation: Any) -> list[type[BaseModel]]:
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return [annotation]
     return [m for arg in get_args(annotation) for m in _models_in(arg)]
+
+
+EXAMPLE_DATASET = "<id from POST /v1/datasets>"
+EXAMPLE_ENV = "Pendulum-v1"
+EXAMPLE_REWARD = {"policy": "pendulum-airl"}
+
+
+def training_examples(algorithms: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """OpenAPI ``examples`` of POST /v1/training-jobs ("Try it out" starts from the first):
+    one bc job per policy family, then one per other algorithm with its options' defaults."""
+    examples = {
+        f"bc, policy_type {name}": {
+            "summary": f"Behavioural cloning of a {name} policy (a short run)",
+            "value": {"dataset_id": EXAMPLE_DATASET, "policy_name": f"pendulum-{name}",
+                      "config": example_config(name)},
+        }
+        for name in FAMILIES
+    }
+    for name, algorithm in algorithms.items():
+        if name == "bc":
+            continue
+        needs = algorithm.requires
+        options = {f.name: _json(_default(f)) for f in fields(algorithm.options)}
+        value: dict[str, Any] = {"policy_name": f"pendulum-{name}", "algorithm": name, "env_id": EXAMPLE_ENV}
+        if needs.dataset:
+            value["dataset_id"] = EXAMPLE_DATASET
+        if needs.reward:
+            value["reward"] = EXAMPLE_REWARD
+        value |= {"config": {"hidden_dims": [64, 64]}, "options": dict(list(options.items())[:3])}
+        examples[name] = {"summary": algorithm.summary.split(":")[0], "value": value}
+    return examples
+
+
+def execution_field(name: str) -> Any:
+    """The Field of evaluation option ``name`` (``learning.envs.chunk_execution.Execution``):
+    its docstring and bounds, default None (the policy's own, from its spec)."""
+    from learning.envs.chunk_execution import Execution
+
+    f = next(f for f in fields(Execution) if f.name == name)
+    doc = f"Chunked policies. {field_docs(Execution)[name]} Default: the policy's own (its config's {name})."
+    return _field_info(f, doc, default=None)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pydantic import BaseModel, Field
 
+from app.schemas.configs import execution_field
+
 INT32_MAX = 2**31 - 1
 """Seeds are stored in INTEGER columns."""
 
@@ -15,12 +17,8 @@ class EvaluationCreate(BaseModel):
     episodes: int = Field(20, ge=1)
     seed: int = Field(0, ge=0, le=INT32_MAX)
     max_steps: int | None = Field(None, ge=1)
-    execute_steps: int | None = Field(
-        None, ge=1, description="Chunked policies: receding horizon (actions per chunk before re-planning)."
-    )
-    temporal_ensemble: float | None = Field(
-        None, ge=0, le=10, description="Chunked policies: ACT temporal ensembling with weight exp(-m i)."
-    )
+    execute_steps: int | None = execution_field("execute_steps")
+    temporal_ensemble: float | None = execution_field("temporal_ensemble")
 
 
 class CollectCreate(BaseModel):
