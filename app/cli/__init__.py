@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from app.cli import client, server
+from app.cli import client, rewards, server
 
 cli = typer.Typer(
     help="bcserve: Behavioral Cloning training and inference service.",
@@ -16,6 +16,7 @@ for command in (server.migrate, server.fsck, server.api, server.worker, server.u
 for name, command in client.KEY_VERBS.items():
     server.keys_cli.command(name)(command)
 cli.add_typer(server.keys_cli, name="keys")
+cli.add_typer(rewards.reward_cli, name="reward")
 
 
 def main() -> None:

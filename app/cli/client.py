@@ -56,13 +56,16 @@ def collect(
 
 
 def train(
-    dataset_id: str,
-    policy: Annotated[str, typer.Option()],
+    dataset_id: Annotated[str | None, typer.Argument(help="the demonstrations (rl takes none)")] = None,
+    policy: Annotated[str, typer.Option()] = ...,  # type: ignore[assignment]
     algorithm: Annotated[str, typer.Option()] = "bc",
     preset: Annotated[str | None, typer.Option()] = None,
     env_id: Annotated[str | None, typer.Option()] = None,
     config: Annotated[str, typer.Option(help="JSON object of config overrides")] = "{}",
     options: Annotated[str | None, typer.Option(help="JSON object of algorithm options")] = None,
+    reward: Annotated[
+        str | None, typer.Option(help="rl: NAME or NAME@VERSION, whose learned reward to train on")
+    ] = None,
     wait: WaitOpt = False,
     as_json: JsonOpt = False,
     url: UrlOpt = None,
@@ -79,6 +82,7 @@ def train(
             env_id=env_id,
             config=overrides,
             options=algorithm_options,
+            reward=None if reward is None else policy_ref(reward),
         )
         started(client, job, wait, as_json)
 

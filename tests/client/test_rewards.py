@@ -63,3 +63,45 @@ def test_errors_carry_the_problem(server, reward):
             client.rewards.score("irl", OBS[:, :4])
         assert caught.value.problem["errors"][0]["loc"] == ["body", "observations", 0]
 
+
+
+class TestCli:
+    """``bcserve reward get|score`` as a person types them, against the same API process."""
+
+    def cli(self, server, *args: str):  # type: ignore[no-untyped-def]
+        from tests.e2e.test_cli import run_cli
+
+        return run_cli("reward", *args, BCSERVE_URL=server.url, BCSERVE_API_KEY=READ)
+
+    def test_get_writes_the_file_and_score_reads_npy_and_json(self, server, reward, tmp_path):
+        out = tmp_path / "r.safetensors"
+        got = self.cli(server, "get", "irl", "-o", str(out))
+        assert got.returncode == 0, got.stderr
+        assert got.stdout.startswith(f"wrote the reward of irl@1 (safetensors, {out.stat().st_size:,} bytes)")
+        with safe_open(str(out), "np") as f:
+            config = f.metadata()["bcserve_reward_config"]
+        expected = reward.score(OBS)["rewards"]
+        rebuilt = LearnedReward.from_files(out.read_bytes(), config)
+        np.testing.assert_array_equal(rebuilt.score(OBS)["rewards"], expected)
+        np.save(tmp_path / "obs.npy", OBS)
+        (tmp_path / "next.json").write_text(json.dumps(OBS[::-1].tolist()))
+        scored = self.cli(server, "score", "irl", "--observations", str(tmp_path / "obs.npy"),
+                          "--next-observations", str(tmp_path / "next.json"), "--version", "1",
+                          "-o", str(tmp_path / "rewards.npy"), "--json")
+        assert scored.returncode == 0, scored.stderr
+        answer = json.loads(scored.stdout)
+        assert answer["version"] == 1 and len(answer["shaped"]) == 5
+        np.testing.assert_allclose(answer["rewards"], expected, rtol=1e-6)
+        np.testing.assert_allclose(np.load(tmp_path / "rewards.npy"), expected, rtol=1e-6)
+        people = self.cli(server, "score", "irl", "--observations", json.dumps(OBS[:2].tolist()))
+        assert people.returncode == 0 and people.stdout.splitlines()[0] == "irl@1"
+        assert people.stdout.splitlines()[1].split() == ["ROW", "REWARD"]
+
+    def test_errors_are_one_line(self, server, reward, tmp_path):
+        missing = self.cli(server, "get", "arm", "--version", "1", "-o", str(tmp_path / "x"))
+        assert missing.returncode == 1 and "no learned reward" in missing.stderr
+        assert len(missing.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists()
+        bad = self.cli(server, "score", "irl", "--observations", "[[1, 2]]")
+        assert bad.returncode == 1 and "observations[0]: expected 5 numbers, got 2" in bad.stderr
+        unreadable = self.cli(server, "score", "irl", "--observations", str(tmp_path / "none.npy"))
+        assert unreadable.returncode == 2 and "cannot read" in unreadable.stderr
