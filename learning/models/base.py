@@ -67,6 +67,10 @@ class FamilyConfig:
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
     """Option overrides per training preset (``conservative``, ``aggressive``); the field
     defaults are the ``standard`` sizes. A request's own options win over them."""
+    TRAINING: ClassVar[dict[str, Any]] = {}
+    """The family's default training length, as common options: ``epochs`` or ``max_steps``
+    (used when a request sends neither) and ``early_stopping_patience`` (used unless the
+    request sends it or turns validation off). Empty: the preset's 100 epochs, no patience."""
     STORED_DEFAULTS: ClassVar[dict[str, Any]] = {}
     """Options added after versions were stored, with the value that rebuilds those versions
     as they were trained (``from_stored``), where it differs from the field's default."""

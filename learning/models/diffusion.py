@@ -38,6 +38,8 @@ MAX_HORIZON = 64
 MAX_HISTORY = 32
 TIME_FEATURES = 32
 """Sinusoidal features of the diffusion step fed to the denoiser."""
+SELECTION_ROWS = 256
+"""Validation rows (evenly strided) whose sampled first actions score the epoch."""
 CLIP = 5.0
 """Without action bounds, predicted clean chunks are clipped to +-CLIP standardised units at
 every DDIM step; with them, to the action box (Diffusion Policy clips to its [-1, 1]-scaled
@@ -66,6 +68,11 @@ class DiffusionConfig(FamilyConfig):
     temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps."""
 
+    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 300, "early_stopping_patience": 100}
+    """Denoising needs many more passes than regression: bimodal Reacher success 0.45 with the
+    standard 100 epochs (3500 steps), 0.9 with 286 (10000 steps, kept epoch 266, training seed
+    0). In epochs, so a small set trains fewer steps (a fixed 10000 steps took 103 s on
+    Pendulum-v1's 20 demonstrations, 714 epochs, each validated)."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"sampling_steps": 5, "num_samples": 2},
         "aggressive": {"horizon": 16, "sampling_steps": 16, "num_samples": 8},
@@ -148,7 +155,8 @@ class DiffusionModel(PolicyModel):
         epoch samples best). The closest of several, not one sample's error: one sample from
         the demonstrator's other mode is a right answer, and scoring it as an error kept the
         epochs that average the modes (bimodal Reacher, training seed 2: epoch 26 of 143,
-        success 0.35).
+        success 0.35). The selection samples every k-th row, at most ``SELECTION_ROWS``: DDIM on
+        all 1000 bimodal validation rows was 60 % of an epoch's time.
         """
         window, actions, _ = window_batch(batch)  # padded chunks: every step is learnt
         b = actions.shape[0]
@@ -160,10 +168,11 @@ class DiffusionModel(PolicyModel):
         mse = (self.denoise(noisy, t, window.flatten(1)) - actions).square().mean()
         if batch.training:
             return mse, {"loss": mse.detach()}
-        n = self.num_samples
-        sampled = self.sample(window.flatten(1).repeat_interleave(n, dim=0), g)  # (B*S, C, A)
-        first = sampled[:, 0].view(b, n, -1)  # (B, S, A)
-        closest = (first - actions[:, None, 0]).square().mean(dim=2).amin(dim=1)  # (B,)
+        n, every = self.num_samples, -(-b // SELECTION_ROWS)  # DDIM on at most SELECTION_ROWS rows
+        window, actions = window[::every], actions[::every]
+        sampled = self.sample(window.flatten(1).repeat_interleave(n, dim=0), g)  # (B'*S, C, A)
+        first = sampled[:, 0].view(window.shape[0], n, -1)  # (B', S, A)
+        closest = (first - actions[:, None, 0]).square().mean(dim=2).amin(dim=1)  # (B',)
         return mse, {"loss": mse, "selection": closest.mean()}
 
     def sample(self, condition: Tensor, generator: torch.Generator | None) -> Tensor:

@@ -6,7 +6,8 @@ action, so two ways of acting in one state stay two modes instead of being avera
 
 Serving pools an ensemble into one mixture of E*K components (weight pi/E each). The
 action is the most likely component's mean, or, given a generator (a request's ``seed``),
-a sample of the pooled mixture. Uncertainty: the pooled mixture's std per action dimension
+a sample of the pooled mixture; rollouts track the mode per episode
+(``learning.serving.actor.ModeTracker``). Uncertainty: the pooled mixture's std per action dimension
 (``std``) and the component weights (``mode_weights``).
 """
 
@@ -34,6 +35,11 @@ wider than the demonstrations' own action spread (a wider one would explain hard
 away, e.g. Pendulum's bang-bang swing-up, instead of fitting them)."""
 
 
+SELECTION_FLOOR = 0.1
+"""Validation scores a row by its closest component of at least this weight (the most
+likely one always is): a component the mode tracker may serve."""
+
+
 @dataclass(frozen=True)
 class GMMConfig(FamilyConfig):
     """Options of ``gmm``; the trunk takes the common hidden_dims, activation, dropout, ensemble_size."""
@@ -48,6 +54,10 @@ class GMMConfig(FamilyConfig):
     vary) do not drown the mean gradients of broad ones and hard samples are fitted rather
     than explained away by a wide component; 0 is the plain NLL."""
 
+    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 200, "early_stopping_patience": 50}
+    """The mixture splits its modes late and in jumps (the selection drops after plateaus of
+    25-50 epochs): bimodal Reacher success 0.9 / 0.7 / 0.6 (training seeds 0/1/2, 10 episodes)
+    with the standard 100 epochs, 0.9 / 0.7 / 0.9 with 200 (kept epochs 147, 197, 187)."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"num_modes": 2},
         "aggressive": {"num_modes": 8},
@@ -106,9 +116,11 @@ class GMMModel(PolicyModel):
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """(beta-weighted) NLL of standardised actions (E, B, A) given inputs (E, B, in),
         summed over members; ``"loss"`` is the plain NLL. Validation also reports ``"selection"``,
-        the served action's (most likely component's mean) squared error: the NLL rewards
-        ever narrower components and bottomed out at epoch 17 of 140 on Pendulum-v1, whose
-        weights never swing up (normalised 0.23-0.93 over seeds 0-2)."""
+        the squared error of the closest component mean of weight >= ``SELECTION_FLOOR`` (the
+        NLL rewards ever narrower components and bottomed out at epoch 17 of 140 on Pendulum-v1,
+        whose weights never swing up). Not the most likely component's alone: on bimodal
+        demonstrations that scores the other mode's right answer as an error and kept epochs
+        that average the modes (bimodal Reacher, training seed 2: success 0.0, now 0.6)."""
         generator = batch.generator if batch.training else None
         log_w, means, log_std = self.mixture(batch.observations, generator)
         z = (batch.actions[:, :, None, :] - means) * torch.exp(-log_std)  # (E, B, K, A)
@@ -116,10 +128,10 @@ class GMMModel(PolicyModel):
         log_joint = log_w + log_normal.sum(dim=-1)  # (E, B, K)
         log_p = torch.logsumexp(log_joint, dim=-1)  # (E, B)
         nll = -log_p.mean(dim=1)  # (E,)
-        if not batch.training:  # the kept weights are those whose served action is closest
-            e, b, _, a = means.shape
-            chosen = means.gather(2, log_w.argmax(dim=-1)[..., None, None].expand(e, b, 1, a))[:, :, 0]
-            selection = (chosen - batch.actions).square().mean()
+        if not batch.training:  # the kept weights are those whose servable action is closest
+            err = (means - batch.actions[:, :, None, :]).square().mean(dim=-1)  # (E, B, K)
+            sizable = (log_w >= math.log(SELECTION_FLOOR)) | (log_w == log_w.amax(dim=-1, keepdim=True))
+            selection = err.masked_fill(~sizable, math.inf).amin(dim=-1).mean()
             return nll.sum(), {"loss": nll.detach().mean(), "selection": selection.detach()}
         if not self.nll_beta:
             return nll.sum(), {"loss": nll.detach().mean()}
@@ -132,6 +144,18 @@ class GMMModel(PolicyModel):
         weights = -torch.logsumexp(log_w + log_normal.sum(dim=-1).detach(), dim=-1)  # (E, B)
         return (components + weights).mean(dim=1).sum(), {"loss": nll.detach().mean()}
 
+    def components(
+        self, observations: Tensor, goals: Tensor | None = None, images: dict[str, Tensor] | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Raw inputs -> the ensemble-pooled mixture: weights (B, E*K), means and stds (B, E*K, A)
+        in standardised action units (``normalizer.to_env`` maps a mean to env units)."""
+        log_w, means, log_std = self.mixture(self.inputs(observations, goals, images))
+        e, b, k, a = means.shape
+        weights = (log_w.exp() / e).permute(1, 0, 2).reshape(b, e * k)  # (B, E*K) pooled
+        means = means.permute(1, 0, 2, 3).reshape(b, e * k, a)  # (B, E*K, A)
+        stds = log_std.exp().permute(1, 0, 2, 3).reshape(b, e * k, a)
+        return weights, means, stds
+
     def serve(
         self,
         observations: Tensor,
@@ -143,11 +167,8 @@ class GMMModel(PolicyModel):
     ) -> dict[str, Tensor]:
         """Raw (B, obs_dim) [+ (B, goal_dim)] -> ``actions`` (B, A), ``std`` (B, A),
         ``mode_weights`` (B, E*K). No generator: the most likely component's mean; else a sample."""
-        log_w, means, log_std = self.mixture(self.inputs(observations, goals, images))
-        e, b, k, a = means.shape
-        weights = (log_w.exp() / e).permute(1, 0, 2).reshape(b, e * k)  # (B, E*K) pooled
-        means = means.permute(1, 0, 2, 3).reshape(b, e * k, a)  # (B, E*K, A)
-        stds = log_std.exp().permute(1, 0, 2, 3).reshape(b, e * k, a)
+        weights, means, stds = self.components(observations, goals, images)
+        b, a = means.shape[0], means.shape[2]
         if generator is None:
             chosen = _component(means, weights.argmax(dim=-1))  # (B, A)
         else:

@@ -1,6 +1,8 @@
 """A trained policy as a rollout actor: what evaluations, DAgger and benchmarks step envs with.
 
-A single-step policy without history (``mlp``, ``gmm``) is a plain batched act function.
+A single-step policy without history (``mlp``) is a plain batched act function. A mixture
+policy (``gmm``) tracks its mode per episode (``ModeTracker``): it stays with the component
+nearest the action it took last unless that component's weight falls below ``MODE_FLOOR``.
 A chunked or history-conditioned one (``act``, ``diffusion``) runs through a
 ``ChunkExecutor``: receding horizon or temporal ensembling (the evaluation's choice, else
 the policy's default stored in its spec), with the observation history kept per episode.
@@ -39,9 +41,13 @@ def policy_actor(policy: Any, *, execution: Execution | None = None, seed: int |
     Observations come from the env, so they are not re-validated as a request's are.
     """
     model = policy.model
+    cameras = dict(policy.spec.images)  # camera -> (H, W, C)
+    if getattr(model, "components", None) is not None and not cameras:
+        if execution is not None:
+            execution.check(1)
+        return ModeTracker(model, policy.spec.goal_dims)
     goal_dims = torch.tensor(list(policy.spec.goal_dims), dtype=torch.int64)
     generator = torch.Generator().manual_seed(seed or 0) if model.stochastic else None
-    cameras = dict(policy.spec.images)  # camera -> (H, W, C)
 
     def predict(
         observations: np.ndarray,
@@ -75,6 +81,44 @@ def policy_actor(policy: Any, *, execution: Execution | None = None, seed: int |
         history=model.history,
         execution=execution or default_execution(policy.spec.options),
     )
+
+
+MODE_FLOOR = 0.1
+"""A tracked mixture component is left once its weight falls below this (its mode has
+ended, e.g. the demonstrations stop doing that); then the most likely one is taken."""
+
+
+class ModeTracker:
+    """A mixture policy (``gmm``) in rollouts: each episode starts with the most likely
+    component's mean and then stays with the component nearest (in standardised units) its
+    previous action while that one's weight is at least ``MODE_FLOOR``. Re-choosing the most
+    likely component every step lets an episode flip between two demonstrated ways of acting
+    where their weights are close, and the flips average them out."""
+
+    def __init__(self, model: Any, goal_dims: Any) -> None:
+        self.model = model
+        self.goal_dims = torch.tensor(list(goal_dims), dtype=torch.int64)
+        self._previous: dict[int, torch.Tensor] = {}  # episode -> its last (A,) standardised action
+
+    def act_episodes(self, observations: np.ndarray, episode_ids: np.ndarray) -> np.ndarray:
+        """(n, obs_dim) current observations of episodes ``episode_ids`` (n,) -> (n, A) actions."""
+        obs = torch.from_numpy(np.ascontiguousarray(observations, dtype=np.float32))
+        goals = obs.index_select(1, self.goal_dims) if len(self.goal_dims) else None
+        with torch.inference_mode():
+            weights, means, _ = self.model.components(obs, goals)  # (n, N), (n, N, A)
+            pick = weights.argmax(dim=1)  # (n,)
+            ids = [int(i) for i in episode_ids]
+            for k, episode in enumerate(ids):
+                previous = self._previous.get(episode)
+                if previous is None:
+                    continue
+                nearest = int((means[k] - previous).square().sum(dim=1).argmin())
+                if weights[k, nearest] >= MODE_FLOOR:
+                    pick[k] = nearest
+            chosen = means[torch.arange(len(ids)), pick]  # (n, A)
+            for k, episode in enumerate(ids):
+                self._previous[episode] = chosen[k].clone()
+            return self.model.normalizer.to_env(chosen).numpy()
 
 
 class _FrameActor:

@@ -61,7 +61,9 @@ class TrainConfig:
     batch_size: int = bounded(256, 1, 1 << 20)
     """Transitions per gradient step (per ensemble member); capped at the training-set size."""
     epochs: int = bounded(100, 1, 100_000)
-    """Passes over the training split (ignored when max_steps is set)."""
+    """Passes over the training split (ignored when max_steps is set). ``from_dict`` gives a
+    family with a default length of its own (``FamilyConfig.TRAINING``: gmm, diffusion...) its
+    epochs and early_stopping_patience unless the request sends epochs or max_steps."""
     max_steps: int | None = bounded(None, 1, 100_000_000)
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial)."""
     val_split: float = bounded(0.1, 0.0, lt=1.0)
@@ -158,6 +160,7 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"{unknown[0]}: unknown config key (allowed: {', '.join(sorted(names))})")
         options = family.config.PRESETS.get(preset, {}) | {k: d.pop(k) for k in set(d) - common}
+        d = _training_defaults(family.config.TRAINING, base, d)
         if "augmentation" in d:
             d["augmentation"] = Augmentation.from_dict(d["augmentation"], base.augmentation)
         return replace(base, **d, options=family.config.from_dict(options))
@@ -176,6 +179,20 @@ class TrainConfig:
         """``options``, typed (``__post_init__`` made it the family's config)."""
         assert isinstance(self.options, FamilyConfig)
         return self.options
+
+
+def _training_defaults(training: dict[str, Any], base: TrainConfig, d: dict[str, Any]) -> dict[str, Any]:
+    """The request's common keys ``d`` completed with the family's default training length:
+    its ``max_steps`` unless the request chose a length, its patience unless the request set
+    one or has no validation split to watch."""
+    out = dict(d)
+    if "epochs" not in d and "max_steps" not in d:
+        out |= {k: training[k] for k in ("epochs", "max_steps") if k in training}
+    if "early_stopping_patience" in training and "early_stopping_patience" not in d:
+        split = d.get("val_split", base.val_split)  # not a number: validation names it
+        if isinstance(split, int | float) and not isinstance(split, bool) and split > 0:
+            out["early_stopping_patience"] = training["early_stopping_patience"]
+    return out
 
 
 PRESETS: dict[str, TrainConfig] = {

@@ -34,6 +34,9 @@ EVAL_CHUNK = 8192
 """Validation rows per forward pass."""
 EVAL_CHUNK_FRAMES = 256
 """Validation rows per forward pass of a model with cameras (its encoders' activations)."""
+STOP_REASONS = ("epochs", "max_steps", "early_stopping")
+"""Why training ended: all ``epochs`` run, the ``max_steps`` budget spent, or
+``early_stopping_patience`` epochs without a better validation selection."""
 
 
 @dataclass(frozen=True)
@@ -60,12 +63,15 @@ class EpochMetrics:
     """Discrete only: the same on the validation split."""
     best_epoch: int = 0
     """Epoch (1-based) whose weights are kept so far (the last one without validation)."""
+    val_selection: float | None = None
+    """The validation ``"selection"`` metric of families that report one (what the kept weights
+    minimise, e.g. the served first action's error); None otherwise."""
     terms: dict[str, float] = field(default_factory=dict)
     """Any other metric the family reports (training means), stored as ``train_<name>``."""
 
     def to_dict(self) -> dict[str, float | int | None]:
         d = asdict(self)
-        for key in ("train_accuracy", "val_accuracy"):
+        for key in ("train_accuracy", "val_accuracy", "val_selection"):
             if d[key] is None:
                 del d[key]
         return d | {f"train_{k}": v for k, v in d.pop("terms").items()}
@@ -129,6 +135,8 @@ class Trainer:
         self.epochs_since_best = 0
         self.history: list[dict] = []
         self.notes: list[str] = []
+        self.stopped: str | None = None
+        """Why training ended (``STOP_REASONS``); None while it runs."""
         if self.batch < config.batch_size:
             self.notes.append(f"batch_size capped at the {n} training transitions")
         if data.val_x is None and config.early_stopping_patience is not None:
@@ -150,8 +158,8 @@ class Trainer:
             epoch = self._end_epoch(steps, metrics, elapsed)
             self.history.append(epoch.to_dict())
             finished = self._done()
-            if finished and self._early_stopped():
-                self.notes.append(f"early stopping after epoch {self.epoch} (best epoch {self.best_epoch})")
+            if finished:
+                self._note_stop()
             if on_epoch is not None:
                 due = finished or self.epoch % checkpoint_every == 0
                 on_epoch(epoch, TrainState(self, checkpoint_due=due, finished=finished))
@@ -166,6 +174,27 @@ class Trainer:
 
     def _done(self) -> bool:
         return self.step >= self.total_steps or self._early_stopped()
+
+    def _note_stop(self) -> None:
+        """Set ``stopped`` and tell the user why training ended and which epoch is kept."""
+        config = self.config
+        if self._early_stopped():
+            self.stopped = "early_stopping"
+            why = (
+                f"early stopping: no better validation {self._watched()} for "
+                f"{config.early_stopping_patience} epochs (early_stopping_patience)"
+            )
+        elif config.max_steps is not None:
+            self.stopped, why = "max_steps", f"the step budget (max_steps {config.max_steps})"
+        else:
+            self.stopped, why = "epochs", f"all {config.epochs} epochs"
+        self.notes.append(
+            f"stopped after epoch {self.epoch} (step {self.step}): {why}; kept epoch {self.best_epoch}"
+        )
+
+    def _watched(self) -> str:
+        """What the kept weights minimise: the family's selection metric, else the loss."""
+        return "selection" if self.history and "val_selection" in self.history[-1] else "loss"
 
     def _early_stopped(self) -> bool:
         patience = self.config.early_stopping_patience
@@ -308,6 +337,7 @@ class Trainer:
             train_accuracy=train.pop("accuracy", None),
             val_accuracy=val_metrics.get("accuracy"),
             best_epoch=self.best_epoch,
+            val_selection=val_metrics.get("selection"),
             terms=train,
         )
 
@@ -339,6 +369,7 @@ class Trainer:
             "epochs_since_best": self.epochs_since_best,
             "history": self.history,
             "notes": self.notes,
+            "stopped": self.stopped,
         }
         return checkpoints.encode(tensors, state, self.fingerprint)
 
@@ -361,5 +392,6 @@ class Trainer:
             self.best_selection = state.get("best_selection", self.best_val_loss)
             self.epochs_since_best = int(state["epochs_since_best"])
             self.history, self.notes = list(state["history"]), list(state["notes"])
+            self.stopped = state.get("stopped")
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
             raise ValueError(f"resume: checkpoint is incomplete or mismatched ({e!r})") from None

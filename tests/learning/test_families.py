@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 
 from learning.algos.bc import train_bc
+from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.chunk_execution import ChunkExecutor, Execution
 from learning.envs.experts import get_expert
 from learning.envs.rollout import collect, evaluate
-from learning.serving.actor import policy_actor
+from learning.serving.actor import ModeTracker, policy_actor
 from learning.serving.policy import Policy
 from learning.train.config import TrainConfig
 
@@ -131,3 +132,33 @@ def test_diffusion_has_no_onnx_export(pendulum_demos):
 
     with pytest.raises(ValueError, match="safetensors only"):
         to_onnx(train("diffusion", pendulum_demos, max_steps=2).policy)
+
+
+def test_gmm_rollouts_stay_with_their_mode_until_its_weight_collapses():
+    """Demonstrations act +1 with probability sigmoid(4x) and -1 otherwise: re-choosing the
+    most likely component flips at x = 0, a tracked episode keeps -1 while that component's
+    weight lasts (0.23 at x = 0.3) and leaves it once it collapses (0.02 at x = 1)."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, size=(4000, 1)).astype(np.float32)
+    actions = np.where(rng.random((4000, 1)) < 1 / (1 + np.exp(-4 * x)), 1.0, -1.0).astype(np.float32)
+    demos = Demonstrations(
+        observations=x,
+        actions=actions,
+        episode_ids=np.arange(4000) // 40,
+        action_spec=ActionSpec("continuous", 1, None, [-2.0], [2.0]),
+    )
+    config = TrainConfig.from_dict(
+        {"policy_type": "gmm", "num_modes": 2, "hidden_dims": [32, 32], "max_steps": 400, "lr": 3e-3}
+    )
+    policy = train_bc(config, demos).policy
+    actor = policy_actor(policy)
+    assert isinstance(actor, ModeTracker)
+    path = np.linspace(-0.6, 1.0, 17, dtype=np.float32)  # episode 0 walks from -0.6 to 1
+    tracked = [float(actor.act_episodes(np.array([[v]]), np.array([0]))[0, 0]) for v in path]
+    plain = policy.predict(path[:, None]).actions[:, 0]
+    at = {round(float(v), 1): k for k, v in enumerate(path)}
+    assert tracked[at[-0.6]] < -0.5 and plain[at[0.3]] > 0.5  # the most likely mode flips...
+    assert tracked[at[0.3]] < -0.5  # ...the tracked episode keeps its mode
+    assert tracked[at[1.0]] > 0.5  # and leaves it once its weight has collapsed
+    fresh = actor.act_episodes(np.array([[0.3], [0.3]], dtype=np.float32), np.array([0, 1]))
+    assert fresh[0, 0] > 0.5 and fresh[1, 0] > 0.5  # 0 keeps its +1; new episode 1 starts most likely

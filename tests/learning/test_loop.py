@@ -210,7 +210,67 @@ class TestAFamilyThroughTheLoop:
         resumed = train_bc(config, demos, resume=saved[-1])
         for a, b in zip(full.policy.model.parameters(), resumed.policy.model.parameters(), strict=True):
             assert torch.equal(a, b)
+
         def numbers(history):
             return [{k: v for k, v in h.items() if k != "samples_per_s"} for h in history]
 
         assert numbers(resumed.history) == numbers(full.history)
+
+
+class TestTrainingLength:
+    """Each family's default length (``FamilyConfig.TRAINING``) and why training stopped."""
+
+    @pytest.mark.parametrize("policy_type", ["gmm", "diffusion"])
+    def test_a_family_with_a_length_of_its_own_gets_it_unless_the_request_chooses(self, policy_type):
+        training = registry.get_family(policy_type).config.TRAINING
+        default = TrainConfig.from_dict({"policy_type": policy_type})
+        assert (default.epochs, default.max_steps) == (training["epochs"], None)
+        assert default.early_stopping_patience == training["early_stopping_patience"]
+        by_epochs = TrainConfig.from_dict({"policy_type": policy_type, "epochs": 7})
+        assert by_epochs.max_steps is None and by_epochs.epochs == 7
+        by_steps = TrainConfig.from_dict({"policy_type": policy_type, "max_steps": 9})
+        assert (by_steps.max_steps, by_steps.epochs) == (9, 100)
+        off = TrainConfig.from_dict({"policy_type": policy_type, "early_stopping_patience": None})
+        assert off.early_stopping_patience is None
+        assert (
+            TrainConfig.from_dict({"policy_type": policy_type, "val_split": 0}).early_stopping_patience
+            is None
+        )
+
+    def test_mlp_keeps_the_presets_epochs(self):
+        config = TrainConfig.from_dict({"policy_type": "mlp"})
+        assert (config.epochs, config.max_steps, config.early_stopping_patience) == (100, None, None)
+
+    @pytest.mark.parametrize(
+        ("length", "reason"),
+        [
+            ({"epochs": 3}, "all 3 epochs"),
+            ({"max_steps": 5}, "the step budget (max_steps 5)"),
+            (
+                {"epochs": 200, "early_stopping_patience": 1, "lr": 0.3},
+                "early stopping: no better validation loss for 1",
+            ),
+        ],
+    )
+    def test_the_notes_say_why_training_stopped_and_which_epoch_is_kept(self, length, reason):
+        config = TrainConfig(hidden_dims=(16,), batch_size=32, **length)
+        result = train_bc(config, make_demos(episodes=10, steps=20))
+        last = result.notes[-1]
+        assert last.startswith(f"stopped after epoch {len(result.history)} (step {result.steps}): {reason}")
+        assert last.endswith(f"kept epoch {result.best_epoch}")
+
+    def test_a_family_that_selects_reports_its_validation_selection(self):
+        config = TrainConfig.from_dict(
+            {
+                "policy_type": "gmm",
+                "hidden_dims": [16],
+                "epochs": 30,
+                "early_stopping_patience": 2,
+                "lr": 0.05,
+            }
+        )
+        result = train_bc(config, make_demos(episodes=10, steps=20))
+        selection = [h["val_selection"] for h in result.history]
+        assert result.best_epoch == 1 + int(np.argmin(selection))
+        assert len(result.history) == result.best_epoch + 2 < 30
+        assert "no better validation selection for 2 epochs" in result.notes[-1]
