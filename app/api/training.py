@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Body, Depends
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
@@ -14,7 +14,7 @@ from app.deps import CeleryDep, SessionDep, StoreDep, require_space
 from app.errors import InvalidInput
 from app.schemas.job_params import TrainJobParams
 from app.schemas.jobs import JobPublic
-from app.schemas.training import OPTIONS, TrainingJobCreate
+from app.schemas.training import OPTIONS, TRAINING_EXAMPLES, TrainingJobCreate
 from app.services.datasets import get_dataset
 from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
@@ -159,8 +159,12 @@ def _config_loc(message: str) -> list[str]:
 @router.post(
     "/training-jobs", status_code=202, response_model=JobPublic, dependencies=[Depends(require_space)]
 )
-def create_training_job(body: TrainingJobCreate, session: SessionDep, celery: CeleryDep,
-                        store: StoreDep) -> Job:
+def create_training_job(
+    body: Annotated[TrainingJobCreate, Body(openapi_examples=TRAINING_EXAMPLES)],
+    session: SessionDep,
+    celery: CeleryDep,
+    store: StoreDep,
+) -> Job:
     """Train a policy version from a dataset (``rl``: on a stored learned reward, in ``env_id``);
     watch it at /v1/jobs/{id}."""
     try:

@@ -265,7 +265,7 @@ def training_examples(algorithms: dict[str, Any]) -> dict[str, dict[str, Any]]:
     one bc job per policy family, then one per other algorithm with its options' defaults."""
     examples = {
         f"bc, policy_type {name}": {
-            "summary": f"Behavioural cloning of a {name} policy (a short run)",
+            "summary": f"Behavioural cloning, policy_type {name} (a short run)",
             "value": {"dataset_id": EXAMPLE_DATASET, "policy_name": f"pendulum-{name}",
                       "config": example_config(name)},
         }

@@ -1,13 +1,12 @@
-"""Training-job request schema."""
+"""Training-job request schema; ``config`` and ``options`` are documented per policy family and
+algorithm by ``app.schemas.configs``, from the learning core's dataclasses."""
 
 from __future__ import annotations
 
-from dataclasses import fields
-from typing import Any, Literal, get_type_hints
+from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, Field
 
-from app.schemas.rewards import RewardRef
 from app.schemas.configs import (
     CONFIG_DESCRIPTION,
     TrainConfigSchema,
@@ -15,31 +14,19 @@ from app.schemas.configs import (
     options_field,
     options_models,
     options_schema,
+    training_examples,
 )
+from app.schemas.rewards import RewardRef
 from learning.algos.registry import ALGORITHMS
+from learning.train.config import PRESETS
 
 POLICY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$"
 
 
-def options_model(options: type) -> type[BaseModel]:
-    """The pydantic model of a ``learning.algos.options`` class: its fields, defaults and
-    bounds, unknown keys refused."""
-    hints = get_type_hints(options)
-    return create_model(
-        options.__name__,
-        __config__=ConfigDict(extra="forbid"),
-        **{f.name: (hints[f.name], Field(f.default, ge=f.metadata["ge"], le=f.metadata["le"]))
-           for f in fields(options)},
-    )  # type: ignore[call-overload]
-
-
-def _described(algorithm: str, options: type) -> str:
-    described = [f"{f.name} ({f.default}, {f.metadata['ge']}..{f.metadata['le']})" for f in fields(options)]
-    return f"{algorithm}: {', '.join(described) or 'none'}"
-
-
 OPTIONS: dict[str, type[BaseModel]] = options_models(ALGORITHMS)
 """The request model of each algorithm's options."""
+TRAINING_EXAMPLES = training_examples(ALGORITHMS)
+"""OpenAPI examples of the body: one per policy family, one per other algorithm."""
 
 
 class TrainingJobCreate(BaseModel):
@@ -50,7 +37,9 @@ class TrainingJobCreate(BaseModel):
     algorithm: Literal[tuple(ALGORITHMS)] = Field(  # type: ignore[valid-type]
         "bc", description="; ".join(f"{a.name}: {a.summary}" for a in ALGORITHMS.values())
     )
-    preset: Literal["conservative", "standard", "aggressive"] | None = None
+    preset: Literal[tuple(PRESETS)] | None = Field(  # type: ignore[valid-type]
+        None, description="Starting sizes: " + ", ".join(PRESETS) + " (standard without one)."
+    )
     env_id: str | None = None
     reward: RewardRef | None = Field(
         None, description="rl: the stored learned reward to train on (a version of an airl or gail job)."

@@ -8,6 +8,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.schemas.policies import PredictRequest
+from learning.algos.registry import ALGORITHMS
+from learning.models.registry import FAMILIES
 
 ASSET = re.compile(r"""(?:src|href)=["']([^"']+)["']""")
 
@@ -64,6 +66,22 @@ class TestOpenAPI:
         first = next(iter(examples.values()))["value"]
         response = client.post("/v1/predict", json=first)
         assert response.status_code == 404 and first["policy"] in response.json()["detail"]
+
+    def test_training_config_is_typed_per_family_with_examples(self, client):
+        schema = client.get("/openapi.json").json()
+        config = schema["components"]["schemas"]["TrainingJobCreate"]["properties"]["config"]
+        assert config["discriminator"]["propertyName"] == "policy_type"
+        assert set(config["discriminator"]["mapping"]) == set(FAMILIES)
+        gmm = schema["components"]["schemas"]["GmmTrainConfig"]["properties"]["num_modes"]
+        assert gmm["minimum"] == 1 and gmm["default"] == 3 and "Mixture components" in gmm["description"]
+        body = schema["paths"]["/v1/training-jobs"]["post"]["requestBody"]["content"]["application/json"]
+        examples = list(body["examples"].values())
+        assert {e["value"].get("config", {}).get("policy_type") for e in examples} >= set(FAMILIES)
+        assert {e["value"].get("algorithm", "bc") for e in examples} == set(ALGORITHMS)
+        # What "Try it out" sends: each example passes validation and stops at the unknown dataset or reward.
+        for example in examples:
+            response = client.post("/v1/training-jobs", json=example["value"])
+            assert response.status_code == 404, (example, response.text)
 
     def test_document_has_no_inline_defs(self, client):
         """ReDoc cannot resolve an inline ``$defs`` (it showed "Something went wrong")."""
