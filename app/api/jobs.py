@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 from sqlalchemy import func, select
 
-from app.curves import render_curves
+from app.curves import irl_rows, render_curves
 from app.db.models import Job, utcnow
 from app.deps import Limit, Offset, SessionDep
 from app.errors import Conflict, NotFound
@@ -64,7 +64,7 @@ def job_curves(job_id: str, session: SessionDep) -> Response:
     job = get_job_or_404(session, job_id)
     if job.kind not in ("train", "dagger"):
         raise NotFound(f"job {job_id!r} is a {job.kind} job; only training jobs have curves")
-    if not job.metrics.get("train_loss"):
-        raise NotFound(f"job {job_id!r} has no finished epoch yet")
+    if not job.metrics.get("train_loss") and not irl_rows(job.metrics):
+        raise NotFound(f"job {job_id!r} has no finished epoch (or IRL round) yet")
     png = render_curves(job.metrics, f"{job.kind} job {job_id[:8]} ({job.status})")
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})

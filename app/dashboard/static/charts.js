@@ -42,10 +42,11 @@ function frame(svg, x, y, xs, ys, xLabel, yLabel) {
 }
 
 /**
- * Lines over x = 1..n (epochs). series: [{name, values}] with every stored value drawn.
+ * Lines over x = 1..n (epochs), or over `xs` (one x per value, e.g. env steps) when given.
+ * series: [{name, values}] with every stored value drawn.
  * `mark` (an x value) draws a dashed vertical line, e.g. the epoch that was kept.
  */
-export function lineChart({ series, xLabel = "epoch", yLabel = "", mark = null, title = "" }) {
+export function lineChart({ series, xs = null, xLabel = "epoch", yLabel = "", mark = null, title = "" }) {
   const svg = s("svg", { viewBox: `0 0 ${W} ${H}`, class: "chart", role: "img", "aria-label": title || yLabel });
   const all = series.flatMap((d) => d.values.filter((v) => v !== null && isFinite(v)));
   const n = Math.max(...series.map((d) => d.values.length), 1);
@@ -54,12 +55,14 @@ export function lineChart({ series, xLabel = "epoch", yLabel = "", mark = null, 
   if (lo === hi) { lo -= Math.abs(lo) * 0.1 || 1; hi += Math.abs(hi) * 0.1 || 1; }
   const pad = (hi - lo) * 0.05;
   lo -= pad; hi += pad;
-  const x = (v) => M.left + ((v - 1) / Math.max(n - 1, 1)) * (W - M.left - M.right);
+  const at = xs ? (j) => xs[j] : (j) => j + 1;
+  const x0 = xs ? Math.min(...xs) : 1, x1 = xs ? Math.max(...xs) : n;
+  const x = (v) => M.left + ((v - x0) / Math.max(x1 - x0, 1)) * (W - M.left - M.right);
   const y = (v) => H - M.bottom - ((v - lo) / (hi - lo)) * (H - M.top - M.bottom);
-  frame(svg, x, y, ticks(1, n).filter((t) => Number.isInteger(t)), ticks(lo, hi), xLabel, yLabel);
+  frame(svg, x, y, ticks(x0, x1).filter((t) => Number.isInteger(t)), ticks(lo, hi), xLabel, yLabel);
   if (mark) svg.append(s("line", { x1: x(mark), x2: x(mark), y1: M.top, y2: H - M.bottom, class: "mark" }));
   series.forEach((d, i) => {
-    const points = d.values.map((v, j) => (v === null || !isFinite(v) ? null : `${x(j + 1).toFixed(2)},${y(v).toFixed(2)}`));
+    const points = d.values.map((v, j) => (v === null || !isFinite(v) ? null : `${x(at(j)).toFixed(2)},${y(v).toFixed(2)}`));
     const color = COLORS[i % COLORS.length];
     svg.append(s("polyline", { points: points.filter(Boolean).join(" "), fill: "none", stroke: color,
       "stroke-width": 1.8, "data-series": d.name, "data-points": points.filter(Boolean).length }));

@@ -14,8 +14,13 @@ function took(job) {
 function about(job) {
   const p = job.params || {};
   if (job.kind === "train" || job.kind === "dagger") {
-    return h("span", {}, "policy ", link(`/ui/policies/${encodeURIComponent(p.policy_name)}`, p.policy_name),
-      " from ", link(`/ui/datasets/${p.dataset_id}`, short(p.dataset_id)));
+    const policy = link(`/ui/policies/${encodeURIComponent(p.policy_name)}`, p.policy_name);
+    if (p.reward && !p.dataset_id) {  // rl: trained on a stored learned reward, in env_id
+      const r = p.reward;
+      return h("span", {}, "policy ", policy, " on the learned reward of ",
+        link(`/ui/policies/${encodeURIComponent(r.policy)}`, `${r.policy} v${r.version}`), ` in ${p.env_id}`);
+    }
+    return h("span", {}, "policy ", policy, " from ", link(`/ui/datasets/${p.dataset_id}`, short(p.dataset_id)));
   }
   if (job.kind === "evaluate") {
     return h("span", {}, link(`/ui/policies/${encodeURIComponent(p.policy)}`, `${p.policy} v${p.version}`), ` on ${p.env_id}`);
@@ -61,8 +66,42 @@ export function jobsPage() {
   every(2000, load);
 }
 
-/** The per-epoch series of a training job's metrics, drawn against the epoch. */
+/** An IRL job's panels (airl, gail, rl): [y label, [[row key, line name], ...]], against env steps
+ * (episode returns of the learned and the true reward side by side: their scales differ). */
+const IRL_PANELS = [
+  ["discriminator accuracy", [["disc_accuracy", "accuracy"]]],
+  ["loss", [["actor_loss", "actor"], ["critic_loss", "critic"], ["disc_loss", "discriminator"]]],
+  ["learned return", [["learned_return", "learned reward"]]],
+  ["true return", [["true_return", "true reward"]]],
+];
+
+/** The rounds of an IRL job (`metrics.irl`), one row per round with its `env_steps`. */
+export function irlRows(metrics) {
+  const rows = Array.isArray(metrics.irl) ? metrics.irl : [];
+  return rows.filter((r) => r && typeof r.env_steps === "number");
+}
+
+/** An IRL job's curves against env steps; a series the job does not have (rl: no
+ * discriminator, an env without a reward: no true return) is left out, and so is an empty panel. */
+function irlCurves(rows) {
+  const xs = rows.map((r) => r.env_steps);
+  const charts = [];
+  for (const [name, keys] of IRL_PANELS) {
+    const series = keys
+      .filter(([key]) => rows.some((r) => typeof r[key] === "number"))
+      .map(([key, label]) => ({ name: label, values: rows.map((r) => (typeof r[key] === "number" ? r[key] : null)) }));
+    if (series.length) {
+      charts.push(figure(name, lineChart({ series, xs, xLabel: "env steps", yLabel: name, title: `${name} per env step` })));
+    }
+  }
+  return charts;
+}
+
+/** The per-epoch series of a training job's metrics, drawn against the epoch (IRL rounds:
+ * against env steps). */
 function curves(metrics) {
+  const rows = irlRows(metrics);
+  if (rows.length) return irlCurves(rows);
   const charts = [];
   const pairs = [["loss", "train_loss", "val_loss"], ["accuracy", "train_accuracy", "val_accuracy"]];
   const mark = bestEpoch(metrics);
@@ -72,7 +111,7 @@ function curves(metrics) {
       .map(([key, label]) => ({ name: label, values: metrics[key] }));
     if (series.length) charts.push(figure(name, lineChart({ series, yLabel: name, mark, title: `${name} per epoch` })));
   }
-  const known = new Set(pairs.flatMap((p) => p.slice(1)).concat(["resumed_at_epoch", "dagger"]));
+  const known = new Set(pairs.flatMap((p) => p.slice(1)).concat(["resumed_at_epoch", "resumed_at_env_step", "dagger"]));
   for (const [key, values] of Object.entries(metrics)) {
     if (known.has(key) || !Array.isArray(values) || !values.length || typeof values[0] !== "number") continue;
     charts.push(figure(key, lineChart({ series: [{ name: key, values }], yLabel: key.replaceAll("_", " ") })));
@@ -141,13 +180,15 @@ export function jobPage() {
       ...(m.best_epoch ? [["Kept epoch", m.best_epoch]] : []),
       ...(m.samples_per_s ? [["Samples / s", num(Math.round(m.samples_per_s))]] : []),
       ...(m.resumed_at_epoch ? [["Resumed at epoch", m.resumed_at_epoch.join(", ")]] : []),
+      ...(irlRows(m).length ? [["Env steps", num(irlRows(m).at(-1).env_steps)]] : []),
+      ...(m.resumed_at_env_step ? [["Resumed at env step", m.resumed_at_env_step.join(", ")]] : []),
     ];
     $("#job-facts").replaceChildren(...facts.flatMap(([k, v]) => [h("dt", {}, k), h("dd", { dataset: { fact: k } }, v)]));
     const error = $("#job-error");
     error.hidden = !job.error;
     error.textContent = job.error || "";
     cancelButton.hidden = TERMINAL.includes(job.status);
-    const key = JSON.stringify([m.epoch, (m.train_loss || []).length, m.step]);
+    const key = JSON.stringify([m.epoch, (m.train_loss || []).length, m.step, irlRows(m).length]);
     if (key !== drawn) {
       drawn = key;
       const charts = curves(m);
