@@ -6,10 +6,12 @@ from __future__ import annotations
 from dataclasses import fields
 from typing import Any
 
-from learning.algos import bc, bco, dagger
+from learning.algos import airl, bc, bco, dagger, rl
 from learning.algos.jobs import Algorithm
 
-ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (bc.ALGORITHM, bco.ALGORITHM, dagger.ALGORITHM)}
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a for a in (bc.ALGORITHM, bco.ALGORITHM, dagger.ALGORITHM, airl.AIRL, airl.GAIL, rl.ALGORITHM)
+}
 DEFAULT_ALGORITHM = "bc"
 
 

@@ -9,9 +9,9 @@ every optimiser's moments, the replay buffer, both RNG streams and the loop's co
 resumed run starts a fresh episode at the next round, so it learns the same way but is not
 bit-identical to an uninterrupted one (the env's own state is not saved).
 
-Rewards: ``"discriminator"`` (AIRL: f(s, a, s'), the policy's entropy term being SAC's own;
-GAIL: D's logit), ``"learned"`` (a stored reward's g, ``rl``) or ``"env"`` (the true reward:
-the reference the benchmark compares throughput and returns with).
+Rewards: ``"discriminator"`` (its logit: AIRL's f(s, a, s'), GAIL's D(s, a)), ``"learned"``
+(a stored reward's g, ``rl``) or ``"env"`` (the true reward: the reference the benchmark
+compares throughput and returns with).
 """
 
 from __future__ import annotations
@@ -140,6 +140,7 @@ class AdversarialLoop:
             self.net = RewardNet(reward_spec)
             self.disc_opt = FusedAdamW(list(self.net.parameters()), lr=settings.disc_lr, weight_decay=0.0)
             self._set_statistics(demos.observations)
+            self._demo_observations = demos.observations
         elif source == "learned":
             assert reward is not None
             self.net = reward.net
@@ -148,8 +149,11 @@ class AdversarialLoop:
         self.scale = reward.spec.reward_scale if reward is not None else 1.0
 
     def _set_statistics(self, observations: np.ndarray) -> None:
-        """Standardise every network's inputs by the demonstrations' states, the spread
-        floored at a tenth of the largest (narrow expert data would blow up the rest)."""
+        """Standardise every network's inputs by ``observations``' statistics, the spread
+        floored at a tenth of the largest. First the demonstrations'; once the random steps
+        are done, the demonstrations' and the random exploration's together: a scripted
+        expert's states can be so narrow that the learner's would sit hundreds of spreads
+        away, and the discriminator's reward would be all extremes."""
         obs = np.asarray(observations, np.float64)
         mean, std = obs.mean(0), obs.std(0)
         std = np.maximum(std, 0.1 * max(float(std.max()), 1e-3))
@@ -172,10 +176,7 @@ class AdversarialLoop:
             if self.source == "learned":
                 return self.net.reward(state, actions) / self.scale
             next_state = self.net.state(batch["next_observations"], batch["next_absorbing"])
-            if self.net.h is None:  # GAIL
-                r = self.net.logits(state, actions, next_state, torch.zeros(len(state)))
-            else:
-                r = self.net.shaped(state, actions, next_state)
+            r = self.net.logits(state, actions, next_state)
         if self.settings.reward_normalization:
             self.state.reward_std = 0.99 * self.state.reward_std + 0.01 * float(r.std().clamp_min(1e-6))
             r = r / self.state.reward_std
@@ -206,10 +207,8 @@ class AdversarialLoop:
                 state = self.net.state(batch["observations"], batch["absorbing"])
                 next_state = self.net.state(batch["next_observations"], batch["next_absorbing"])
                 actions = self.sac.to_env_tensor(batch["actions"])
-                with torch.no_grad():
-                    log_pi = self._log_pi(batch)
-                logits.append(self.net.logits(state, actions, next_state, log_pi))
-                inputs.append((state, actions, next_state, log_pi))
+                logits.append(self.net.logits(state, actions, next_state))
+                inputs.append((state, actions, next_state))
             labels = torch.cat([torch.ones(len(logits[0])), torch.zeros(len(logits[1]))])
             all_logits = torch.cat(logits)
             loss = torch.nn.functional.binary_cross_entropy_with_logits(all_logits, labels)
@@ -221,26 +220,16 @@ class AdversarialLoop:
             accuracy = float(((all_logits.detach() > 0) == labels.bool()).float().mean())
         return {"disc_loss": loss_value, "disc_accuracy": accuracy}
 
-    def _log_pi(self, batch: dict[str, Tensor]) -> Tensor:
-        """log pi(a|s) for AIRL's discriminator (0 in absorbing states and for GAIL)."""
-        assert self.net is not None
-        if self.net.h is None:
-            return torch.zeros(len(batch["actions"]))
-        live = batch["absorbing"].logical_not()
-        log_pi = torch.zeros(len(live))
-        log_pi[live] = self.sac.log_prob(batch["observations"][live], batch["actions"][live])
-        return log_pi.clamp(-20.0, 20.0)
-
     def _penalty(self, expert: tuple[Tensor, ...], learner: tuple[Tensor, ...]) -> Tensor:
         """(||grad of the logit at a random interpolation of the two batches|| - 1)^2."""
         assert self.net is not None
         mix = torch.rand(len(expert[0]), 1, generator=self.generator)
         state, actions, next_state = (
             (mix * e + (1 - mix) * other).requires_grad_(True)
-            for e, other in zip(expert[:3], learner[:3], strict=True)
+            for e, other in zip(expert, learner, strict=True)
         )
         mixed = [state, actions, next_state]
-        logit = self.net.logits(state, actions, next_state, torch.zeros(len(mix)))
+        logit = self.net.logits(state, actions, next_state)
         grads = torch.autograd.grad(logit.sum(), mixed, create_graph=True, allow_unused=True)
         norm = torch.cat([g for g in grads if g is not None], dim=-1).norm(dim=-1)
         return (norm - 1).square().mean()
@@ -282,6 +271,9 @@ class AdversarialLoop:
                 st.episodes += 1
                 episode_obs, episode_act, true_return = [], [], 0.0
                 obs, _ = self.env.reset(seed=s.seed + EPISODE_SEED_OFFSET + st.episodes)
+            if st.env_steps == s.random_steps and self.source == "discriminator":
+                explored = self.buffer.arrays["observations"][: self.buffer.size]
+                self._set_statistics(np.concatenate([self._demo_observations, explored]))
             if st.env_steps >= s.random_steps:
                 for _ in range(s.updates_per_step):
                     batch = self.buffer.sample(self.rng, s.sac.batch_size)
@@ -290,7 +282,8 @@ class AdversarialLoop:
                         batch["next_observations"], batch["next_absorbing"], batch["done"], self.generator,
                     )
             if st.env_steps % s.round_steps == 0 or st.env_steps == s.env_steps:
-                disc = self.train_discriminator() if self.source == "discriminator" else {}
+                learning = self.source == "discriminator" and st.env_steps >= s.random_steps
+                disc = self.train_discriminator() if learning else {}
                 self._end_round({**figures, **disc})
                 if on_round is not None:
                     on_round(self)

@@ -116,12 +116,6 @@ class Sac(nn.Module):
         u = mean + log_std.exp() * noise
         return torch.tanh(u), squashed_log_prob(u, mean, log_std)
 
-    def log_prob(self, observations: Tensor, actions: Tensor) -> Tensor:
-        """log pi(a|s) of (N, A) actions in [-1, 1] (clipped inside the open box), (N,)."""
-        mean, log_std = self.gaussian(observations)
-        u = torch.atanh(actions.clamp(-0.999, 0.999))
-        return squashed_log_prob(u, mean, log_std)
-
     @torch.no_grad()
     def act(self, observations: np.ndarray, generator: torch.Generator | None, *, explore: bool) -> Any:
         """(N, obs_dim) -> (N, A) actions in [-1, 1]: sampled, or the mean's tanh."""

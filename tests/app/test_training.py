@@ -183,7 +183,7 @@ class TestRejected:
             ({"preset": "extreme"}, "preset"),
             ({"policy_name": "bad name!"}, "policy_name"),
             ({"policy_name": ""}, "policy_name"),
-            ({"algorithm": "gail"}, "algorithm"),
+            ({"algorithm": "ppo"}, "algorithm"),
             ({"config": [1, 2]}, "config"),
         ],
     )
@@ -210,7 +210,7 @@ class TestRejected:
     @pytest.mark.parametrize(
         ("algorithm", "field", "value"),
         [(name, f.name, f.metadata[bound] + step)
-         for name, a in ALGORITHMS.items() for f in fields(a.options)
+         for name, a in ALGORITHMS.items() for f in fields(a.options) if "ge" in f.metadata
          for bound, step in (("ge", -1), ("le", 1))],
     )
     def test_options_outside_the_learning_cores_bounds(self, client, cartpole, algorithm, field, value):
