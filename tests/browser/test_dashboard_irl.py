@@ -56,3 +56,26 @@ def test_irl_rounds_are_drawn_against_env_steps(page, live_service, page_errors,
     assert series(page, "learned return") == {"learned reward": 4}
     expect(page.locator("#job-facts")).to_contain_text("on the learned reward of pend v1 in Pendulum-v1")
     assert [e for e in page_errors if "Failed to load resource" not in e] == []
+
+
+def test_a_version_with_a_learned_reward_says_so(page, live_service, page_errors):
+    from learning.algos.bc import train_bc
+    from learning.data.demonstrations import ActionSpec
+    from learning.irl.reward import LearnedReward, RewardSpec
+    from learning.train.config import TrainConfig
+    from tests.app.test_policies import demos
+    from tests.client.conftest import register
+
+    env = live_service.env
+    policy = train_bc(TrainConfig(hidden_dims=(8,), epochs=1), demos("continuous", n=100)).policy
+    reward = LearnedReward(RewardSpec(kind="airl", observation_dim=4, hidden_dims=(8,),
+                                      action=ActionSpec("continuous", 2, None, [-5.0, -5.0], [5.0, 5.0])))
+    artifacts = f"file://{env['BCSERVE_DATA_DIR']}/artifacts"
+    register(env["BCSERVE_DATABASE_URL"], artifacts, "with-reward", policy)  # v1: none
+    register(env["BCSERVE_DATABASE_URL"], artifacts, "with-reward", policy, reward=reward)  # v2
+    sign_in(page, live_service, "/ui/policies/with-reward")
+    badge = page.locator('#versions-table tr[data-version="2"] .badge.reward')
+    expect(badge).to_have_text("reward")
+    assert badge.get_attribute("title").startswith("airl reward, state only")
+    expect(page.locator('#versions-table tr[data-version="1"] .badge.reward')).to_have_count(0)
+    assert [e for e in page_errors if "Failed to load resource" not in e] == []

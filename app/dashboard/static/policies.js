@@ -32,6 +32,13 @@ function evaluationText(e) {
 }
 
 /** What a version takes in predict: its state's size and the cameras it expects (H×W×C). */
+/** A version's learned reward (airl, gail), served at .../reward and by POST /v1/rewards. */
+function rewardBadge(reward) {
+  if (!reward) return [];
+  const what = `${reward.kind || "learned"} reward${reward.state_only ? ", state only" : ""}`;
+  return [" ", h("span", { class: "badge reward", title: `${what}: GET …/reward, POST /v1/rewards` }, "reward")];
+}
+
 export function inputsOf(version) {
   const cameras = Object.entries(version.images || {});
   const parts = [];
@@ -103,7 +110,7 @@ export function policyPage() {
       h("td", { class: "small when" }, when(v.created_at)),
       h("td", {}, v.job_id ? link(`/ui/jobs/${v.job_id}`, h("code", {}, short(v.job_id))) : "—"),
       h("td", {}, v.dataset_id ? link(`/ui/datasets/${v.dataset_id}`, h("code", {}, short(v.dataset_id))) : "—"),
-      h("td", {}, v.algorithm + (v.ensemble_size > 1 ? ` ×${v.ensemble_size}` : "")),
+      h("td", {}, v.algorithm + (v.ensemble_size > 1 ? ` ×${v.ensemble_size}` : ""), ...rewardBadge(v.reward)),
       h("td", {}, v.policy_type),
       h("td", { class: "inputs" }, ...inputsOf(v)),
       h("td", { class: "num" }, num((v.metrics || {}).best_val_loss, 4)),
