@@ -8,7 +8,8 @@ Run: ``python benchmarks/families_quality.py [--only bimodal,pausing,unimodal,pi
 a family's config (its options, including the stored default execution, and the common ones)
 over ``FAMILIES``; ``--also-executed '{"diffusion": {"execute_steps": 4}}'`` replaces the
 extra evaluation executions of ``ALSO_EXECUTED`` (``{}``: none). ``--train-seeds`` trains every
-family once per seed (rows ``act s1``...), for the spread between seeds. ``--jobs N`` runs N
+family once per seed (rows ``act s1``...) and adds a table of the mean, std and range over the
+seeds of success and normalised score per family (and execution) and set. ``--jobs N`` runs N
 cases (set x env) at once in worker processes; the table is the same.
 
 Demonstration sets, made by the project's own experts (``learning.envs.demonstrators``):
@@ -28,7 +29,8 @@ Demonstration sets, made by the project's own experts (``learning.envs.demonstra
   without their frames (where there is a state), to show what the camera adds.
 
 Each family trains through ``learning.algos.bc.train_bc`` (the one training loop) with the
-service's defaults only (``FAMILIES``: the standard preset's 100 epochs); every policy is
+service's defaults only (``FAMILIES``: each family's own training length, ``FamilyConfig.TRAINING``,
+else the standard preset's 100 epochs); every policy is
 evaluated on ``--episodes`` (20) episodes on reset seeds disjoint from the demos', chunked
 families executing chunks by their stored default (both re-plan every step), and once more
 with the execution of ``ALSO_EXECUTED`` (``act te0.01``: ACT's temporal ensembling;
@@ -43,6 +45,7 @@ import argparse
 import json
 import multiprocessing
 import os
+import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -169,6 +172,20 @@ def run_case(case: Case, plan: Plan) -> list[Row]:
     return rows
 
 
+def _length(overrides: dict[str, Any]) -> str:
+    """The training length and default execution a family's config resolves to."""
+    config = TrainConfig.from_dict(overrides)
+    length = f"max_steps {config.max_steps}" if config.max_steps else f"{config.epochs} epochs"
+    if config.early_stopping_patience is not None:
+        length += f", patience {config.early_stopping_patience}"
+    options = config.family_options.to_dict()
+    if options.get("temporal_ensemble") is not None:
+        length += f", executes te{options['temporal_ensemble']:g}"
+    elif "execute_steps" in options:
+        length += f", executes x{options['execute_steps']}"
+    return length
+
+
 def _fmt_table(rows: list[Row]) -> str:
     header = (
         f"{'set':<9} {'env':<33} {'demos':>5} {'policy':<17} {'return mean +- std':>21} "
@@ -192,6 +209,50 @@ def _fmt_table(rows: list[Row]) -> str:
             f"{'-' if success is None else f'{success:.2f}':>7} "
             f"{'-' if score is None else f'{score:.3f}':>6} "
             f"{'' if row.train_s is None else f'{row.train_s:.1f}':>7}"
+        )
+    return "\n".join(lines)
+
+
+def _seed_label(policy: str) -> tuple[str, bool]:
+    """``act te0.01 s2`` -> (``act te0.01``, True); a row without a seed suffix is itself."""
+    head, _, tail = policy.rpartition(" s")
+    return (head, True) if head and tail.isdigit() else (policy, False)
+
+
+def _spread(maybe: list[float | None]) -> str:
+    """``mean +- std (min..max)``; ``-`` where a row has no such figure."""
+    values = [v for v in maybe if v is not None]
+    if len(values) < len(maybe):
+        return "-"
+    mean = statistics.fmean(values)
+    std = statistics.pstdev(values) if len(values) > 1 else 0.0
+    return f"{mean:.3f} +- {std:.3f} ({min(values):.2f}..{max(values):.2f})"
+
+
+def _fmt_seeds(rows: list[Row]) -> str:
+    """Per set, env and policy (execution): mean +- std (min..max) over the training seeds of
+    success and normalised score, and the mean training time."""
+    groups: dict[tuple[str, str, str], list[Row]] = {}
+    for row in rows:
+        label, seeded = _seed_label(row.policy)
+        if seeded:
+            groups.setdefault((row.case.name, row.case.env_id, label), []).append(row)
+    header = (
+        f"{'set':<9} {'env':<33} {'policy':<15} {'seeds':>5} {'success mean +- std (range)':>29} "
+        f"{'norm mean +- std (range)':>29} {'train s':>7}"
+    )
+    lines = [header, "-" * len(header)]
+    for (name, env_id, label), members in groups.items():
+        case = [r for r in rows if (r.case.name, r.case.env_id) == (name, env_id)]
+        base = {r.policy: r.result.mean_return for r in case}
+        low, high = base["random"], base["demonstrator"]
+        scores = [normalized_score(r.result.mean_return, low, high) for r in members]
+        successes = [r.result.success_rate for r in members]
+        times = [r.train_s for r in members if r.train_s is not None]
+        lines.append(
+            f"{name:<9} {env_id:<33} {label:<15} {len(members):>5} "
+            f"{_spread(successes):>29} {_spread(scores):>29} "
+            f"{f'{statistics.fmean(times):.1f}' if times else '':>7}"
         )
     return "\n".join(lines)
 
@@ -287,14 +348,18 @@ def main() -> None:
         f"training seeds {', '.join(map(str, plan.train_seeds))}; torch threads {torch.get_num_threads()}"
     )
     print(
-        "mlp = plain BC (standard preset, 100 epochs); configs: "
-        + "; ".join(f"{k} {json.dumps(v, sort_keys=True)}" for k, v in plan.families.items())
+        "configs: "
+        + "; ".join(f"{k} {json.dumps(v, sort_keys=True)} ({_length(v)})" for k, v in plan.families.items())
         + "; second executions: "
         + (", ".join(execution_label(k, v) for k, v in plan.also_executed.items()) or "none")
         + "; norm = (policy - random) / (demonstrator - random); success: Reacher final distance < 2 cm"
     )
     print()
     print(_fmt_table(rows))
+    if len(plan.train_seeds) > 1:
+        print()
+        print(f"Over training seeds {', '.join(map(str, plan.train_seeds))}:")
+        print(_fmt_seeds(rows))
     print()
     print(f"total wall time {time.perf_counter() - started:.1f} s")
 

@@ -15,14 +15,21 @@ With ``cvae`` a small MLP encodes (observations, demonstrated chunk) into a Gaus
 latent during training (KL to N(0, I) weighted by ``kl_weight``, as in ACT); at predict
 time the latent is the prior's mean, 0.
 
+With ``num_modes`` > 1 (the default 2) the read-out predicts that many chunk hypotheses
+and their probabilities (from the current observation's features), trained winner-takes-all:
+the hypothesis closest to the demonstrated chunk learns it, the probabilities learn which
+one was closest. Predict answers the most likely hypothesis's chunk.
+
 Uncertainty: an ``act`` policy is one deterministic member (``ensemble_size`` is refused for
-it), so its ``std`` is zeros, exactly as a single-member ``mlp``'s: it carries no estimate.
-Use ``gmm`` or an ``mlp`` ensemble where a spread is needed, ``diffusion`` for sample spread.
+it); its ``std`` is the probability-weighted spread of the hypotheses' first actions (zeros
+with one hypothesis, as a single-member ``mlp``'s). Use ``gmm`` or an ``mlp`` ensemble where a
+calibrated spread is needed, ``diffusion`` for sample spread.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
@@ -40,6 +47,10 @@ if TYPE_CHECKING:
 MAX_CHUNK = 100
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 MAX_HISTORY = 32
+MAX_MODES = 8
+SELECTION_FLOOR = 0.1
+"""Validation scores a row by its closest chunk hypothesis of at least this probability (the
+most likely one always is), as ``gmm`` scores its components."""
 
 
 @dataclass(frozen=True)
@@ -78,18 +89,33 @@ class ACTConfig(FamilyConfig):
     InvertedPendulum-v5's narrow LQR feedback training seeds 1 / 2 scored 0.40 / 0.72
     normalised (1500 steps, 20 episodes), Pendulum-v1 0.79; with it 1.00 / 1.00 and 0.96.
     (Weighting the loss towards the first chunk steps instead: 0.74 and 0.77.)"""
+    num_modes: int = bounded(2, 1, MAX_MODES)
+    """Chunk hypotheses: the head predicts num_modes chunks and their probabilities, trained
+    winner-takes-all (the closest chunk learns it, the probabilities learn which was closest)
+    and served as the most likely one, so demonstrations that act two ways in one state keep
+    two chunks instead of their average; 1 is ACT's single chunk (versions stored before this
+    option). Training seed 0, 10 episodes: bimodal Reacher success 0.5 / 0.7 re-planning every
+    step / every 2 (one chunk: 0.4 / 0.5), Pendulum-v1 1.006 normalised (one chunk: 0.959)."""
     execute_steps: int = field(default=1, metadata={"ge": 1})  # at most chunk_size: checked below
-    """Default receding horizon of evaluations: actions of a chunk executed before re-planning."""
+    """Default receding horizon of evaluations: actions of a chunk executed before re-planning.
+    Executing 4 did a little better on one training seed (10 episodes, the same policies):
+    pausing Reacher success 0.4 against 0.2, Pendulum-v1 0.982 normalised against 0.959,
+    InvertedPendulum-v5 1.000 for both; 1 stays the default (a default above a small
+    chunk_size would refuse it)."""
     temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's
-    0.01 averages chunks predicted up to chunk_size steps ago, which lags behind a fast
-    feedback task (Pendulum-v1 0.60 normalised against 1.03 re-planning every step)."""
+    0.01 averages chunks predicted up to chunk_size steps ago: it helps where demonstrations
+    pause (pausing Reacher success 0.7 against 0.2 re-planning every step) but lags behind a
+    fast feedback task (Pendulum-v1 0.57 normalised against 0.96), so it is not the default."""
 
+    TRAINING: ClassVar[dict[str, Any]] = {"early_stopping_patience": 30}
+    """The standard 100 epochs, ended after 30 without a better first action: its kept epochs
+    were 36 of 100 on pausing Reacher, 73-99 on bimodal Reacher and 83 on Pendulum-v1."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"d_model": 16, "feedforward_dim": 32},
         "aggressive": {"d_model": 64, "num_layers": 2, "num_heads": 4, "feedforward_dim": 128},
     }
-    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"direct_head": False}
+    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"direct_head": False, "num_modes": 1}
 
     def __post_init__(self) -> None:
         check_bounds(self)
@@ -117,6 +143,7 @@ class ACTModel(PolicyModel):
         o = ACTConfig.from_stored(spec.options)
         self.chunk_size, self.history, self.cvae = o.chunk_size, o.history, o.cvae
         self.latent_dim, self.kl_weight, self.loss_type = o.latent_dim, o.kl_weight, o.loss
+        self.num_modes = o.num_modes
         self.normalizer = Normalizer.of(spec)
         width, act_dim = self.input_dim, self.normalizer.action_dim
         dropout = train.dropout if train is not None else 0.0
@@ -135,8 +162,9 @@ class ACTModel(PolicyModel):
             )
             self.encoder = nn.TransformerEncoder(layer, o.num_layers, enable_nested_tensor=False)
             self.norm = nn.LayerNorm(o.d_model)
-            self.action_out = nn.Linear(o.d_model, act_dim)
-            self.direct = nn.Linear(dims[-1], o.chunk_size * act_dim) if o.direct_head else None
+            k = o.num_modes
+            self.action_out = nn.Linear(o.d_model, k * act_dim)
+            self.direct = nn.Linear(dims[-1], k * o.chunk_size * act_dim) if o.direct_head else None
             if o.cvae:
                 self.latent_in = nn.Linear(o.latent_dim, o.d_model)
                 self.posterior = nn.Sequential(
@@ -144,9 +172,18 @@ class ACTModel(PolicyModel):
                     nn.ReLU(),
                     nn.Linear(256, 2 * o.latent_dim),
                 )
-
+            self.mode_logits = nn.Linear(dims[-1], k) if k > 1 else None
     def decode(self, window: Tensor, latent: Tensor | None) -> Tensor:
-        """(B, H+1, in) normalised window [+ (B, latent_dim)] -> (B, C, A) standardised chunk."""
+        """(B, H+1, in) normalised window [+ (B, latent_dim)] -> (B, C, A) standardised chunk
+        (the most likely hypothesis's with num_modes > 1)."""
+        chunks, logits = self.hypotheses(window, latent)
+        if logits is None:
+            return chunks[:, 0]
+        return _pick(chunks, logits.argmax(dim=-1))
+
+    def hypotheses(self, window: Tensor, latent: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """(B, H+1, in) normalised window [+ latent] -> (B, K, C, A) standardised chunks and
+        (B, K) log-probabilities (None for one hypothesis)."""
         features = self.observation_in[:-1](window)  # (B, H+1, hidden)
         tokens = self.observation_in[-1](features)  # (B, H+1, d)
         if latent is not None:
@@ -154,15 +191,20 @@ class ACTModel(PolicyModel):
         tokens = tokens + self.positions
         queries = self.queries.expand(window.shape[0], -1, -1)  # (B, C, d)
         out = self.encoder(torch.cat([tokens, queries], dim=1))  # (B, T + C, d)
-        chunk = self.action_out(self.norm(out[:, -self.chunk_size :]))  # (B, C, A)
+        b, k, c = window.shape[0], self.num_modes, self.chunk_size
+        chunks = self.action_out(self.norm(out[:, -c:])).view(b, c, k, -1).transpose(1, 2)  # (B, K, C, A)
         if self.direct is not None:  # from the current observation's features
-            chunk = chunk + self.direct(features[:, -1]).unflatten(-1, (self.chunk_size, -1))
-        return chunk
+            chunks = chunks + self.direct(features[:, -1]).view(b, k, c, -1)
+        if self.mode_logits is None:
+            return chunks, None
+        return chunks, torch.log_softmax(self.mode_logits(features[:, -1]), dim=-1)
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        """MSE (or L1) on the standardised chunk, masked past the episode's end [+ kl_weight * KL].
-        Validation also reports ``"selection"``, the first action's error: the chunk's later
-        steps are predicted open-loop and overfit long before the executed first one does."""
+        """MSE (or L1) on the standardised chunk of the closest hypothesis, masked past the
+        episode's end [+ the probabilities' cross-entropy of that hypothesis, reported as
+        ``"mode_choice"``] [+ kl_weight * KL]. Validation also reports ``"selection"``, the first
+        action's error (``_selection``): the chunk's later steps are predicted open-loop and
+        overfit long before the executed first one does."""
         window, actions, mask = window_batch(batch)  # (B, H+1, in), (B, C, A), (B, C)
         weights = mask[..., None].to(actions.dtype)  # (B, C, 1)
         latent = kl = None
@@ -172,16 +214,39 @@ class ACTModel(PolicyModel):
             noise = torch.randn(mu.shape, generator=batch.generator) if batch.training else 0.0
             latent = mu + torch.exp(0.5 * log_var) * noise
             kl = (-0.5 * (1 + log_var - mu.square() - log_var.exp()).sum(dim=-1)).mean()
-        chunk = self.decode(window, latent)
-        err = (chunk - actions).abs() if self.loss_type == "l1" else (chunk - actions).square()
-        fit = (err * weights).sum() / (weights.sum() * actions.shape[-1]).clamp_min(1.0)
+        chunks, log_p = self.hypotheses(window, latent)  # (B, K, C, A), (B, K) | None
+        diff = chunks - actions[:, None]
+        err = diff.abs() if self.loss_type == "l1" else diff.square()  # (B, K, C, A)
+        per_row = (err * weights[:, None]).sum(dim=(2, 3))  # (B, K)
+        norm = (weights.sum() * actions.shape[-1]).clamp_min(1.0)
+        winner = per_row.argmin(dim=1)  # (B,): the hypothesis that learns the row
+        fit = per_row.gather(1, winner[:, None]).sum() / norm
+        total = fit
         metrics = {"loss": fit.detach()}
-
+        if log_p is not None:  # the probabilities learn which hypothesis was closest
+            choice = -log_p.gather(1, winner[:, None]).mean()
+            total = total + choice
+            metrics["mode_choice"] = choice.detach()
         if not batch.training:  # the kept weights are those that best predict the next action
-            metrics["selection"] = err[:, 0].mean().detach()
+            metrics["selection"] = self._selection(window, actions, chunks, log_p, latent is not None)
         if kl is None:
-            return fit, metrics
-        return fit + self.kl_weight * kl, metrics | {"kl": kl.detach()}
+            return total, metrics
+        return total + self.kl_weight * kl, metrics | {"kl": kl.detach()}
+
+    def _selection(
+        self, window: Tensor, actions: Tensor, chunks: Tensor, log_p: Tensor | None, posterior: bool
+    ) -> Tensor:
+        """Validation first-action error (the loss's kind) as served: with the prior's mean latent (the
+        posterior has seen the demonstrated chunk), and of the closest hypothesis of probability
+        >= SELECTION_FLOOR (a right answer in the demonstrator's other mode is no error)."""
+        if posterior:
+            chunks, log_p = self.hypotheses(window, torch.zeros(window.shape[0], self.latent_dim))
+        diff = chunks[:, :, 0] - actions[:, None, 0]
+        err = (diff.abs() if self.loss_type == "l1" else diff.square()).mean(dim=-1)  # (B, K)
+        if log_p is not None:
+            servable = (log_p >= math.log(SELECTION_FLOOR)) | (log_p == log_p.amax(dim=-1, keepdim=True))
+            err = err.masked_fill(~servable, math.inf)
+        return err.amin(dim=1).mean().detach()
 
     def serve(
         self,
@@ -193,9 +258,22 @@ class ACTModel(PolicyModel):
         image_history: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """Raw (B, obs_dim) [+ goals, (B, H, obs_dim) history] -> ``action_chunks`` (B, C, A),
-        ``actions`` (B, A), the chunk's first, and ``std`` (B, A): zeros, one deterministic
-        member (as for a single ``mlp``)."""
+        ``actions`` (B, A), the chunk's first (the most likely hypothesis's), and ``std`` (B, A):
+        the hypotheses' spread of first actions (zeros with one)."""
         window = self.window_inputs(observations, goals, history, images, image_history)
         latent = torch.zeros(window.shape[0], self.latent_dim) if self.cvae else None
-        chunk = self.normalizer.to_env(self.decode(window, latent))  # (B, C, A)
-        return {"actions": chunk[:, 0], "action_chunks": chunk, "std": torch.zeros_like(chunk[:, 0])}
+        chunks, log_p = self.hypotheses(window, latent)
+        if log_p is None:
+            chunk = self.normalizer.to_env(chunks[:, 0])  # (B, C, A)
+            return {"actions": chunk[:, 0], "action_chunks": chunk, "std": torch.zeros_like(chunk[:, 0])}
+        chunk = self.normalizer.to_env(_pick(chunks, log_p.argmax(dim=-1)))
+        firsts = self.normalizer.to_env(chunks[:, :, 0])  # (B, K, A)
+        p = log_p.exp()[..., None]  # (B, K, 1)
+        mean = (p * firsts).sum(dim=1)
+        std = (p * (firsts - mean[:, None]).square()).sum(dim=1).sqrt()  # (B, A) spread of the hypotheses
+        return {"actions": chunk[:, 0], "action_chunks": chunk, "std": std}
+
+
+def _pick(chunks: Tensor, index: Tensor) -> Tensor:
+    """(B, K, C, A) hypotheses, (B,) ids -> (B, C, A) (gather: ONNX-traceable)."""
+    return chunks.gather(1, index[:, None, None, None].expand(-1, 1, *chunks.shape[2:]))[:, 0]

@@ -100,6 +100,39 @@ class TestACT:
         assert out["action_chunks"].shape == (3, 4, ACT)
         assert torch.equal(out["actions"], out["action_chunks"][:, 0])
 
+    def test_hypotheses_keep_two_ways_of_acting_apart(self):
+        """One state, chunks of +1 or -1: two hypotheses answer one mode, never their average
+        0 (what one chunk learns), and their spread is the uncertainty."""
+        gen = torch.Generator().manual_seed(0)
+        model = ACTModel(spec("act", {"chunk_size": 3, "d_model": 16, "num_modes": 2}), generator=gen)
+        obs = torch.randn(1, OBS, generator=gen).expand(B, OBS)
+        sign = torch.where(torch.arange(B) % 2 == 0, -1.0, 1.0)[:, None, None]
+        chunks = sign * torch.ones(B, 3, ACT)
+        fit(
+            model,
+            Batch(
+                model.normalizer.inputs(obs)[None], chunks[None], torch.ones(1, B, 3, dtype=torch.bool), gen
+            ),
+            steps=300,
+        )
+        model.eval()
+        with torch.no_grad():
+            out = model.serve(obs[:2])
+            _, metrics = model.loss(Batch(model.normalizer.inputs(obs)[None], chunks[None], training=False))
+        assert torch.all(out["action_chunks"].abs() > 0.8)  # a mode, never their average 0
+        assert torch.all(out["std"] > 0.8)  # the hypotheses at -1 and +1
+        assert metrics["selection"] < 0.05  # both modes are servable: neither is an error
+        single = ACTModel(spec("act", {"chunk_size": 3, "d_model": 16, "num_modes": 1}), generator=gen)
+        fit(
+            single,
+            Batch(
+                single.normalizer.inputs(obs)[None], chunks[None], torch.ones(1, B, 3, dtype=torch.bool), gen
+            ),
+            steps=300,
+        )
+        with torch.no_grad():
+            assert torch.all(single.serve(obs[:2])["action_chunks"].abs() < 0.2)  # one chunk averages
+
     def test_versions_stored_before_the_direct_head_load_without_it(self):
         from learning.serving.policy import Policy
 
@@ -137,7 +170,6 @@ class TestDiffusion:
         assert torch.equal(a["action_chunks"], b["action_chunks"])
         assert not torch.equal(a["action_chunks"], c["action_chunks"])
         assert torch.all(a["std"] > 0)
-
 
     def test_validation_selects_on_the_closest_of_its_samples(self):
         """Half the demonstrations go one way, half the other, from the same windows: a model
