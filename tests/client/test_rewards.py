@@ -105,3 +105,13 @@ class TestCli:
         assert bad.returncode == 1 and "observations[0]: expected 5 numbers, got 2" in bad.stderr
         unreadable = self.cli(server, "score", "irl", "--observations", str(tmp_path / "none.npy"))
         assert unreadable.returncode == 2 and "cannot read" in unreadable.stderr
+
+
+def test_rl_request_names_the_reward(server, reward):
+    """The broker is away in this server: a well-formed rl job is refused with 503 only after
+    its checks, so a bad one still gets its 4xx."""
+    with server.client() as client:
+        with pytest.raises(InvalidInput, match="no learned reward"):
+            client.jobs.train(None, "again", algorithm="rl", env_id="Pendulum-v1", reward=("arm", 1))
+        with pytest.raises(InvalidInput, match="needs dataset_id"):
+            client.jobs.train(None, "again")
