@@ -11,6 +11,7 @@ demonstrations into the actor's mean before any interaction.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
@@ -97,9 +98,13 @@ def warm_start_config(config: TrainConfig) -> TrainConfig:
 
 
 def train_adversarial(
-    kind: RewardKind, inputs: RunInputs, hooks: JobHooks | None = None
+    kind: RewardKind,
+    inputs: RunInputs,
+    hooks: JobHooks | None = None,
+    on_round: Callable[[AdversarialLoop], None] | None = None,
 ) -> TrainResult:
-    """AIRL or GAIL on ``inputs.demos`` in ``inputs.env_id``; resumes from ``hooks``' checkpoint."""
+    """AIRL or GAIL on ``inputs.demos`` in ``inputs.env_id``; resumes from ``hooks``' checkpoint.
+    ``on_round`` sees the loop after every round (the benchmark evaluates the live actor)."""
     demos, env_id, options, config = inputs.demos, inputs.env_id, inputs.options, inputs.config
     assert demos is not None and env_id is not None  # the route checked
     action = check_demonstrations(demos, env_id)
@@ -122,7 +127,14 @@ def train_adversarial(
         warm = train_bc(warm_start_config(config), demos)
         loop.sac.warm_start(warm.policy)
         notes.append(f"{kind}: actor warm-started by BC ({warm.steps} steps)")
-    loop.run(None if hooks is None else RoundReporter(hooks, settings.env_steps, key))
+    reporter = None if hooks is None else RoundReporter(hooks, settings.env_steps, key)
+
+    def each_round(run: AdversarialLoop) -> None:
+        for callback in (reporter, on_round):
+            if callback is not None:
+                callback(run)
+
+    loop.run(each_round)
     last = loop.state.history[-1] if loop.state.history else {}
     notes.append(
         f"{kind}: {loop.state.env_steps} env steps, {loop.state.episodes} episodes; last round: "
