@@ -187,3 +187,17 @@ class TestScore:
 def test_numbers_beyond_float32_are_refused_by_row(client, with_reward):
     r = client.post("/v1/rewards", json={"policy": "irl", "observations": [[0.0] * 4, [1e300, 0, 0, 0]]})
     assert_problem(r, 422, "observations[1]", "beyond float32")
+
+
+def test_fsck_counts_reward_files_as_referenced_and_names_a_missing_one(client, with_reward):
+    from app.services.fsck import fsck
+
+    store = client.app.state.store
+    with client.app.state.sessionmaker() as session:
+        clean = fsck(session, store, min_age_s=0)
+        # the two versions share their (same-seed) policy files: 2 of them, and the reward's 2
+        assert clean.clean and clean.orphans == [] and clean.checked == 4
+        row = session.query(PolicyVersion).filter_by(policy_name="irl").one()
+        store.delete(row.reward_config_sha256)
+        report = fsck(session, store, min_age_s=0)
+    assert report.missing == [f"{row.reward_config_sha256}  policy irl v1 (reward_config)"]
