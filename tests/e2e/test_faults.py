@@ -188,6 +188,96 @@ class TestTwoWorkers:
         assert versions_of(cluster, "handed-over") == [job_id]
 
 
+# --- an airl job: actor, critic, discriminator, optimisers, replay buffer, RNGs resumed ----
+
+AIRL_CONFIG = {"hidden_dims": [32, 32]}
+AIRL_OPTIONS = {"env_steps": 2500, "round_steps": 500, "random_steps": 500, "disc_updates": 10,
+                "rl_batch_size": 64}
+"""Five rounds of 500 env steps on Pendulum-v1 (a few seconds of SAC); a round takes longer
+than the services' 0.5 s checkpoint period, so each one with SAC updates checkpoints."""
+KILL_AFTER = 1000
+"""The kill lands once the job is this far with a checkpoint: 1500 steps before its end."""
+
+
+@pytest.fixture(scope="module")
+def pendulum_demos(embedded_service) -> str:
+    """Two Pendulum-v1 demonstrations of the built-in expert, collected through the API."""
+    return collect(embedded_service, "Pendulum-v1", episodes=2, seed=50).id
+
+
+def submit_airl(service: Service, dataset_id: str, policy: str) -> str:
+    with service.client() as client:
+        return client.jobs.train(dataset_id, policy, algorithm="airl", env_id="Pendulum-v1",
+                                 config=AIRL_CONFIG, options=AIRL_OPTIONS).id
+
+
+def checkpointed_mid_run(service: Service, job_id: str) -> Job | None:
+    """The job's row once it is running at ``KILL_AFTER`` env steps or later with a
+    checkpoint written; fails fast if the job already ended."""
+    with service.client() as client:
+        job = client.jobs.get(job_id)
+    if job.done:
+        raise AssertionError(f"job ended before env step {KILL_AFTER}: {job.status} {job.error}")
+    if job.status != "running" or job.metrics.get("env_steps", 0) < KILL_AFTER:
+        return None
+    row = job_rows(service)[job_id]
+    return row if row.checkpoint_sha256 else None
+
+
+def assert_resumed_airl(service: Service, job_id: str, policy: str) -> None:
+    """Succeeded in a second attempt from a mid-run checkpoint, every round reported once,
+    and the version has its reward and predicts."""
+    final = service.wait_job(job_id, timeout=180)
+    assert final.status == "succeeded", (final, service.logs())
+    assert final.attempts == 2
+    total, every = AIRL_OPTIONS["env_steps"], AIRL_OPTIONS["round_steps"]
+    (resumed_at,) = final.metrics["resumed_at_env_step"]
+    assert 0 < resumed_at < total and resumed_at % every == 0, final.metrics["irl"]
+    rounds = final.metrics["irl"]
+    steps = [row["env_steps"] for row in rounds]
+    assert steps == list(range(every, total + 1, every)), steps  # each round once, in order
+    assert all(0 <= row["disc_accuracy"] <= 1 for row in rounds), rounds
+    assert final.metrics["env_steps"] == total and final.progress == 1.0
+    assert versions_of(service, policy) == [job_id]
+    with service.http() as http:
+        r = http.get(f"/v1/policies/{policy}/versions/1/reward")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/octet-stream" and len(r.content) > 1000
+    obs = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
+    with service.client() as client:
+        actions = client.policies.predict(policy, obs).actions
+    assert actions.shape == (4, 1) and np.all(np.abs(actions) <= 2.0)
+    print(f"\nairl resumed at env step {resumed_at} of {total}; rounds {steps}")
+
+
+class TestAirlResume:
+    """On the embedded service (3 s stale-job limit): the cluster's shipped 30 s would add
+    half a minute a test, and the BC test there already hands checkpoints across machines."""
+
+    def test_airl_worker_sigkilled_the_other_finishes(self, embedded_service, pendulum_demos):
+        service = embedded_service
+        service.start_worker()  # a second worker, idle beside the one that takes the job
+        job_id = submit_airl(service, pendulum_demos, "airl-handed-over")
+        wait_for(lambda: checkpointed_mid_run(service, job_id), timeout=120,
+                 what=f"airl at env step {KILL_AFTER} with a checkpoint")
+        victim = worker_of(job_rows(service)[job_id])
+        (proc,) = [w for w in service.workers if w.pid == victim]
+        service.kill_worker(proc)
+        assert_resumed_airl(service, job_id, "airl-handed-over")
+        assert worker_of(job_rows(service)[job_id]) != victim
+        service.workers.sort(key=lambda w: w.poll() is None)  # the survivor last, as tests expect
+
+    def test_airl_whole_worker_killed_and_restarted(self, embedded_service, pendulum_demos):
+        service = embedded_service
+        job_id = submit_airl(service, pendulum_demos, "airl-phoenix")
+        wait_for(lambda: checkpointed_mid_run(service, job_id), timeout=120,
+                 what=f"airl at env step {KILL_AFTER} with a checkpoint")
+        (live,) = [w for w in service.workers if w.poll() is None]
+        service.kill_worker(live)
+        service.start_worker()  # at once: its reaper re-sends the silent job
+        assert_resumed_airl(service, job_id, "airl-phoenix")
+
+
 # --- the embedded broker ------------------------------------------------------------------
 
 
