@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, PlainValidator, create_model
 from pydantic_core import PydanticCustomError
 
 from learning.models.registry import FAMILIES, Family
+from learning.spec import DEFAULT_POLICY_TYPE
 from learning.train.config import PRESETS, TrainConfig
 
 PRESET_NAMES = tuple(PRESETS)
@@ -89,6 +90,7 @@ def _field_info(f: DataclassField, doc: str | None, **changes: Any) -> Any:
     extra = {"uniqueItems": True} if meta.get("unique") else None
     kwargs.update(changes)
     default = kwargs.pop("default", _default(f))
+    doc = kwargs.pop("description", doc)
     return Field(default, description=doc, json_schema_extra=extra, **kwargs)
 
 
@@ -144,10 +146,13 @@ def _common_presets() -> dict[str, dict[str, Any]]:
 
 def _family_common(name: str, family: Family) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
     """How the family narrows the common options (``Family.check_common``, its ``TRAINING``)."""
-    changes: dict[str, dict[str, Any]] = {
-        "policy_type": {"annotation": Literal[name], "default": name} if name == "mlp"
-        else {"annotation": Literal[name], "default": ...},
-    }
+    others = ", ".join(n for n in FAMILIES if n != name)
+    changes: dict[str, dict[str, Any]] = {"policy_type": {
+        "annotation": Literal[name],
+        "default": name if name == DEFAULT_POLICY_TYPE else ...,
+        "description": f"The policy family: {name} for these options (others: {others})."
+        + (" The default." if name == DEFAULT_POLICY_TYPE else ""),
+    }}
     notes: dict[str, str] = {}
     if not family.ensembles:
         changes["ensemble_size"] = {"le": 1}
@@ -220,6 +225,19 @@ def documented_object(schema: Any) -> Any:
     """A JSON object field parsed as a plain dict (the learning core validates it: one set of
     checks) and documented as ``schema`` in /openapi.json."""
     return Annotated[dict[str, Any], PlainValidator(_object, json_schema_input_type=schema)]
+
+
+def _without_discriminator(schema: dict[str, Any]) -> None:
+    # ReDoc 2.5 shows a property's oneOf as "any" when it has a discriminator (checked in
+    # Chromium); each variant's const policy_type tells them apart all the same.
+    schema.pop("discriminator", None)
+
+
+def config_field() -> Any:
+    """The ``config`` field: {} by default, documented as one model per ``policy_type``."""
+    return Field(
+        default_factory=dict, description=CONFIG_DESCRIPTION, json_schema_extra=_without_discriminator
+    )
 
 
 CONFIG_DESCRIPTION = (

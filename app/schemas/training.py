@@ -8,8 +8,8 @@ from typing import Literal
 from pydantic import BaseModel, Field
 
 from app.schemas.configs import (
-    CONFIG_DESCRIPTION,
     TrainConfigSchema,
+    config_field,
     documented_object,
     options_field,
     options_models,
@@ -44,7 +44,5 @@ class TrainingJobCreate(BaseModel):
     reward: RewardRef | None = Field(
         None, description="rl: the stored learned reward to train on (a version of an airl or gail job)."
     )
-    config: documented_object(TrainConfigSchema) = Field(  # type: ignore[valid-type]
-        default_factory=dict, description=CONFIG_DESCRIPTION
-    )
+    config: documented_object(TrainConfigSchema) = config_field()  # type: ignore[valid-type]
     options: documented_object(options_schema(OPTIONS)) = options_field(OPTIONS)  # type: ignore[valid-type]

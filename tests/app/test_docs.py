@@ -70,8 +70,8 @@ class TestOpenAPI:
     def test_training_config_is_typed_per_family_with_examples(self, client):
         schema = client.get("/openapi.json").json()
         config = schema["components"]["schemas"]["TrainingJobCreate"]["properties"]["config"]
-        assert config["discriminator"]["propertyName"] == "policy_type"
-        assert set(config["discriminator"]["mapping"]) == set(FAMILIES)
+        variants = [schema["components"]["schemas"][v["$ref"].rsplit("/", 1)[1]] for v in config["oneOf"]]
+        assert [v["properties"]["policy_type"]["const"] for v in variants] == list(FAMILIES)
         gmm = schema["components"]["schemas"]["GmmTrainConfig"]["properties"]["num_modes"]
         assert gmm["minimum"] == 1 and gmm["default"] == 3 and "Mixture components" in gmm["description"]
         body = schema["paths"]["/v1/training-jobs"]["post"]["requestBody"]["content"]["application/json"]

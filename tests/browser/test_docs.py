@@ -48,6 +48,35 @@ class TestSwaggerUI:
         assert all("404" in e for e in page_errors), page_errors  # the browser logs the 404 itself
 
 
+    def test_training_body_starts_from_a_family_example(self, page, live_service, page_errors, screenshot):
+        """The typed config: Try it out offers one example per policy family; the schema lists options."""
+        page.goto(f"{live_service.url}/docs")
+        train = page.locator(".opblock-post", has=page.locator("[data-path='/v1/training-jobs']"))
+        train.locator(".opblock-summary").click()
+        body = train.locator(".opblock-body")
+        text = body.locator(".body-param__text")
+        expect(text).to_have_value(re.compile(r'"policy_type": "mlp"'))
+        chooser = body.locator(".examples-select select").first
+        labels = chooser.locator("option").all_inner_texts()
+        assert any("policy_type diffusion" in label for label in labels), labels
+        chooser.select_option(label=next(label for label in labels if "policy_type gmm" in label))
+        expect(text).to_have_value(re.compile(r'"num_modes": 3'))
+        chooser.scroll_into_view_if_needed()
+        screenshot("gmm-example", full_page=False)
+        body.get_by_role("tab", name="Schema").first.click()
+        model = body.locator(".model-box").first
+        expect(model).to_contain_text("TrainingJobCreate")
+        title = page.locator(".json-schema-2020-12__title", has_text=re.compile(r"^config$"))
+        config = model.locator("li.json-schema-2020-12-property", has=title).first
+        config.locator(".json-schema-2020-12-expand-deep-button").first.click()
+        expect(config).to_contain_text("policy_type gmm")  # one schema per family: the oneOf
+        expect(config).to_contain_text("num_modes")
+        expect(config).to_contain_text("Mixture components")  # the field's docstring
+        config.scroll_into_view_if_needed()
+        screenshot("schema", full_page=False)
+        assert page_errors == []
+
+
 class TestRedoc:
     def test_renders_offline_and_opens_predict(self, page, live_service, page_errors, screenshot):
         page.goto(f"{live_service.url}/redoc")
@@ -61,4 +90,18 @@ class TestRedoc:
         expect(section).to_contain_text("cartpole")  # the request sample
         section.scroll_into_view_if_needed()
         screenshot("predict", full_page=False)
+        assert page_errors == []
+
+    def test_training_config_per_family(self, page, live_service, page_errors, screenshot):
+        """config is one of a schema per policy family; choosing one lists its options, described."""
+        page.goto(f"{live_service.url}/redoc")
+        section = page.locator("[data-section-id='operation/create_training_job_v1_training_jobs_post']")
+        section.scroll_into_view_if_needed()
+        expect(section).to_contain_text("policy_type gmm (object)")
+        section.get_by_role("button", name="expand config").click()  # "One of" and a button per family
+        section.get_by_role("button", name="policy_type gmm").first.click()
+        expect(section).to_contain_text("num_modes")
+        expect(section).to_contain_text("Mixture components")
+        section.get_by_text("num_modes", exact=True).first.scroll_into_view_if_needed()
+        screenshot("gmm", full_page=False)
         assert page_errors == []
