@@ -12,7 +12,7 @@ from sqlalchemy import Connection, Select, bindparam, func, select
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
-from app.db.models import AliasChange, Dataset, Evaluation, Policy, PolicyAlias, PolicyVersion, utcnow
+from app.db.models import AliasChange, Dataset, Evaluation, Job, Policy, PolicyAlias, PolicyVersion, utcnow
 from app.db.registry import add_policy_version
 from app.errors import NotFound, ServiceError
 from app.schemas.job_params import EvaluateJobParams, TrainJobParams
@@ -79,8 +79,15 @@ def version_by_id(session: Session, version_id: int) -> PolicyVersion:
 
 
 def training_dataset(session: Session, version: PolicyVersion) -> Dataset | None:
-    """The dataset the version was trained on, if it still exists."""
-    return session.get(Dataset, version.dataset_id) if version.dataset_id else None
+    """The dataset the version was trained on, if it still exists; for a version trained on a
+    stored learned reward (``rl``), the dataset that reward was learnt from (the expert return
+    its evaluations are normalised by)."""
+    if version.dataset_id:
+        return session.get(Dataset, version.dataset_id)
+    job = session.get(Job, version.job_id) if version.job_id else None
+    source = (job.params or {}).get("reward_version_id") if job else None
+    learnt = session.get(PolicyVersion, source) if isinstance(source, int) else None
+    return session.get(Dataset, learnt.dataset_id) if learnt is not None and learnt.dataset_id else None
 
 
 def load_policy(store: ArtifactStore, version: PolicyVersion) -> LoadedPolicy:

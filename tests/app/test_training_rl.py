@@ -83,3 +83,28 @@ class TestRejected:
         r = client.post("/v1/training-jobs", json={"dataset_id": "d", "policy_name": "p",
                                                    "reward": {"policy": "pend"}})
         assert assert_problem(r, 422, "takes no reward")["errors"][0]["loc"] == ["body", "reward"]
+
+
+def test_an_rl_version_is_normalised_by_the_dataset_its_reward_was_learnt_from(client):
+    """Evaluations of an rl version (no dataset of its own) take the expert return of the
+    demonstrations behind its reward."""
+    from app.db.models import Dataset, PolicyVersion
+    from app.db.session import Transaction
+    from app.services.policies import training_dataset
+    from tests.app.test_training import make_dataset
+
+    made = make_dataset(client, "demos", kind="continuous", obs_dim=3, act_dim=1)
+    add_trained(client.app, "pend", pendulum_reward())
+    with Transaction(client.app.state.sessionmaker) as session:
+        learnt = session.query(PolicyVersion).filter_by(policy_name="pend").one()
+        learnt.dataset_id = made["id"]  # as an airl job on that dataset stores it
+    queued = rl(client).json()
+    rl_version = add_trained(client.app, "retrained", None)
+    with Transaction(client.app.state.sessionmaker) as session:
+        version = session.get(PolicyVersion, rl_version.id)
+        version.job_id = queued["id"]
+        session.flush()
+        dataset = training_dataset(session, version)
+        assert isinstance(dataset, Dataset) and dataset.id == made["id"]
+        version.job_id = None  # no job to follow: no dataset, as before
+        assert training_dataset(session, version) is None

@@ -54,3 +54,8 @@ def test_airl_reward_is_served_and_rl_trains_on_it(embedded_service):
         assert (retrained.observation_dim, retrained.action["dim"]) == (3, 1)
         actions = client.policies.predict("pend-rl", obs).actions  # an ordinary version: served
         assert actions.shape == (8, 1) and np.all(np.abs(actions) <= 2.0)
+        evaluated = service.wait_job(client.evaluations.create("pend-rl", episodes=2).id)
+        assert evaluated.status == "succeeded", evaluated.error
+        # normalised by the demonstrations its reward was learnt from (it has no dataset of its own)
+        assert evaluated.result["expert_return"] == pytest.approx(dataset.episode_return["mean"])
+        assert evaluated.result["normalized_score"] is not None
