@@ -4,6 +4,7 @@ live service, fuzzed from it by schemathesis, never answers 5xx nor outside the 
 from __future__ import annotations
 
 import re
+from collections import Counter
 from collections.abc import Iterator
 
 import httpx
@@ -128,3 +129,27 @@ def test_fuzzed_requests_get_documented_answers(live_url, subnormals_kept):
         except Exception as exc:  # collect them all: one report for the whole API
             failures.append(f"{operation.label}: {exc}")
     assert not failures, "\n\n".join(failures)
+
+
+def test_fuzzed_training_configs_meet_the_learning_cores_checks(live_url, subnormals_kept):
+    """Configs generated from the typed schema, sent for the real dataset (so they get past the
+    404): each is queued or refused with a 422 naming a body field, never a 5xx."""
+    dataset = httpx.get(f"{live_url}/v1/datasets").json()["data"][0]["id"]
+    operation = schemathesis.openapi.from_url(f"{live_url}/openapi.json")["/v1/training-jobs"]["POST"]
+    statuses: Counter[int] = Counter()
+
+    @given(case=operation.as_strategy())
+    @settings(max_examples=3 * EXAMPLES, deadline=None, phases=[Phase.explicit, Phase.generate],
+              suppress_health_check=list(HealthCheck), database=None)
+    def fuzz(case) -> None:  # type: ignore[no-untyped-def]
+        config = case.body.get("config", {}) if isinstance(case.body, dict) else {}
+        case.body = {"dataset_id": dataset, "policy_name": "fuzz", "config": config}
+        response = case.call(timeout=30)
+        statuses[response.status_code] += 1
+        assert response.status_code in (202, 422), response.text
+        if response.status_code == 422:
+            loc = response.json()["errors"][0]["loc"]
+            assert loc[:2] == ["body", "config"], response.text
+
+    fuzz()
+    assert statuses[202] > 0 and sum(statuses.values()) >= EXAMPLES, statuses
