@@ -40,8 +40,9 @@ def summary(job: Job) -> str:
         kept = metrics.get("best_epoch")
         parts = [
             f"{result.get('policy')}@{result['version']}",
-            None if kept is None else f"kept epoch {kept}" + (f" of {epochs}" if epochs else ""),
+            None if not kept else f"kept epoch {kept}" + (f" of {epochs}" if epochs else ""),  # IRL: 0
             None if metrics.get("best_val_loss") is None else f"best val loss {metrics['best_val_loss']:.4g}",
+            None if not isinstance(metrics.get("env_steps"), int) else f"{metrics['env_steps']:,} env steps",
             took,
         ]
         return ", ".join(p for p in parts if p)
@@ -112,4 +113,14 @@ def _draw(bar: ProgressBar, job: Job) -> None:
     losses = metrics.get("val_loss") or []
     if losses and losses[-1] is not None:
         extra["val_loss"] = f"{losses[-1]:.4g}"
+    extra.update(irl_progress(metrics))
     bar.set(round(job.progress * 100), status=job.status, **extra)
+
+
+def irl_progress(metrics: dict[str, Any]) -> dict[str, str]:
+    """An IRL job's (airl, gail, rl) last round: env steps, discriminator accuracy, returns."""
+    rows = metrics.get("irl")
+    last = rows[-1] if isinstance(rows, list) and rows and isinstance(rows[-1], dict) else {}
+    shown = {"env_steps": last.get("env_steps"), "disc_acc": last.get("disc_accuracy"),
+             "learned_return": last.get("learned_return"), "true_return": last.get("true_return")}
+    return {k: f"{v:.4g}" if isinstance(v, float) else str(v) for k, v in shown.items() if v is not None}

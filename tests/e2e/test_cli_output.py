@@ -68,6 +68,17 @@ class TestSummaries:
         assert summary(done) == "cartpole@3, kept epoch 41 of 50, best val loss 0.01235, 12.3 s"
         assert describe(done) == "cartpole@3"
 
+    def test_irl_train_counts_env_steps_and_its_bar_shows_the_last_round(self):
+        from app.cli.summaries import irl_progress
+
+        row = {"env_steps": 30000, "disc_accuracy": 0.61234, "learned_return": -3.5, "true_return": None}
+        done = job("train", result={"policy": "pend", "version": 2},
+                   metrics={"best_epoch": 0, "best_val_loss": None, "env_steps": 30000, "irl": [row]})
+        assert summary(done) == "pend@2, 30,000 env steps, 12.3 s"
+        shown = {"env_steps": "30000", "disc_acc": "0.6123", "learned_return": "-3.5"}
+        assert irl_progress(done.metrics) == shown
+        assert irl_progress({"irl": "not rows"}) == {}
+
     def test_evaluate(self):
         result = {
             "policy": "cartpole",
