@@ -129,7 +129,10 @@ class AdversarialLoop:
         self.generator = torch.Generator().manual_seed(settings.seed)
         self.rng = np.random.default_rng([settings.seed, 1])
         self.sac = Sac(obs_dim, self.action, settings.sac, generator=self.generator)
-        self.buffer = ReplayBuffer(settings.env_steps + settings.env_steps // 2 + 1, obs_dim, self.action.dim)
+        # room for an absorbing row after every step: the buffer never wraps
+        self.buffer = ReplayBuffer(2 * settings.env_steps + 1, obs_dim, self.action.dim)
+        self.scored = 0
+        """Buffer rows [0, scored) hold the current reward (``refresh_rewards``)."""
         self.state = LoopState()
         self.demos: Demonstrated | None = None
         self.net: RewardNet | None = None
@@ -165,22 +168,40 @@ class AdversarialLoop:
 
     # --- rewards -----------------------------------------------------------------------
 
+    def refresh_rewards(self, *, all_rows: bool = False) -> None:
+        """Score the buffer's rows the current reward has not scored yet, or all of them (after
+        the discriminator or the input statistics changed). The reward only changes at a
+        round's end, so scoring each row once per round is the same as scoring every sampled
+        batch, at a small part of the cost; normalisation divides by the spread of all rows."""
+        if self.source == "env":
+            return
+        start, stop = (0 if all_rows else self.scored), self.buffer.size
+        rewards = self.buffer.arrays["rewards"]
+        for low in range(start, stop, 4096):
+            rewards[low : min(low + 4096, stop)] = self._score_rows(low, min(low + 4096, stop))
+        self.scored = stop
+        if all_rows and self.source == "discriminator" and self.settings.reward_normalization and stop > 1:
+            self.state.reward_std = max(float(rewards[:stop].std()), 1e-6)
+
+    def _score_rows(self, start: int, stop: int) -> np.ndarray:
+        """The current reward of buffer rows [start, stop), before normalisation."""
+        assert self.net is not None
+        rows = {k: torch.from_numpy(v[start:stop]) for k, v in self.buffer.arrays.items()}
+        with torch.no_grad():
+            state = self.net.state(rows["observations"], rows["absorbing"])
+            actions = self.sac.to_env_tensor(rows["actions"])
+            if self.source == "learned":
+                return (self.net.reward(state, actions) / self.scale).numpy()
+            next_state = self.net.state(rows["next_observations"], rows["next_absorbing"])
+            return self.net.logits(state, actions, next_state).numpy()
+
     def rewards(self, batch: dict[str, Tensor]) -> Tensor:
         """The reward SAC learns from for a replay batch, (N,)."""
         if self.source == "env":
             return batch["env_rewards"]
-        assert self.net is not None
-        with torch.no_grad():
-            state = self.net.state(batch["observations"], batch["absorbing"])
-            actions = self.sac.to_env_tensor(batch["actions"])
-            if self.source == "learned":
-                return self.net.reward(state, actions) / self.scale
-            next_state = self.net.state(batch["next_observations"], batch["next_absorbing"])
-            r = self.net.logits(state, actions, next_state)
-        if self.settings.reward_normalization:
-            self.state.reward_std = 0.99 * self.state.reward_std + 0.01 * float(r.std().clamp_min(1e-6))
-            r = r / self.state.reward_std
-        return r
+        if self.source == "discriminator" and self.settings.reward_normalization:
+            return batch["rewards"] / self.state.reward_std
+        return batch["rewards"]
 
     def learned_sum(self, observations: np.ndarray, actions: np.ndarray) -> float:
         """The learnt reward g summed over one episode's rows (actions in [-1, 1])."""
@@ -274,7 +295,9 @@ class AdversarialLoop:
             if st.env_steps == s.random_steps and self.source == "discriminator":
                 explored = self.buffer.arrays["observations"][: self.buffer.size]
                 self._set_statistics(np.concatenate([self._demo_observations, explored]))
+                self.refresh_rewards(all_rows=True)
             if st.env_steps >= s.random_steps:
+                self.refresh_rewards()
                 for _ in range(s.updates_per_step):
                     batch = self.buffer.sample(self.rng, s.sac.batch_size)
                     figures = self.sac.update(
@@ -284,6 +307,8 @@ class AdversarialLoop:
             if st.env_steps % s.round_steps == 0 or st.env_steps == s.env_steps:
                 learning = self.source == "discriminator" and st.env_steps >= s.random_steps
                 disc = self.train_discriminator() if learning else {}
+                if learning:
+                    self.refresh_rewards(all_rows=True)
                 self._end_round({**figures, **disc})
                 if on_round is not None:
                     on_round(self)
@@ -346,6 +371,7 @@ class AdversarialLoop:
         self.generator.set_state(tensors["rng.torch"])
         self.rng.bit_generator.state = json.loads(meta["rng"])
         self.state = LoopState(**json.loads(meta["state"]))
+        self.scored = 0  # scored again by the restored reward
         if self.source == "discriminator":
             assert self.net is not None and self.disc_opt is not None
             self.net.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("disc.")})

@@ -257,7 +257,8 @@ class Sac(nn.Module):
 
 
 class ReplayBuffer:
-    """Transitions in preallocated numpy arrays (actions in [-1, 1]), sampled uniformly."""
+    """Transitions in preallocated numpy arrays (actions in [-1, 1]; ``rewards``: the learnt
+    reward's, kept up to date by the loop), sampled uniformly."""
 
     def __init__(self, capacity: int, observation_dim: int, act_dim: int) -> None:
         self.capacity, self.size, self.position = capacity, 0, 0
@@ -266,6 +267,7 @@ class ReplayBuffer:
             "actions": np.zeros((capacity, act_dim), np.float32),
             "next_observations": np.zeros((capacity, observation_dim), np.float32),
             "env_rewards": np.zeros(capacity, np.float32),
+            "rewards": np.zeros(capacity, np.float32),
             "done": np.zeros(capacity, np.bool_),
             "absorbing": np.zeros(capacity, np.bool_),
             "next_absorbing": np.zeros(capacity, np.bool_),
