@@ -11,7 +11,7 @@ from safetensors import safe_open
 from bcserve_client import InvalidInput, NotFound, RewardScores
 from learning.data.demonstrations import ActionSpec
 from learning.irl.reward import LearnedReward, RewardSpec
-from tests.client.conftest import READ, register
+from tests.client.conftest import ADMIN, READ, register
 
 ARM = ActionSpec("continuous", 2, None, [-1.0, -1.0], [1.0, 1.0])
 OBS = np.random.default_rng(4).normal(size=(5, 5)).astype(np.float32)
@@ -105,6 +105,15 @@ class TestCli:
         assert bad.returncode == 1 and "observations[0]: expected 5 numbers, got 2" in bad.stderr
         unreadable = self.cli(server, "score", "irl", "--observations", str(tmp_path / "none.npy"))
         assert unreadable.returncode == 2 and "cannot read" in unreadable.stderr
+
+    def test_train_rl_sends_the_reward_reference(self, server, reward):
+        from tests.e2e.test_cli import run_cli
+
+        train = ("train", "--policy", "again", "--algorithm", "rl", "--env-id", "Pendulum-v1")
+        refused = run_cli(*train, "--reward", "arm@1", BCSERVE_URL=server.url, BCSERVE_API_KEY=ADMIN)
+        assert refused.returncode == 1 and "policy 'arm' version 1 has no learned reward" in refused.stderr
+        missing = run_cli(*train, BCSERVE_URL=server.url, BCSERVE_API_KEY=ADMIN)
+        assert missing.returncode == 1 and "needs reward" in missing.stderr
 
 
 def test_rl_request_names_the_reward(server, reward):
