@@ -37,6 +37,7 @@ from app.cli.tables import (
     when,
     when_iso,
 )
+from bcserve_client import requests
 
 # --- jobs ---------------------------------------------------------------------------------
 
@@ -55,14 +56,33 @@ def collect(
         started(client, client.datasets.collect(env, episodes, name=name, seed=seed), wait, as_json)
 
 
+def _keys(names: tuple[str, ...]) -> str:
+    return ", ".join(names) or "none"
+
+
+CONFIG_HELP = (
+    "JSON object of config overrides (every key optional; see /docs). Common keys: "
+    + _keys(requests.COMMON_OPTIONS)
+    + ". policy_type "
+    + " | ".join(requests.POLICY_TYPES)
+    + " adds its own: "
+    + "; ".join(f"{family}: {_keys(keys)}" for family, keys in requests.FAMILY_OPTIONS.items() if keys)
+    + "."
+)
+"""``--config`` help, from the client's request types (generated from /openapi.json)."""
+OPTIONS_HELP = "JSON object of algorithm options: " + "; ".join(
+    f"{algorithm}: {_keys(keys)}" for algorithm, keys in requests.ALGORITHM_OPTIONS.items()
+) + "."
+
+
 def train(
     dataset_id: Annotated[str | None, typer.Argument(help="the demonstrations (rl takes none)")] = None,
     policy: Annotated[str, typer.Option()] = ...,  # type: ignore[assignment]
-    algorithm: Annotated[str, typer.Option()] = "bc",
-    preset: Annotated[str | None, typer.Option()] = None,
+    algorithm: Annotated[str, typer.Option(help=" | ".join(requests.ALGORITHMS))] = "bc",
+    preset: Annotated[str | None, typer.Option(help=" | ".join(requests.PRESETS))] = None,
     env_id: Annotated[str | None, typer.Option()] = None,
-    config: Annotated[str, typer.Option(help="JSON object of config overrides")] = "{}",
-    options: Annotated[str | None, typer.Option(help="JSON object of algorithm options")] = None,
+    config: Annotated[str, typer.Option(help=CONFIG_HELP)] = "{}",
+    options: Annotated[str | None, typer.Option(help=OPTIONS_HELP)] = None,
     reward: Annotated[
         str | None, typer.Option(help="rl: NAME or NAME@VERSION, whose learned reward to train on")
     ] = None,

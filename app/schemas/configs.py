@@ -200,6 +200,10 @@ def options_models(algorithms: dict[str, Any]) -> dict[str, type[BaseModel]]:
     return {name: dataclass_model(a.options) for name, a in algorithms.items()}
 
 
+OPTIONS_MAP = "x-algorithm-options"
+"""The OpenAPI extension on ``options`` naming each algorithm's options model."""
+
+
 def options_schema(models: dict[str, type[BaseModel]]) -> Any:
     """The documented type of ``options``: any one algorithm's options model."""
     return Union[tuple(models.values())]  # noqa: UP007
@@ -212,6 +216,7 @@ def options_field(models: dict[str, type[BaseModel]]) -> Any:
         default_factory=dict,
         description=f"The algorithm's options, every one optional ({'; '.join(each)}); "
         "one the algorithm does not take is a 422 naming it.",
+        json_schema_extra={OPTIONS_MAP: {name: m.__name__ for name, m in models.items()}},
     )
 
 

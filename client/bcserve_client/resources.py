@@ -16,6 +16,7 @@ import numpy as np
 from bcserve_client.errors import BcserveError
 from bcserve_client.frames import encode_frames
 from bcserve_client.progress import ProgressBar
+from bcserve_client.requests import AlgorithmOptions, TrainConfig
 from bcserve_client.types import (
     Alias,
     AliasChange,
@@ -173,11 +174,14 @@ class Jobs(_Resource):
         algorithm: str = "bc",
         preset: str | None = None,
         env_id: str | None = None,
-        config: dict[str, Any] | None = None,
-        options: dict[str, Any] | None = None,
+        config: TrainConfig | dict[str, Any] | None = None,
+        options: AlgorithmOptions | dict[str, Any] | None = None,
         reward: tuple[str, Version] | dict[str, Any] | None = None,
     ) -> Job:
         """Queue a training job (``POST /v1/training-jobs``); its result names the new version.
+
+        ``config`` and ``options`` are typed per policy family and algorithm in
+        ``bcserve_client.requests`` (e.g. ``GmmTrainConfig(policy_type="gmm", num_modes=4)``).
 
         ``algorithm="rl"`` takes no dataset (``dataset_id=None``) but a stored learned reward:
         ``reward=(policy, version)`` (version None: production, else latest) and an ``env_id``."""
