@@ -20,6 +20,7 @@ from app.services.rewards import reward_files, reward_summary
 from app.storage import ArtifactNotFound, ArtifactStore
 from learning.irl.reward import LearnedReward
 from learning.serving.policy import Policy as LoadedPolicy
+from learning.spec import DEFAULT_POLICY_TYPE
 
 DEFAULT_ALIAS = "production"
 MAX_VERSION = 2**31 - 1
@@ -201,7 +202,8 @@ def version_public(session: Session, version: PolicyVersion, store: ArtifactStor
                 "description",
             )
         },
-        "policy_type": (version.config or {}).get("policy_type", "mlp"),  # versions before families: mlp
+        # versions stored before families are the default family
+        "policy_type": (version.config or {}).get("policy_type", DEFAULT_POLICY_TYPE),
         "tags": version.tags or {},
         "images": {} if store is None else policy_cameras(store, version.config_sha256),
         "reward": reward_summary(store, version),
@@ -209,8 +211,50 @@ def version_public(session: Session, version: PolicyVersion, store: ArtifactStor
     }
 
 
+def policy_public(session: Session, policy: Policy) -> dict[str, Any]:
+    """A policy's answer: its latest version number and its aliases."""
+    latest = session.scalar(
+        select(func.max(PolicyVersion.version)).where(PolicyVersion.policy_name == policy.name)
+    )
+    aliases = session.scalars(select(PolicyAlias).where(PolicyAlias.policy_name == policy.name))
+    return {"name": policy.name, "latest_version": latest, "aliases": {a.alias: a.version for a in aliases}}
+
+
+def list_policies(session: Session) -> list[dict[str, Any]]:
+    """Every policy's answer, by name."""
+    return [policy_public(session, p) for p in session.scalars(select(Policy).order_by(Policy.name))]
+
+
+def list_versions(session: Session, store: ArtifactStore, name: str) -> list[dict]:
+    """Every version's answer of policy ``name``, oldest first (NotFound for an unknown policy)."""
+    get_policy(session, name)
+    rows = session.scalars(
+        select(PolicyVersion).where(PolicyVersion.policy_name == name).order_by(PolicyVersion.version)
+    )
+    return [version_public(session, v, store) for v in rows]
+
+
+def update_version(
+    session: Session, store: ArtifactStore, *, name: str, version: str, changes: dict[str, Any]
+) -> dict:
+    """Set the ``description`` and/or ``tags`` in ``changes`` (keys sent; the weights and config
+    never change) and answer the version."""
+    row = get_version(session, name, version)
+    if "description" in changes:
+        row.description = changes["description"]
+    if "tags" in changes:
+        row.tags = changes["tags"] or {}
+    session.flush()
+    return version_public(session, row, store)
+
+
 def set_alias(session: Session, *, name: str, alias: str, version: int | None, key_name: str | None) -> None:
-    """Point ``alias`` at ``version`` (None deletes it) and append the move to its history."""
+    """Point ``alias`` at ``version`` (None deletes it) and append the move to its history;
+    NotFound for an unknown policy or version."""
+    if version is None:
+        get_policy(session, name)
+    else:
+        get_version(session, name, version)
     row = session.get(PolicyAlias, (name, alias), with_for_update=True)
     previous = row.version if row else None
     if version is None:
