@@ -8,13 +8,13 @@ from __future__ import annotations
 
 from celery import Task
 
+from learning.algos.registry import ALGORITHMS
 from worker.celery_app import celery_app, resources, settings
 from worker.handlers import collect_demos, evaluate_policy, train_policy
 from worker.runner import Handler, run_job
 
 HANDLERS: dict[str, Handler] = {
-    "train": train_policy,
-    "dagger": train_policy,
+    **{algorithm.job_kind: train_policy for algorithm in ALGORITHMS.values()},  # train, dagger
     "evaluate": evaluate_policy,
     "collect": collect_demos,
 }

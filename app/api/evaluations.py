@@ -16,6 +16,7 @@ from app.services.envs import require_env, require_expert
 from app.services.jobs import submit_job
 from app.services.policies import get_version, policy_cameras, training_dataset
 from learning.envs.registry import list_envs
+from learning.spec import DEFAULT_POLICY_TYPE
 
 router = APIRouter(tags=["evaluation"])
 
@@ -75,7 +76,7 @@ def _check_execution(body: EvaluationCreate, config: dict) -> None:
     field = "execute_steps" if body.execute_steps is not None else "temporal_ensemble"
     if chunk == 1 or (body.execute_steps or 1) > chunk:
         problem = (
-            f"policy_type {config.get('policy_type', 'mlp')!r} predicts one action per step"
+            f"policy_type {config.get('policy_type', DEFAULT_POLICY_TYPE)!r} predicts one action per step"
             if chunk == 1
             else f"must be at most the policy's chunk of {chunk} actions"
         )

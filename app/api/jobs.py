@@ -11,7 +11,7 @@ from app.db.models import Job, utcnow
 from app.deps import Limit, Offset, SessionDep
 from app.errors import Conflict, NotFound
 from app.openapi import binary, problems
-from app.schemas.jobs import TERMINAL, JobKind, JobPublic, JobsPublic, JobStatus
+from app.schemas.jobs import TERMINAL, TRAINING_KINDS, JobKind, JobPublic, JobsPublic, JobStatus
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -62,7 +62,7 @@ def cancel_job(job_id: str, session: SessionDep) -> Job:
 @router.get("/{job_id}/curves.png", response_class=Response, responses=binary("image/png"))
 def job_curves(job_id: str, session: SessionDep) -> Response:
     job = get_job_or_404(session, job_id)
-    if job.kind not in ("train", "dagger"):
+    if job.kind not in TRAINING_KINDS:
         raise NotFound(f"job {job_id!r} is a {job.kind} job; only training jobs have curves")
     if not job.metrics.get("train_loss") and not irl_rows(job.metrics):
         raise NotFound(f"job {job_id!r} has no finished epoch (or IRL round) yet")

@@ -34,6 +34,7 @@ from app.schemas.policies import PREDICT_EXAMPLES, PredictRequest, PredictRespon
 from app.services.frames import decode_images, image_rows
 from app.services.serving import check_batch, run_predict, served_policy
 from learning.models.base import Prediction
+from learning.models.registry import get_family
 from learning.serving.policy import Policy
 
 router = APIRouter(tags=["predict"])
@@ -159,8 +160,8 @@ def _answer(request: Request, body: PredictRequest, start: float) -> bytes:
     if prediction.action_chunks is not None:
         out["action_chunks"] = prediction.action_chunks  # (B, chunk, act_dim), B = 1 for one observation
     wants = body.return_uncertainty
-    uncertain_family = policy.spec.policy_type in ("gmm", "diffusion")  # their spread is the point
-    if wants or (wants is None and (policy.spec.ensemble_size > 1 or uncertain_family)):
+    spread = get_family(policy.spec.policy_type).spread  # a mixture's or samples' spread is the point
+    if wants or (wants is None and (policy.spec.ensemble_size > 1 or spread)):
         out["uncertainty"] = _uncertainty(prediction, single)
     answer = orjson.dumps(out, option=DUMPS)
     state.predict_metrics.record(body.policy, number, len(observations), time.perf_counter() - start)

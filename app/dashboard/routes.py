@@ -10,8 +10,12 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
+from app.schemas.configs import DEFAULT_PRESET
 from app.schemas.jobs import JobKind, JobStatus
-from app.schemas.training import TrainingJobCreate
+from learning.algos.registry import ALGORITHMS
+from learning.models.registry import POLICY_TYPES
+from learning.spec import DEFAULT_POLICY_TYPE
+from learning.train.config import PRESETS
 
 HERE = Path(__file__).parent
 templates = Jinja2Templates(directory=HERE / "templates")
@@ -32,8 +36,9 @@ PAGES = {
 
 
 FORM_CHOICES = {
-    "algorithms": list(typing.get_args(TrainingJobCreate.model_fields["algorithm"].annotation)),
-    "presets": ["standard", "conservative", "aggressive"],
+    "algorithms": list(ALGORITHMS),
+    "presets": [DEFAULT_PRESET, *(p for p in PRESETS if p != DEFAULT_PRESET)],
+    "policy_types": [DEFAULT_POLICY_TYPE, *(t for t in POLICY_TYPES if t != DEFAULT_POLICY_TYPE)],
     "statuses": list(typing.get_args(JobStatus)),
     "kinds": list(typing.get_args(JobKind)),
 }

@@ -21,9 +21,9 @@ from pydantic import (
 )
 
 from app.schemas.evaluations import CollectCreate
-from learning.algos.registry import ALGORITHMS, get_algorithm, options_for
+from learning.algos.registry import ALGORITHMS, DEFAULT_ALGORITHM, get_algorithm, options_for
 from learning.envs.chunk_execution import Execution
-from learning.train.config import TrainConfig
+from learning.train.config import PRESETS, TrainConfig
 
 
 class JobParams(BaseModel):
@@ -54,8 +54,8 @@ class TrainJobParams(JobParams):
     dataset_id: str | None = None
     """None for algorithms that take no dataset (``rl``)."""
     policy_name: str
-    algorithm: Literal[tuple(ALGORITHMS)] = "bc"  # type: ignore[valid-type]
-    preset: Literal["conservative", "standard", "aggressive"] | None = None
+    algorithm: Literal[tuple(ALGORITHMS)] = DEFAULT_ALGORITHM  # type: ignore[valid-type]
+    preset: Literal[tuple(PRESETS)] | None = None  # type: ignore[valid-type]
     env_id: str | None = None
     """The env the algorithm interacts with (required for those that do, checked at POST)."""
     config: StoredTrainConfig
@@ -72,7 +72,7 @@ class TrainJobParams(JobParams):
     @classmethod
     def _options(cls, value: Any, info: ValidationInfo) -> Any:
         values = value if isinstance(value, dict) else asdict(value)
-        return options_for(info.data.get("algorithm", "bc"), values)
+        return options_for(info.data.get("algorithm", DEFAULT_ALGORITHM), values)
 
     @property
     def kind(self) -> str:

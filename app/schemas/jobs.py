@@ -8,8 +8,11 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict
 
 from app.db.models import FINISHED_STATUSES
+from learning.algos.registry import ALGORITHMS
 
-JobKind = Literal["train", "evaluate", "collect", "dagger"]
+TRAINING_KINDS: tuple[str, ...] = tuple(dict.fromkeys(a.job_kind for a in ALGORITHMS.values()))
+"""The kinds of the jobs that train a policy version (``Algorithm.job_kind``: train, dagger)."""
+JobKind = Literal[tuple(dict.fromkeys(("train", "evaluate", "collect", *TRAINING_KINDS)))]  # type: ignore[valid-type]
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 TERMINAL = FINISHED_STATUSES
 

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from app.schemas.rewards import RewardSummary
+from learning.models.registry import POLICY_TYPES
 
 ALIAS = r"^[A-Za-z][A-Za-z0-9_-]{0,63}$"
 TAG_KEY = r"^[A-Za-z0-9][A-Za-z0-9_.:/-]{0,63}$"
@@ -30,7 +31,7 @@ class PolicyVersionPublic(BaseModel):
     job_id: str | None
     dataset_id: str | None
     algorithm: str
-    policy_type: str = Field(description="The policy family: mlp, gmm, act or diffusion.")
+    policy_type: str = Field(description="The policy family: " + " | ".join(POLICY_TYPES) + ".")
     config: dict[str, Any]
     observation_dim: int = Field(description="Length of the state part of an observation (0: cameras only).")
     images: dict[str, list[int]] = Field(

@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, Job, PolicyVersion
 from app.errors import InvalidInput, NotFound, PayloadTooLarge
+from app.schemas.jobs import TRAINING_KINDS
 from app.services.artifacts import remove_unreferenced
 from app.storage import ArtifactStore
 from learning.data import loading, quality
@@ -221,7 +222,7 @@ def delete_dataset(*, session: Session, store: ArtifactStore, dataset_id: str) -
     dataset = get_dataset(session, dataset_id)
     trained_on = session.scalar(select(func.count()).where(PolicyVersion.dataset_id == dataset_id))
     active = session.scalars(
-        select(Job.params).where(Job.kind.in_(("train", "dagger")), Job.status.in_(("queued", "running")))
+        select(Job.params).where(Job.kind.in_(TRAINING_KINDS), Job.status.in_(("queued", "running")))
     )
     training_now = sum(1 for params in active if params.get("dataset_id") == dataset_id)
     session.delete(dataset)

@@ -33,6 +33,9 @@ class Family:
     mlp_head: bool = False
     """Whether the MLP head's options apply: ``bound_actions`` (tanh into the box) and
     ``action_reg_coef``."""
+    spread: bool = False
+    """Whether one member's prediction has a spread of its own (mixture components, samples):
+    predict answers it as uncertainty by default, as it does for ensembles."""
 
     def check_common(
         self, name: str, *, ensemble_size: int, bound_actions: bool, action_reg_coef: float
@@ -55,9 +58,9 @@ class Family:
 
 FAMILIES: dict[str, Family] = {
     "mlp": Family(MLPConfig, MLPPolicy, discrete=True, ensembles=True, mlp_head=True),
-    "gmm": Family(GMMConfig, GMMModel, ensembles=True),
+    "gmm": Family(GMMConfig, GMMModel, ensembles=True, spread=True),
     "act": Family(ACTConfig, ACTModel),
-    "diffusion": Family(DiffusionConfig, DiffusionModel),
+    "diffusion": Family(DiffusionConfig, DiffusionModel, spread=True),
 }
 POLICY_TYPES: tuple[str, ...] = tuple(FAMILIES)
 
