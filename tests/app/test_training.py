@@ -13,6 +13,7 @@ from PIL import Image
 
 from app.db.models import Job
 from learning.algos.registry import ALGORITHMS
+from learning.models.registry import FAMILIES
 from tests.helpers import assert_problem
 
 
@@ -426,14 +427,14 @@ class TestPolicyFamilies:
     def reacher(self, client) -> dict:
         return make_dataset(client, "reacher", env_id="Reacher-v5", kind="continuous", obs_dim=10, act_dim=2)
 
-    @pytest.mark.parametrize("policy_type", ["gmm", "act", "diffusion"])
+    @pytest.mark.parametrize("policy_type", [t for t in FAMILIES if FAMILIES[t].config.option_names()])
     def test_family_options_next_to_the_common_ones(self, client, reacher, policy_type):
         r = post(client, reacher["id"], config={"policy_type": policy_type, "max_steps": 5})
         assert r.status_code == 202, r.text
         config = r.json()["params"]["config"]
         assert config["policy_type"] == policy_type and config["max_steps"] == 5
-        option = {"gmm": "num_modes", "act": "chunk_size", "diffusion": "sampling_steps"}[policy_type]
-        assert config[option] >= 1
+        defaults = FAMILIES[policy_type].config().to_dict()
+        assert {k: config[k] for k in defaults} == defaults  # every option of its own, at its default
 
     @pytest.mark.parametrize(
         ("config", "field"),
