@@ -141,7 +141,8 @@ def _reachable(components: dict[str, Any]) -> list[str]:
 
 def _refs_in(schema: Any) -> list[str]:
     if isinstance(schema, dict):
-        found = [_ref(schema)] if _ref(schema) else []
+        ref = _ref(schema)
+        found = [ref] if ref else []
         return found + [r for value in schema.values() for r in _refs_in(value)]
     if isinstance(schema, list):
         return [r for value in schema for r in _refs_in(value)]

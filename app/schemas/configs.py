@@ -76,8 +76,8 @@ def _annotation(hint: Any, meta: Any) -> Any:
     if get_origin(hint) is tuple:
         item = get_args(hint)[0]
         bounds = {k: meta[f"item_{k}"] for k in ("ge", "le") if f"item_{k}" in meta}
-        return list[Annotated[item, Field(**bounds)]] if bounds else list[item]
-    if is_dataclass(hint):
+        return list[Annotated[item, Field(**bounds)]] if bounds else list[item]  # type: ignore[valid-type]
+    if isinstance(hint, type) and is_dataclass(hint):
         return dataclass_model(hint)
     return hint
 
@@ -91,7 +91,7 @@ def _field_info(f: DataclassField, doc: str | None, **changes: Any) -> Any:
     kwargs.update(changes)
     default = kwargs.pop("default", _default(f))
     doc = kwargs.pop("description", doc)
-    return Field(default, description=doc, json_schema_extra=extra, **kwargs)
+    return Field(default, description=doc, json_schema_extra=extra, **kwargs)  # type: ignore[arg-type]
 
 
 def model_fields(cls: type, *, skip: tuple[str, ...] = (), changes: dict[str, dict[str, Any]] | None = None,
@@ -191,7 +191,9 @@ def family_model(name: str, family: Family) -> type[BaseModel]:
 CONFIG_MODELS: dict[str, type[BaseModel]] = {name: family_model(name, f) for name, f in FAMILIES.items()}
 """The documented ``config`` of each ``policy_type``."""
 
-TrainConfigSchema = Annotated[Union[tuple(CONFIG_MODELS.values())], Field(discriminator="policy_type")]  # noqa: UP007
+TrainConfigSchema = Annotated[  # type: ignore[valid-type]
+    Union[tuple(CONFIG_MODELS.values())], Field(discriminator="policy_type")  # noqa: UP007
+]
 """``config`` of POST /v1/training-jobs: one of ``CONFIG_MODELS``, chosen by ``policy_type``."""
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict
 
@@ -12,7 +12,10 @@ from learning.algos.registry import ALGORITHMS
 
 TRAINING_KINDS: tuple[str, ...] = tuple(dict.fromkeys(a.job_kind for a in ALGORITHMS.values()))
 """The kinds of the jobs that train a policy version (``Algorithm.job_kind``: train, dagger)."""
-JobKind = Literal[tuple(dict.fromkeys(("train", "evaluate", "collect", *TRAINING_KINDS)))]  # type: ignore[valid-type]
+if TYPE_CHECKING:
+    JobKind = str
+else:
+    JobKind = Literal[tuple(dict.fromkeys(("train", "evaluate", "collect", *TRAINING_KINDS)))]
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 TERMINAL = FINISHED_STATUSES
 
