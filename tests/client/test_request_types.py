@@ -7,10 +7,11 @@ import subprocess
 import sys
 from typing import get_args, get_type_hints
 
-from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
 from app.cli import cli
+from app.config import Settings
+from app.main import create_app
 from app.schemas.client_types import TARGET, render
 from bcserve_client import requests
 from learning.algos.registry import ALGORITHMS
@@ -20,9 +21,8 @@ from learning.train.config import PRESETS
 REGENERATE = "python -m app.schemas.client_types"
 
 
-def test_the_client_file_is_rendered_from_the_servers_document(app_factory):
-    with TestClient(app_factory()) as client:
-        document = client.get("/openapi.json").json()
+def test_the_client_file_is_rendered_from_the_servers_document(tmp_path):
+    document = create_app(Settings(data_dir=tmp_path)).openapi()  # what /openapi.json serves
     assert TARGET.read_text() == render(document), f"{TARGET} is stale: run `{REGENERATE}`"
 
 
