@@ -11,7 +11,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
 from app.schemas.configs import DEFAULT_PRESET
-from app.schemas.jobs import JobKind, JobStatus
+from app.schemas.jobs import TRAINING_KINDS, JobKind, JobStatus
 from learning.algos.registry import ALGORITHMS
 from learning.models.registry import POLICY_TYPES
 from learning.spec import DEFAULT_POLICY_TYPE
@@ -41,6 +41,7 @@ FORM_CHOICES = {
     "policy_types": [DEFAULT_POLICY_TYPE, *(t for t in POLICY_TYPES if t != DEFAULT_POLICY_TYPE)],
     "statuses": list(typing.get_args(JobStatus)),
     "kinds": list(typing.get_args(JobKind)),
+    "training_kinds": list(TRAINING_KINDS),
 }
 
 

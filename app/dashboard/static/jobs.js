@@ -11,9 +11,11 @@ function took(job) {
   return (end - new Date(job.started_at)) / 1000;
 }
 
+const TRAINING_KINDS = (document.body.dataset.trainingKinds || "train").split(" ");  // from the algorithm registry
+
 function about(job) {
   const p = job.params || {};
-  if (job.kind === "train" || job.kind === "dagger") {
+  if (TRAINING_KINDS.includes(job.kind)) {
     const policy = link(`/ui/policies/${encodeURIComponent(p.policy_name)}`, p.policy_name);
     if (p.reward && !p.dataset_id) {  // rl: trained on a stored learned reward, in env_id
       const r = p.reward;
