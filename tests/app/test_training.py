@@ -442,7 +442,7 @@ class TestPolicyFamilies:
             ({"policy_type": "transformer"}, "policy_type"),
             ({"chunk_size": 10}, "chunk_size"),  # an act option for the default mlp
             ({"policy_type": "gmm", "chunk_size": 10}, "chunk_size"),
-            ({"policy_type": "act", "num_modes": 3}, "num_modes"),
+            ({"policy_type": "act", "nll_beta": 0.5}, "nll_beta"),  # a gmm option
             ({"policy_type": "act", "chunk_size": 4, "execute_steps": 5}, "execute_steps"),
             ({"policy_type": "act", "ensemble_size": 3}, "ensemble_size"),
             ({"policy_type": "diffusion", "bound_actions": True}, "bound_actions"),
