@@ -108,9 +108,6 @@ class ACTConfig(FamilyConfig):
     pause (pausing Reacher success 0.7 against 0.2 re-planning every step) but lags behind a
     fast feedback task (Pendulum-v1 0.57 normalised against 0.96), so it is not the default."""
 
-    TRAINING: ClassVar[dict[str, Any]] = {"early_stopping_patience": 30}
-    """The standard 100 epochs, ended after 30 without a better first action: its kept epochs
-    were 36 of 100 on pausing Reacher, 73-99 on bimodal Reacher and 83 on Pendulum-v1."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"d_model": 16, "feedforward_dim": 32},
         "aggressive": {"d_model": 64, "num_layers": 2, "num_heads": 4, "feedforward_dim": 128},

@@ -68,9 +68,9 @@ class FamilyConfig:
     """Option overrides per training preset (``conservative``, ``aggressive``); the field
     defaults are the ``standard`` sizes. A request's own options win over them."""
     TRAINING: ClassVar[dict[str, Any]] = {}
-    """The family's default training length, as common options: ``epochs`` or ``max_steps``
-    (used when a request sends neither) and ``early_stopping_patience`` (used unless the
-    request sends it or turns validation off). Empty: the preset's 100 epochs, no patience."""
+    """The family's own defaults of common training options: its length, ``epochs`` or
+    ``max_steps`` (used when a request sends neither), and others such as ``keep_best`` (used
+    unless the request sends them). Empty: the preset's 100 epochs, the best epoch kept."""
     STORED_DEFAULTS: ClassVar[dict[str, Any]] = {}
     """Options added after versions were stored, with the value that rebuilds those versions
     as they were trained (``from_stored``), where it differs from the field's default."""

@@ -68,11 +68,14 @@ class DiffusionConfig(FamilyConfig):
     temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps."""
 
-    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 300, "early_stopping_patience": 100}
-    """Denoising needs many more passes than regression: bimodal Reacher success 0.45 with the
-    standard 100 epochs (3500 steps), 0.9 with 286 (10000 steps, kept epoch 266, training seed
-    0). In epochs, so a small set trains fewer steps (a fixed 10000 steps took 103 s on
-    Pendulum-v1's 20 demonstrations, 714 epochs, each validated)."""
+    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 300, "keep_best": False}
+    """300 epochs, the last weights kept. Denoising needs many more passes than regression:
+    bimodal Reacher success 0.45 with the standard 100 epochs (3500 steps), 0.9 with 286
+    (10000 steps, kept epoch 266, training seed 0). In epochs, so a small set trains fewer
+    steps (a fixed 10000 steps took 103 s on Pendulum-v1's 20 demonstrations, 714 epochs).
+    The sampled selection is noisy on small validation sets: Pendulum-v1 training seed 1 kept
+    epoch 91 of 300 (0.54 normalised; the last epoch 0.99), and early stopping with patience
+    100 ended InvertedPendulum-v5 seed 1 at 0.22 (the last of 300 epochs: 1.00)."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"sampling_steps": 5, "num_samples": 2},
         "aggressive": {"horizon": 16, "sampling_steps": 16, "num_samples": 8},

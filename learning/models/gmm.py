@@ -35,11 +35,6 @@ wider than the demonstrations' own action spread (a wider one would explain hard
 away, e.g. Pendulum's bang-bang swing-up, instead of fitting them)."""
 
 
-SELECTION_FLOOR = 0.1
-"""Validation scores a row by its closest component of at least this weight (the most
-likely one always is): a component the mode tracker may serve."""
-
-
 @dataclass(frozen=True)
 class GMMConfig(FamilyConfig):
     """Options of ``gmm``; the trunk takes the common hidden_dims, activation, dropout, ensemble_size."""
@@ -54,10 +49,14 @@ class GMMConfig(FamilyConfig):
     vary) do not drown the mean gradients of broad ones and hard samples are fitted rather
     than explained away by a wide component; 0 is the plain NLL."""
 
-    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 200, "early_stopping_patience": 50}
-    """The mixture splits its modes late and in jumps (the selection drops after plateaus of
-    25-50 epochs): bimodal Reacher success 0.9 / 0.7 / 0.6 (training seeds 0/1/2, 10 episodes)
-    with the standard 100 epochs, 0.9 / 0.7 / 0.9 with 200 (kept epochs 147, 197, 187)."""
+    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 200, "keep_best": False}
+    """200 epochs, the last weights kept. The mixture splits its modes late and in jumps, and
+    no validation choice of epoch held on every set (training seeds 0/1/2, 10 episodes):
+    bimodal Reacher success 0.7 / 0.6 / 0.0 keeping the epoch of the best most-likely-mean
+    error, 0.9 / 0.7 / 0.9 that of the closest mean of weight >= 0.1; Pendulum-v1 1.005 /
+    1.006 / 0.994 and 1.005 / 0.736 / 0.948 normalised; the last of 200 epochs (no validation)
+    0.9 / 1.0 / 0.9 and 1.006 / 1.005 / 1.004.
+    Early stopping (patience 50) kept epoch 6 on Pendulum-v1's 2 validation episodes (-0.27)."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"num_modes": 2},
         "aggressive": {"num_modes": 8},
@@ -116,11 +115,11 @@ class GMMModel(PolicyModel):
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """(beta-weighted) NLL of standardised actions (E, B, A) given inputs (E, B, in),
         summed over members; ``"loss"`` is the plain NLL. Validation also reports ``"selection"``,
-        the squared error of the closest component mean of weight >= ``SELECTION_FLOOR`` (the
-        NLL rewards ever narrower components and bottomed out at epoch 17 of 140 on Pendulum-v1,
-        whose weights never swing up). Not the most likely component's alone: on bimodal
-        demonstrations that scores the other mode's right answer as an error and kept epochs
-        that average the modes (bimodal Reacher, training seed 2: success 0.0, now 0.6)."""
+        the served action's (most likely component's mean) squared error: the NLL rewards
+        ever narrower components and bottomed out at epoch 17 of 140 on Pendulum-v1, whose
+        weights never swing up (normalised 0.23-0.93 over seeds 0-2). On bimodal demonstrations
+        it keeps epochs that average the modes (it scores the other mode's right answer as an
+        error), so by default the last weights are kept (``GMMConfig.TRAINING``)."""
         generator = batch.generator if batch.training else None
         log_w, means, log_std = self.mixture(batch.observations, generator)
         z = (batch.actions[:, :, None, :] - means) * torch.exp(-log_std)  # (E, B, K, A)
@@ -128,10 +127,10 @@ class GMMModel(PolicyModel):
         log_joint = log_w + log_normal.sum(dim=-1)  # (E, B, K)
         log_p = torch.logsumexp(log_joint, dim=-1)  # (E, B)
         nll = -log_p.mean(dim=1)  # (E,)
-        if not batch.training:  # the kept weights are those whose servable action is closest
-            err = (means - batch.actions[:, :, None, :]).square().mean(dim=-1)  # (E, B, K)
-            sizable = (log_w >= math.log(SELECTION_FLOOR)) | (log_w == log_w.amax(dim=-1, keepdim=True))
-            selection = err.masked_fill(~sizable, math.inf).amin(dim=-1).mean()
+        if not batch.training:  # the kept weights are those whose served action is closest
+            e, b, _, a = means.shape
+            chosen = means.gather(2, log_w.argmax(dim=-1)[..., None, None].expand(e, b, 1, a))[:, :, 0]
+            selection = (chosen - batch.actions).square().mean()
             return nll.sum(), {"loss": nll.detach().mean(), "selection": selection.detach()}
         if not self.nll_beta:
             return nll.sum(), {"loss": nll.detach().mean()}

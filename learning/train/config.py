@@ -62,8 +62,8 @@ class TrainConfig:
     """Transitions per gradient step (per ensemble member); capped at the training-set size."""
     epochs: int = bounded(100, 1, 100_000)
     """Passes over the training split (ignored when max_steps is set). ``from_dict`` gives a
-    family with a default length of its own (``FamilyConfig.TRAINING``: gmm, diffusion...) its
-    epochs and early_stopping_patience unless the request sends epochs or max_steps."""
+    family with a length of its own (``FamilyConfig.TRAINING``: gmm 200, diffusion 300) its
+    epochs unless the request sends epochs or max_steps."""
     max_steps: int | None = bounded(None, 1, 100_000_000)
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial)."""
     val_split: float = bounded(0.1, 0.0, lt=1.0)
@@ -86,6 +86,10 @@ class TrainConfig:
     """Squash continuous actions into the action box [low, high] with tanh."""
     observation_mask: tuple[int, ...] = field(default=(), metadata={"item_ge": 0, "unique": True})
     """Observation indices dropped from the input (against causal confusion)."""
+    keep_best: bool = True
+    """Keep the weights of the epoch with the best validation loss (or the family's selection
+    metric); false keeps the last epoch's, validation is still reported (the default of gmm
+    and diffusion, ``FamilyConfig.TRAINING``)."""
     early_stopping_patience: int | None = bounded(None, 1)
     """Stop after this many epochs without a better validation loss; None trains all epochs."""
     seed: int = bounded(0, 0, 2**63 - 1)
@@ -124,6 +128,7 @@ class TrainConfig:
         check_bounds(self)  # the bounded fields: lr, batch_size, epochs, ...
         _check_bool("normalize_observations", self.normalize_observations)
         _check_bool("bound_actions", self.bound_actions)
+        _check_bool("keep_best", self.keep_best)
         mask = self.observation_mask
         if any(i < 0 for i in mask) or len(set(mask)) != len(mask):
             _fail("observation_mask", "distinct non-negative observation indices", list(mask))
@@ -160,7 +165,7 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"{unknown[0]}: unknown config key (allowed: {', '.join(sorted(names))})")
         options = family.config.PRESETS.get(preset, {}) | {k: d.pop(k) for k in set(d) - common}
-        d = _training_defaults(family.config.TRAINING, base, d)
+        d = _training_defaults(family.config.TRAINING, d)
         if "augmentation" in d:
             d["augmentation"] = Augmentation.from_dict(d["augmentation"], base.augmentation)
         return replace(base, **d, options=family.config.from_dict(options))
@@ -181,18 +186,13 @@ class TrainConfig:
         return self.options
 
 
-def _training_defaults(training: dict[str, Any], base: TrainConfig, d: dict[str, Any]) -> dict[str, Any]:
-    """The request's common keys ``d`` completed with the family's default training length:
-    its ``max_steps`` unless the request chose a length, its patience unless the request set
-    one or has no validation split to watch."""
-    out = dict(d)
-    if "epochs" not in d and "max_steps" not in d:
-        out |= {k: training[k] for k in ("epochs", "max_steps") if k in training}
-    if "early_stopping_patience" in training and "early_stopping_patience" not in d:
-        split = d.get("val_split", base.val_split)  # not a number: validation names it
-        if isinstance(split, int | float) and not isinstance(split, bool) and split > 0:
-            out["early_stopping_patience"] = training["early_stopping_patience"]
-    return out
+def _training_defaults(training: dict[str, Any], d: dict[str, Any]) -> dict[str, Any]:
+    """The request's common keys ``d`` completed with the family's ``TRAINING`` defaults: its
+    length (epochs or max_steps) unless the request chose one, any other key unless the
+    request sent it."""
+    length = ("epochs", "max_steps")
+    chose_length = any(k in d for k in length)
+    return {k: v for k, v in training.items() if k not in d and not (chose_length and k in length)} | d
 
 
 PRESETS: dict[str, TrainConfig] = {

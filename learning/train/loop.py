@@ -188,9 +188,8 @@ class Trainer:
             self.stopped, why = "max_steps", f"the step budget (max_steps {config.max_steps})"
         else:
             self.stopped, why = "epochs", f"all {config.epochs} epochs"
-        self.notes.append(
-            f"stopped after epoch {self.epoch} (step {self.step}): {why}; kept epoch {self.best_epoch}"
-        )
+        kept = f"epoch {self.best_epoch}" if config.keep_best else "the last epoch (keep_best false)"
+        self.notes.append(f"stopped after epoch {self.epoch} (step {self.step}): {why}; kept {kept}")
 
     def _watched(self) -> str:
         """What the kept weights minimise: the family's selection metric, else the loss."""
@@ -320,7 +319,8 @@ class Trainer:
         if val_loss is not None and not math.isfinite(val_loss):
             raise FloatingPointError(f"validation loss is {val_loss} at epoch {self.epoch}")
         selection = val_metrics.get("selection", val_loss)
-        if selection is None or self.best_selection is None or selection < self.best_selection:
+        last = not self.config.keep_best  # keep every epoch's weights: the last one stays
+        if last or selection is None or self.best_selection is None or selection < self.best_selection:
             self.best_val_loss, self.best_epoch, self.epochs_since_best = val_loss, self.epoch, 0
             self.best_selection = selection
             for b, p in zip(self.best, self.params, strict=True):

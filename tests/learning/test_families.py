@@ -147,8 +147,15 @@ def test_gmm_rollouts_stay_with_their_mode_until_its_weight_collapses():
         episode_ids=np.arange(4000) // 40,
         action_spec=ActionSpec("continuous", 1, None, [-2.0], [2.0]),
     )
-    config = TrainConfig.from_dict(
-        {"policy_type": "gmm", "num_modes": 2, "hidden_dims": [32, 32], "max_steps": 400, "lr": 3e-3}
+    config = TrainConfig.from_dict(  # nll_beta 1 fits this toy with one component at the mean
+        {
+            "policy_type": "gmm",
+            "num_modes": 2,
+            "nll_beta": 0.5,
+            "hidden_dims": [32, 32],
+            "max_steps": 400,
+            "lr": 3e-3,
+        }
     )
     policy = train_bc(config, demos).policy
     actor = policy_actor(policy)

@@ -7,7 +7,7 @@ from learning.data.demonstrations import ActionSpec
 from learning.models.act import ACTConfig, ACTModel
 from learning.models.base import Batch
 from learning.models.diffusion import DiffusionConfig, DiffusionModel
-from learning.models.gmm import SELECTION_FLOOR, GMMConfig, GMMModel
+from learning.models.gmm import GMMConfig, GMMModel
 from learning.models.mlp import MLPConfig
 from learning.spec import PolicySpec
 from learning.train.config import TrainConfig
@@ -64,23 +64,15 @@ class TestGMM:
             a, b = (model.serve(obs, generator=torch.Generator().manual_seed(7))["actions"] for _ in range(2))
         assert torch.equal(a, b)
 
-    def test_validation_selects_on_the_closest_servable_components_error(self):
-        """Selection: per row the closest component of weight >= SELECTION_FLOOR (or the most
-        likely), the one a mode-tracking rollout may serve; never above the argmax's error."""
+    def test_validation_selects_on_the_served_actions_error(self):
         gen = torch.Generator().manual_seed(1)
         model = GMMModel(spec("gmm", {"num_modes": 3}), generator=gen)
         obs, actions = torch.randn(B, OBS, generator=gen), torch.randn(B, ACT, generator=gen)
         _, metrics = model.loss(Batch(model.normalizer.inputs(obs)[None], actions[None], training=False))
         with torch.no_grad():
             served = model.serve(obs)["actions"]
-            weights, means, _ = model.components(obs)  # (B, K), (B, K, A) standardised
-        err = (means - actions[:, None]).square().mean(-1)  # (B, K)
-        servable = (weights >= SELECTION_FLOOR) | (weights == weights.amax(-1, keepdim=True))
-        assert servable.sum() > B  # some rows have a second servable component
-        expected = err.masked_fill(~servable, float("inf")).amin(-1).mean()
-        assert torch.allclose(metrics["selection"], expected)
         standardised = (served - model.normalizer.to_env(actions)) / model.normalizer.action_std
-        assert metrics["selection"] < standardised.square().mean()
+        assert torch.allclose(metrics["selection"], standardised.square().mean())
 
 
 class TestACT:

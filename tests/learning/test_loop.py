@@ -1,6 +1,6 @@
 """The one training loop: its optimiser, sequence windows, and a family trained through it."""
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -224,22 +224,26 @@ class TestTrainingLength:
     def test_a_family_with_a_length_of_its_own_gets_it_unless_the_request_chooses(self, policy_type):
         training = registry.get_family(policy_type).config.TRAINING
         default = TrainConfig.from_dict({"policy_type": policy_type})
-        assert (default.epochs, default.max_steps) == (training["epochs"], None)
-        assert default.early_stopping_patience == training["early_stopping_patience"]
+        assert (default.epochs, default.max_steps) == (training["epochs"], None) != (100, None)
+        assert default.keep_best is training["keep_best"] is False
         by_epochs = TrainConfig.from_dict({"policy_type": policy_type, "epochs": 7})
-        assert by_epochs.max_steps is None and by_epochs.epochs == 7
+        assert by_epochs.max_steps is None and by_epochs.epochs == 7 and by_epochs.keep_best is False
         by_steps = TrainConfig.from_dict({"policy_type": policy_type, "max_steps": 9})
         assert (by_steps.max_steps, by_steps.epochs) == (9, 100)
-        off = TrainConfig.from_dict({"policy_type": policy_type, "early_stopping_patience": None})
-        assert off.early_stopping_patience is None
-        assert (
-            TrainConfig.from_dict({"policy_type": policy_type, "val_split": 0}).early_stopping_patience
-            is None
-        )
+        assert TrainConfig.from_dict({"policy_type": policy_type, "keep_best": True}).keep_best is True
 
     def test_mlp_keeps_the_presets_epochs(self):
         config = TrainConfig.from_dict({"policy_type": "mlp"})
-        assert (config.epochs, config.max_steps, config.early_stopping_patience) == (100, None, None)
+        assert (config.epochs, config.max_steps, config.keep_best) == (100, None, True)
+
+    def test_keep_best_false_keeps_the_last_epoch_and_still_validates(self):
+        config = TrainConfig(hidden_dims=(16,), batch_size=32, epochs=12, lr=0.3, keep_best=False)
+        result = train_bc(config, make_demos(episodes=10, steps=20))
+        val = [h["val_loss"] for h in result.history]
+        assert result.best_epoch == 12 and result.best_val_loss == val[-1] != min(val)
+        assert result.notes[-1].endswith("kept the last epoch (keep_best false)")
+        best = train_bc(replace(config, keep_best=True), make_demos(episodes=10, steps=20))
+        assert best.best_epoch == 1 + int(np.argmin(val))  # the same run, the best epoch kept
 
     @pytest.mark.parametrize(
         ("length", "reason"),
@@ -266,6 +270,7 @@ class TestTrainingLength:
                 "hidden_dims": [16],
                 "epochs": 30,
                 "early_stopping_patience": 2,
+                "keep_best": True,
                 "lr": 0.05,
             }
         )

@@ -158,7 +158,8 @@ class TestKeptEpoch:
             dataset_id = add_dataset(session=session, demos=demos, name="pendulum", env_id="Pendulum-v1",
                                      fmt="npz", goal_dims=[], sha256=sha, size_bytes=size, arrays_sha256=sha,
                                      twin=None).id
-        config = {"policy_type": "gmm", "hidden_dims": [32], "epochs": 12, "batch_size": 16, "num_modes": 3}
+        config = {"policy_type": "gmm", "hidden_dims": [32], "epochs": 12, "batch_size": 16, "num_modes": 3,
+                  "keep_best": True}  # gmm keeps its last epoch by default
         train = {"dataset_id": dataset_id, "policy_name": "modes", "algorithm": "bc", "preset": None,
                  "env_id": "Pendulum-v1", "config": config, "options": {}}
         metrics = run(env, "train", train, train_policy).metrics
