@@ -15,8 +15,9 @@ Run: ``python benchmarks/irl_quality.py [--only quality,ranking,rl,speed] [--env
   10 episodes each) against their true returns: Spearman rank correlation.
 - ``rl``: a fresh SAC policy trained by ``rl`` on the Pendulum AIRL reward alone (defaults),
   evaluated like the others.
-- ``speed``: env steps/s of the AIRL loop against the same SAC on the true reward, 3000
-  learning steps each after the same random steps, in this process, one after the other.
+- ``speed``: env steps/s of the AIRL loop against the same SAC on the true reward (and
+  stable-baselines3's SAC with the same sizes, if installed), 3000 learning steps each after
+  the random steps, interleaved in chunks of 750 so that all see the same load.
 """
 
 from __future__ import annotations
@@ -177,24 +178,62 @@ def rl_on(env_id: str, reward: LearnedReward, score: Scorer) -> None:
     row("rl", env_id, figures, result.steps, time.perf_counter() - t)
 
 
-def speed(env_id: str) -> None:
-    print(f"\n## speed: env steps/s in {env_id}, AIRL loop vs SAC on the true reward\n")
+def speed(env_id: str, chunks: int = 4, chunk_steps: int = 750) -> None:
+    """Interleaved: each learner takes ``chunk_steps`` in turn, ``chunks`` times, so all of them
+    see the same machine load (it changes by the minute here)."""
+    print(f"\n## speed: env steps/s in {env_id}, AIRL loop vs SAC on the true reward (interleaved)\n")
     demos = demonstrations(env_id)
-    options = replace(AdversarialOptions(), env_steps=4000, random_steps=1000)
-    settings = options.loop_settings(TrainConfig())
+    settings = AdversarialOptions().loop_settings(TrainConfig())
     spec = RewardSpec(kind="airl", observation_dim=demos.observations.shape[1], action=action_spec(env_id))
-    rates = {}
+    runners: dict[str, Any] = {}
     for source in ("env", "discriminator"):
         loop = AdversarialLoop(env_id, settings, source=source, demos=demos, reward_spec=spec)
-        loop.settings = replace(settings, env_steps=1000)
-        loop.run()  # the random steps, not timed
-        loop.settings = settings
-        t = time.perf_counter()
-        loop.run()
-        rates[source] = (settings.env_steps - 1000) / (time.perf_counter() - t)
-    print(f"SAC on the true reward: {rates['env']:.0f} env steps/s; AIRL: {rates['discriminator']:.0f} "
-          f"env steps/s; ratio {rates['discriminator'] / rates['env']:.2f}x (1 update per step, batch "
-          f"{settings.sac.batch_size}, networks {list(settings.sac.hidden_dims)})")
+        runners[source] = loop
+        advance(loop, settings.random_steps)  # the random steps, not timed
+    sb3 = sb3_model(env_id, settings)
+    if sb3 is not None:
+        sb3.learn(settings.random_steps)
+        runners["stable-baselines3"] = sb3
+    spent = dict.fromkeys(runners, 0.0)
+    for k in range(chunks):
+        for name, runner in runners.items():
+            t = time.perf_counter()
+            if name == "stable-baselines3":
+                runner.learn(chunk_steps, reset_num_timesteps=False)
+            else:
+                advance(runner, settings.random_steps + (k + 1) * chunk_steps)
+            spent[name] += time.perf_counter() - t
+    rate = {name: chunks * chunk_steps / s for name, s in spent.items()}
+    sac = settings.sac
+    print(f"SAC on the true reward: {rate['env']:.0f} env steps/s; AIRL: {rate['discriminator']:.0f} "
+          f"env steps/s; ratio {rate['discriminator'] / rate['env']:.2f}x (1 update per step, batch "
+          f"{sac.batch_size}, networks {list(sac.hidden_dims)}, {settings.disc_updates} discriminator "
+          f"updates per {settings.round_steps} steps)")
+    if "stable-baselines3" in rate:
+        print(f"stable-baselines3 SAC, same sizes, true reward: {rate['stable-baselines3']:.0f} env steps/s; "
+              f"ours {rate['env'] / rate['stable-baselines3']:.2f}x of it")
+
+
+def advance(loop: AdversarialLoop, until: int) -> None:
+    loop.settings = replace(loop.settings, env_steps=until)
+    loop.run()
+
+
+def sb3_model(env_id: str, settings: Any) -> Any:
+    """stable-baselines3's SAC with the same networks, batch and update ratio, when it is
+    installed (it is not a dependency: ``pip install stable-baselines3``)."""
+    try:
+        from stable_baselines3 import SAC
+    except ImportError:
+        print("(stable-baselines3 not installed: its SAC not measured)")
+        return None
+    from learning.envs.registry import make_env
+
+    return SAC(
+        "MlpPolicy", make_env(env_id), learning_rate=settings.sac.lr, batch_size=settings.sac.batch_size,
+        learning_starts=settings.random_steps, train_freq=1, gradient_steps=1, device="cpu", seed=0,
+        policy_kwargs={"net_arch": list(settings.sac.hidden_dims)},
+    )
 
 
 def main() -> None:
