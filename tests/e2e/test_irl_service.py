@@ -5,9 +5,13 @@ quality (``benchmarks/irl_quality.py`` measures that)."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
+import onnxruntime as ort
 import pytest
 
+from bcserve_client.errors import NotFound
 from learning.irl.reward import LearnedReward
 from tests.e2e.test_service import collect
 
@@ -59,3 +63,33 @@ def test_airl_reward_is_served_and_rl_trains_on_it(embedded_service):
         # normalised by the demonstrations its reward was learnt from (it has no dataset of its own)
         assert evaluated.result["expert_return"] == pytest.approx(dataset.episode_return["mean"])
         assert evaluated.result["normalized_score"] is not None
+
+
+def test_airl_job_is_promoted_exported_and_a_long_one_cancelled(embedded_service):
+    """An airl version is an ordinary version (alias, ONNX); a long airl job stops on cancel."""
+    service = embedded_service
+    dataset = collect(service, "Pendulum-v1", 2)
+    with service.client() as client:
+        started = client.jobs.train(dataset.id, "pend-airl-life", algorithm="airl", env_id="Pendulum-v1",
+                                    config=CONFIG, options={**TINY, "disc_updates": 5, "demo_batch": 32})
+        job = service.wait_job(started.id)
+        assert job.status == "succeeded", f"{job.error}\n{service.logs()}"
+        client.policies.set_alias("pend-airl-life", "production", job.result["version"])
+        obs = np.zeros((3, 3), np.float32)
+        assert client.policies.predict("pend-airl-life", obs).version == job.result["version"]
+        onnx = client.policies.artifact("pend-airl-life", "production", format="onnx")
+        session = ort.InferenceSession(onnx, providers=["CPUExecutionProvider"])
+        np.testing.assert_allclose(session.run(["actions"], {"observations": obs})[0],
+                                   client.policies.predict("pend-airl-life", obs).actions, atol=1e-5)
+
+        long = client.jobs.train(dataset.id, "pend-airl-long", algorithm="airl", env_id="Pendulum-v1",
+                                 config=CONFIG, options={**TINY, "env_steps": 500_000})
+        deadline = time.monotonic() + 120
+        while client.jobs.get(long.id).metrics.get("env_steps", 0) < 500:
+            assert time.monotonic() < deadline, f"the long airl job made no progress\n{service.logs()}"
+            time.sleep(0.2)
+        client.jobs.cancel(long.id)
+        ended = service.wait_job(long.id, timeout=60)
+        assert ended.status == "cancelled" and ended.metrics["env_steps"] < 500_000
+        with pytest.raises(NotFound):  # a cancelled job publishes no version
+            client.policies.versions("pend-airl-long")
