@@ -47,9 +47,8 @@ class MlpTrainConfig(TypedDict, total=False):
     Presets: conservative 128, aggressive 512. Range [1, 1048576]. Default 256."""
     epochs: int
     """Passes over the training split (ignored when max_steps is set). ``from_dict`` gives a family
-    with a default length of its own (``FamilyConfig.TRAINING``: gmm, diffusion...) its epochs
-    and early_stopping_patience unless the request sends epochs or max_steps. Range [1, 100000].
-    Default 100."""
+    with a length of its own (``FamilyConfig.TRAINING``: gmm 200, diffusion 300) its epochs
+    unless the request sends epochs or max_steps. Range [1, 100000]. Default 100."""
     max_steps: int | None
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial). Range [1,
     100000000]."""
@@ -81,6 +80,10 @@ class MlpTrainConfig(TypedDict, total=False):
     observation_mask: list[int]
     """Observation indices dropped from the input (against causal confusion). Items in [0, inf];
     distinct. Default []."""
+    keep_best: bool
+    """Keep the weights of the epoch with the best validation loss (or the family's selection
+    metric); false keeps the last epoch's, validation is still reported (the default of gmm and
+    diffusion, ``FamilyConfig.TRAINING``). Default true."""
     early_stopping_patience: int | None
     """Stop after this many epochs without a better validation loss; None trains all epochs. Range
     [1, inf)."""
@@ -117,9 +120,9 @@ class GmmTrainConfig(TypedDict, total=False):
     Presets: conservative 128, aggressive 512. Range [1, 1048576]. Default 256."""
     epochs: int
     """Passes over the training split (ignored when max_steps is set). ``from_dict`` gives a family
-    with a default length of its own (``FamilyConfig.TRAINING``: gmm, diffusion...) its epochs
-    and early_stopping_patience unless the request sends epochs or max_steps. gmm default 200
-    (unless the request sets epochs or max_steps). Range [1, 100000]. Default 200."""
+    with a length of its own (``FamilyConfig.TRAINING``: gmm 200, diffusion 300) its epochs
+    unless the request sends epochs or max_steps. gmm default 200 (unless the request sets epochs
+    or max_steps). Range [1, 100000]. Default 200."""
     max_steps: int | None
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial). Range [1,
     100000000]."""
@@ -151,9 +154,14 @@ class GmmTrainConfig(TypedDict, total=False):
     observation_mask: list[int]
     """Observation indices dropped from the input (against causal confusion). Items in [0, inf];
     distinct. Default []."""
+    keep_best: bool
+    """Keep the weights of the epoch with the best validation loss (or the family's selection
+    metric); false keeps the last epoch's, validation is still reported (the default of gmm and
+    diffusion, ``FamilyConfig.TRAINING``). gmm default False (unless the request sets epochs or
+    max_steps). Default false."""
     early_stopping_patience: int | None
-    """Stop after this many epochs without a better validation loss; None trains all epochs. gmm
-    default 50 (unless the request sets epochs or max_steps). Range [1, inf). Default 50."""
+    """Stop after this many epochs without a better validation loss; None trains all epochs. Range
+    [1, inf)."""
     seed: int
     """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout. Range
     [0, 9223372036854775808]. Default 0."""
@@ -198,9 +206,8 @@ class ActTrainConfig(TypedDict, total=False):
     Presets: conservative 128, aggressive 512. Range [1, 1048576]. Default 256."""
     epochs: int
     """Passes over the training split (ignored when max_steps is set). ``from_dict`` gives a family
-    with a default length of its own (``FamilyConfig.TRAINING``: gmm, diffusion...) its epochs
-    and early_stopping_patience unless the request sends epochs or max_steps. Range [1, 100000].
-    Default 100."""
+    with a length of its own (``FamilyConfig.TRAINING``: gmm 200, diffusion 300) its epochs
+    unless the request sends epochs or max_steps. Range [1, 100000]. Default 100."""
     max_steps: int | None
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial). Range [1,
     100000000]."""
@@ -232,9 +239,13 @@ class ActTrainConfig(TypedDict, total=False):
     observation_mask: list[int]
     """Observation indices dropped from the input (against causal confusion). Items in [0, inf];
     distinct. Default []."""
+    keep_best: bool
+    """Keep the weights of the epoch with the best validation loss (or the family's selection
+    metric); false keeps the last epoch's, validation is still reported (the default of gmm and
+    diffusion, ``FamilyConfig.TRAINING``). Default true."""
     early_stopping_patience: int | None
-    """Stop after this many epochs without a better validation loss; None trains all epochs. act
-    default 30 (unless the request sets epochs or max_steps). Range [1, inf). Default 30."""
+    """Stop after this many epochs without a better validation loss; None trains all epochs. Range
+    [1, inf)."""
     seed: int
     """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout. Range
     [0, 9223372036854775808]. Default 0."""
@@ -318,9 +329,9 @@ class DiffusionTrainConfig(TypedDict, total=False):
     Presets: conservative 128, aggressive 512. Range [1, 1048576]. Default 256."""
     epochs: int
     """Passes over the training split (ignored when max_steps is set). ``from_dict`` gives a family
-    with a default length of its own (``FamilyConfig.TRAINING``: gmm, diffusion...) its epochs
-    and early_stopping_patience unless the request sends epochs or max_steps. diffusion default
-    300 (unless the request sets epochs or max_steps). Range [1, 100000]. Default 300."""
+    with a length of its own (``FamilyConfig.TRAINING``: gmm 200, diffusion 300) its epochs
+    unless the request sends epochs or max_steps. diffusion default 300 (unless the request sets
+    epochs or max_steps). Range [1, 100000]. Default 300."""
     max_steps: int | None
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial). Range [1,
     100000000]."""
@@ -352,10 +363,14 @@ class DiffusionTrainConfig(TypedDict, total=False):
     observation_mask: list[int]
     """Observation indices dropped from the input (against causal confusion). Items in [0, inf];
     distinct. Default []."""
+    keep_best: bool
+    """Keep the weights of the epoch with the best validation loss (or the family's selection
+    metric); false keeps the last epoch's, validation is still reported (the default of gmm and
+    diffusion, ``FamilyConfig.TRAINING``). diffusion default False (unless the request sets
+    epochs or max_steps). Default false."""
     early_stopping_patience: int | None
-    """Stop after this many epochs without a better validation loss; None trains all epochs.
-    diffusion default 100 (unless the request sets epochs or max_steps). Range [1, inf). Default
-    100."""
+    """Stop after this many epochs without a better validation loss; None trains all epochs. Range
+    [1, inf)."""
     seed: int
     """Seed of every random choice: split, initialisation, batches, bootstrap, noise, dropout. Range
     [0, 9223372036854775808]. Default 0."""
@@ -416,7 +431,7 @@ class DaggerOptions(TypedDict, total=False):
 
 
 class AdversarialOptions(TypedDict, total=False):
-    """Options of ``airl`` and ``gail``: the interaction budget, the discriminator, SAC."""
+    """Options of ``airl`` and ``gail``: SAC's (those of ``rl``) and the discriminator's."""
     env_steps: int
     """Env steps the learner takes (the job's progress counts them). Range [1000, 2000000]. Default
     30000."""
@@ -426,25 +441,27 @@ class AdversarialOptions(TypedDict, total=False):
     """Uniform random steps before the learner acts (they also fill the replay buffer). Range [0,
     100000]. Default 1000."""
     round_steps: int
-    """Env steps per round: each round ends with discriminator updates and a row of curves. Range
-    [100, 100000]. Default 1000."""
+    """Env steps per round: a row of curves, a possible checkpoint (and discriminator updates).
+    Range [100, 100000]. Default 1000."""
+    rl_lr: float
+    """Learning rate of the actor, critics and temperature (and discriminator). Range [1e-06, 0.1].
+    Default 0.0003."""
+    rl_batch_size: int
+    """SAC's replay batch. Range [16, 4096]. Default 256."""
     disc_updates: int
-    """Discriminator updates per round. Range [1, 10000]. Default 100."""
+    """Discriminator updates per round (each round: ``round_steps`` env steps). Range [1, 10000].
+    Default 100."""
     demo_batch: int
     """Demonstration transitions (and as many learner ones) per discriminator batch. Range [16,
     4096]. Default 256."""
     gradient_penalty: float
     """Weight of the gradient penalty (||grad|| - 1)^2 on interpolated transitions. Range [0.0,
     1000.0]. Default 10.0."""
-    rl_lr: float
-    """Learning rate of the actor, critics, temperature and discriminator. Range [1e-06, 0.1].
-    Default 0.0003."""
-    rl_batch_size: int
-    """SAC's replay batch. Range [16, 4096]. Default 256."""
     bc_warm_start: bool
     """Start the actor's mean from BC on the demonstrations (with the job's config). Default false."""
     reward_normalization: bool
-    """Divide the learner's rewards by their running standard deviation. Default true."""
+    """Divide the learner's rewards by the standard deviation of the replay buffer's rewards.
+    Default true."""
     state_only: bool
     """AIRL: the reward depends on the state alone, so it transfers (GAIL: always (s, a)). Default
     true."""
@@ -458,11 +475,14 @@ class RlOptions(TypedDict, total=False):
     learner: Literal["sac"]
     """The off-policy RL learner. Default "sac"."""
     random_steps: int
-    """Uniform random steps before the learner acts. Range [0, 100000]. Default 1000."""
+    """Uniform random steps before the learner acts (they also fill the replay buffer). Range [0,
+    100000]. Default 1000."""
     round_steps: int
-    """Env steps per row of curves (and possible checkpoint). Range [100, 100000]. Default 1000."""
+    """Env steps per round: a row of curves, a possible checkpoint (and discriminator updates).
+    Range [100, 100000]. Default 1000."""
     rl_lr: float
-    """Learning rate of the actor, critics and temperature. Range [1e-06, 0.1]. Default 0.0003."""
+    """Learning rate of the actor, critics and temperature (and discriminator). Range [1e-06, 0.1].
+    Default 0.0003."""
     rl_batch_size: int
     """SAC's replay batch. Range [16, 4096]. Default 256."""
 
@@ -526,8 +546,8 @@ PRESETS: tuple[str, ...] = ("conservative", "standard", "aggressive")
 COMMON_OPTIONS: tuple[str, ...] = (
     "hidden_dims", "activation", "lr", "batch_size", "epochs", "max_steps", "val_split", "dropout",
     "weight_decay", "ensemble_size", "augmentation", "noise_injection_std", "action_reg_coef",
-    "normalize_observations", "bound_actions", "observation_mask", "early_stopping_patience",
-    "seed", "image_encoder", "random_shift",
+    "normalize_observations", "bound_actions", "observation_mask", "keep_best",
+    "early_stopping_patience", "seed", "image_encoder", "random_shift",
 )
 """``config`` keys every policy family takes."""
 FAMILY_OPTIONS: dict[str, tuple[str, ...]] = {
@@ -549,13 +569,13 @@ ALGORITHM_OPTIONS: dict[str, tuple[str, ...]] = {
     "bco": ("exploration_episodes", "iterations"),
     "dagger": ("iterations", "episodes_per_iteration", "beta"),
     "airl": (
-        "env_steps", "learner", "random_steps", "round_steps", "disc_updates", "demo_batch",
-        "gradient_penalty", "rl_lr", "rl_batch_size", "bc_warm_start", "reward_normalization",
+        "env_steps", "learner", "random_steps", "round_steps", "rl_lr", "rl_batch_size",
+        "disc_updates", "demo_batch", "gradient_penalty", "bc_warm_start", "reward_normalization",
         "state_only",
     ),
     "gail": (
-        "env_steps", "learner", "random_steps", "round_steps", "disc_updates", "demo_batch",
-        "gradient_penalty", "rl_lr", "rl_batch_size", "bc_warm_start", "reward_normalization",
+        "env_steps", "learner", "random_steps", "round_steps", "rl_lr", "rl_batch_size",
+        "disc_updates", "demo_batch", "gradient_penalty", "bc_warm_start", "reward_normalization",
         "state_only",
     ),
     "rl": (

@@ -13,83 +13,48 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
-from typing import Any, Literal
+from typing import Any
 
 from learning.algos.bc import TrainResult, train_bc
 from learning.algos.jobs import Algorithm, JobHooks, Requirements, RunInputs
-from learning.checks import bounded, check_bounds
+from learning.algos.rl import RlOptions, RoundReporter
+from learning.checks import bounded
 from learning.data.demonstrations import Demonstrations
 from learning.envs.interactive import check_demonstrations
 from learning.irl.loop import AdversarialLoop, LoopSettings, fingerprint
 from learning.irl.reward import RewardKind, RewardSpec
-from learning.irl.sac import SacSettings
 from learning.train.config import TrainConfig
 
 
 @dataclass(frozen=True)
-class AdversarialOptions:
-    """Options of ``airl`` and ``gail``: the interaction budget, the discriminator, SAC."""
+class AdversarialOptions(RlOptions):
+    """Options of ``airl`` and ``gail``: SAC's (those of ``rl``) and the discriminator's."""
 
-    env_steps: int = bounded(30_000, 1_000, 2_000_000)
-    """Env steps the learner takes (the job's progress counts them)."""
-    learner: Literal["sac"] = "sac"
-    """The off-policy RL learner."""
-    random_steps: int = bounded(1_000, 0, 100_000)
-    """Uniform random steps before the learner acts (they also fill the replay buffer)."""
-    round_steps: int = bounded(1_000, 100, 100_000)
-    """Env steps per round: each round ends with discriminator updates and a row of curves."""
     disc_updates: int = bounded(100, 1, 10_000)
-    """Discriminator updates per round."""
+    """Discriminator updates per round (each round: ``round_steps`` env steps)."""
     demo_batch: int = bounded(256, 16, 4096)
     """Demonstration transitions (and as many learner ones) per discriminator batch."""
     gradient_penalty: float = bounded(10.0, 0.0, 1000.0)
     """Weight of the gradient penalty (||grad|| - 1)^2 on interpolated transitions."""
-    rl_lr: float = bounded(3e-4, 1e-6, 1e-1)
-    """Learning rate of the actor, critics, temperature and discriminator."""
-    rl_batch_size: int = bounded(256, 16, 4096)
-    """SAC's replay batch."""
     bc_warm_start: bool = False
     """Start the actor's mean from BC on the demonstrations (with the job's config)."""
     reward_normalization: bool = True
-    """Divide the learner's rewards by their running standard deviation."""
+    """Divide the learner's rewards by the standard deviation of the replay buffer's rewards."""
     state_only: bool = True
     """AIRL: the reward depends on the state alone, so it transfers (GAIL: always (s, a))."""
 
     def __post_init__(self) -> None:
-        check_bounds(self)
-        if self.learner != "sac":
-            raise ValueError(f"learner: must be sac, got {self.learner!r}")
+        super().__post_init__()
         for name in ("bc_warm_start", "reward_normalization", "state_only"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: must be true or false, got {getattr(self, name)!r}")
 
     def loop_settings(self, config: TrainConfig) -> LoopSettings:
-        return LoopSettings(
-            env_steps=self.env_steps, random_steps=self.random_steps, round_steps=self.round_steps,
-            disc_updates=self.disc_updates, demo_batch=self.demo_batch,
+        return replace(
+            super().loop_settings(config), disc_updates=self.disc_updates, demo_batch=self.demo_batch,
             gradient_penalty=self.gradient_penalty, disc_lr=self.rl_lr,
-            reward_normalization=self.reward_normalization, seed=config.seed,
-            sac=SacSettings(
-                hidden_dims=tuple(config.hidden_dims), lr=self.rl_lr, batch_size=self.rl_batch_size
-            ),
+            reward_normalization=self.reward_normalization,
         )
-
-
-class RoundReporter:
-    """A round's figures into the job: ``metrics["irl"]`` rows, progress in env steps, and a
-    checkpoint when one is due."""
-
-    def __init__(self, hooks: JobHooks, total_steps: int, key: str) -> None:
-        self.hooks, self.total_steps, self.key = hooks, total_steps, key
-
-    def __call__(self, loop: AdversarialLoop) -> None:
-        metrics, state = self.hooks.metrics, loop.state
-        metrics["irl"] = list(state.history)
-        metrics["env_steps"] = state.env_steps
-        checkpoint = self.hooks.checkpoint_due()
-        self.hooks.report(0.98 * state.env_steps / self.total_steps, force=checkpoint)
-        if checkpoint:
-            self.hooks.save_checkpoint(loop.to_bytes(self.key))
 
 
 def warm_start_config(config: TrainConfig) -> TrainConfig:

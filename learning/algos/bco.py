@@ -21,7 +21,7 @@ import numpy as np
 
 from learning.algos.bc import TrainResult, train_bc
 from learning.algos.jobs import Algorithm, EpochReporter, JobHooks, Requirements, RunInputs
-from learning.algos.options import bounded, check_bounds
+from learning.checks import bounded, check_bounds
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.interactive import aggregate, check_demonstrations
 from learning.envs.registry import check_env_id

@@ -27,7 +27,7 @@ from learning.algos import dagger_state
 from learning.algos.bc import TrainResult, train_bc
 from learning.algos.dagger_state import DaggerState
 from learning.algos.jobs import Algorithm, EpochReporter, JobHooks, Requirements, RunInputs
-from learning.algos.options import bounded, check_bounds
+from learning.checks import bounded, check_bounds
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.envs.experts import Expert, get_expert, has_expert
 from learning.envs.interactive import aggregate, check_demonstrations

@@ -83,7 +83,7 @@ class Algorithm:
     summary: str
     """One line for ``/docs`` and the dashboard."""
     options: type
-    """Its options dataclass (fields made by ``learning.algos.options.bounded``)."""
+    """Its options dataclass (fields made by ``learning.checks.bounded``)."""
     requires: Requirements
     run: Callable[[RunInputs, JobHooks], TrainResult]
     """Runs it in a job, resuming from ``hooks.load_checkpoint()`` when there is one."""

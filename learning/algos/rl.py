@@ -1,4 +1,5 @@
-"""``rl``: a fresh policy trained by SAC in ``env_id`` on a stored learned reward alone.
+"""``rl``: a fresh policy trained by SAC in ``env_id`` on a stored learned reward alone; its
+options and round reporting are also those of ``airl`` and ``gail`` (``learning.algos.airl``).
 
 No dataset and no env reward: the reward is a version's AIRL/GAIL reward
 (``learning.irl.reward``), its g scored on every replay batch. It is the standard test of a
@@ -10,7 +11,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Literal
 
-from learning.algos.airl import RoundReporter
 from learning.algos.bc import TrainResult
 from learning.algos.jobs import Algorithm, JobHooks, Requirements, RunInputs
 from learning.checks import bounded, check_bounds
@@ -29,11 +29,11 @@ class RlOptions:
     learner: Literal["sac"] = "sac"
     """The off-policy RL learner."""
     random_steps: int = bounded(1_000, 0, 100_000)
-    """Uniform random steps before the learner acts."""
+    """Uniform random steps before the learner acts (they also fill the replay buffer)."""
     round_steps: int = bounded(1_000, 100, 100_000)
-    """Env steps per row of curves (and possible checkpoint)."""
+    """Env steps per round: a row of curves, a possible checkpoint (and discriminator updates)."""
     rl_lr: float = bounded(3e-4, 1e-6, 1e-1)
-    """Learning rate of the actor, critics and temperature."""
+    """Learning rate of the actor, critics and temperature (and discriminator)."""
     rl_batch_size: int = bounded(256, 16, 4096)
     """SAC's replay batch."""
 
@@ -50,6 +50,23 @@ class RlOptions:
                 hidden_dims=tuple(config.hidden_dims), lr=self.rl_lr, batch_size=self.rl_batch_size
             ),
         )
+
+
+class RoundReporter:
+    """A round's figures into the job: ``metrics["irl"]`` rows, progress in env steps, and a
+    checkpoint when one is due."""
+
+    def __init__(self, hooks: JobHooks, total_steps: int, key: str) -> None:
+        self.hooks, self.total_steps, self.key = hooks, total_steps, key
+
+    def __call__(self, loop: AdversarialLoop) -> None:
+        metrics, state = self.hooks.metrics, loop.state
+        metrics["irl"] = list(state.history)
+        metrics["env_steps"] = state.env_steps
+        checkpoint = self.hooks.checkpoint_due()
+        self.hooks.report(0.98 * state.env_steps / self.total_steps, force=checkpoint)
+        if checkpoint:
+            self.hooks.save_checkpoint(loop.to_bytes(self.key))
 
 
 def train_rl(inputs: RunInputs, hooks: JobHooks | None = None) -> TrainResult:
