@@ -22,7 +22,7 @@ import numpy as np
 from learning.algos.bc import TrainResult, train_bc
 from learning.algos.jobs import Algorithm, EpochReporter, JobHooks, Requirements, RunInputs
 from learning.checks import bounded, check_bounds
-from learning.data.demonstrations import ActionSpec, Demonstrations
+from learning.data.demonstrations import ActionSpec, Demonstrations, consecutive_pairs
 from learning.envs.interactive import aggregate, check_demonstrations
 from learning.envs.registry import check_env_id
 from learning.envs.rollout import collect
@@ -124,19 +124,6 @@ def train_inverse_dynamics(config: TrainConfig, transitions: Demonstrations) -> 
         val_accuracy=best.get("val_accuracy"),
         transitions=transitions.num_transitions,
     )
-
-
-def consecutive_pairs(demos: Demonstrations) -> tuple[np.ndarray, np.ndarray]:
-    """Rows with a known successor and those successors: ((N,) int64, (N, obs_dim) float32).
-
-    ``next_observations`` when the data has them; otherwise the next row of the same
-    episode, so each episode's last step is dropped.
-    """
-    if demos.next_observations is not None:
-        return np.arange(demos.num_transitions), demos.next_observations
-    last_rows = np.array([s.stop - 1 for s in demos.episode_slices()], dtype=np.int64)
-    rows = np.setdiff1d(np.arange(demos.num_transitions), last_rows)  # (N,)
-    return rows, demos.observations[rows + 1]
 
 
 def label_demonstrations(demos: Demonstrations, idm: InverseDynamics, spec: ActionSpec) -> Demonstrations:

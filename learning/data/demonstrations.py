@@ -141,3 +141,16 @@ def check_images(images: dict[str, np.ndarray], rows: int) -> None:
         if frames.shape[0] != rows:
             detail = f"has {frames.shape[0]} frames but observations has {rows} rows; give one frame per row"
             raise DataError(field_name, detail)
+
+
+def consecutive_pairs(demos: Demonstrations) -> tuple[np.ndarray, np.ndarray]:
+    """Rows with a known successor and those successors: ((N,) int64, (N, obs_dim) float32).
+
+    ``next_observations`` when the data has them; otherwise the next row of the same
+    episode, so each episode's last step is dropped.
+    """
+    if demos.next_observations is not None:
+        return np.arange(demos.num_transitions), demos.next_observations
+    last_rows = np.array([s.stop - 1 for s in demos.episode_slices()], dtype=np.int64)
+    rows = np.setdiff1d(np.arange(demos.num_transitions), last_rows)  # (N,)
+    return rows, demos.observations[rows + 1]

@@ -27,7 +27,7 @@ import safetensors.torch
 import torch
 from torch import Tensor
 
-from learning.data.demonstrations import Demonstrations
+from learning.data.demonstrations import Demonstrations, consecutive_pairs
 from learning.envs.registry import action_spec, make_env
 from learning.irl.reward import LearnedReward, RewardNet, RewardSpec
 from learning.irl.sac import ReplayBuffer, Sac, SacSettings, transitions_of
@@ -77,7 +77,8 @@ class Demonstrated:
     """The demonstrations as discriminator rows with absorbing flags (terminals -> absorbing)."""
 
     def __init__(self, demos: Demonstrations, to_unit: Callable[[np.ndarray], np.ndarray]) -> None:
-        rows, next_obs = _pairs(demos)
+        rows, successors = consecutive_pairs(demos)
+        next_obs = np.asarray(successors, np.float32)
         observations = demos.observations[rows].astype(np.float32)
         terminals = np.zeros(len(rows), np.bool_) if demos.terminals is None else demos.terminals[rows]
         flat = transitions_of(observations, next_obs, terminals)
@@ -96,15 +97,6 @@ class Demonstrated:
     def sample(self, rng: np.random.Generator, batch: int) -> dict[str, Tensor]:
         rows = torch.from_numpy(rng.integers(self.size, size=batch))
         return {k: v[rows] for k, v in self.tensors.items()}
-
-
-def _pairs(demos: Demonstrations) -> tuple[np.ndarray, np.ndarray]:
-    """Rows with a known successor, and the successors."""
-    if demos.next_observations is not None:
-        return np.arange(demos.num_transitions), np.asarray(demos.next_observations, np.float32)
-    last = np.array([s.stop - 1 for s in demos.episode_slices()], dtype=np.int64)
-    rows = np.setdiff1d(np.arange(demos.num_transitions), last)
-    return rows, demos.observations[rows + 1].astype(np.float32)
 
 
 class AdversarialLoop:
