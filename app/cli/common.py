@@ -8,8 +8,10 @@ bad argument is exit code 2, Ctrl-C 130.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Annotated, Any, NoReturn
 
 import typer
@@ -81,6 +83,23 @@ def default_version(client: Client, name: str, version: int | str | None) -> int
     if chosen is None:
         fail(f"policy {name!r} has no versions yet")
     return chosen  # type: ignore[return-value]
+
+
+def version_number(client: Client, name: str, version: int | str | None) -> int:
+    """``default_version``, an alias taken by its number (downloads are named, and taken, by it)."""
+    chosen = default_version(client, name, version)
+    return client.policies.version(name, chosen).version if isinstance(chosen, str) else chosen
+
+
+def write_file(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: never a half-written file under the name asked for."""
+    partial = path.with_name(f".{path.name}.partial")
+    try:
+        partial.write_bytes(data)
+        os.replace(partial, path)
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        fail(f"cannot write {path}: {exc.strerror or exc}")
 
 
 def started(client: Client, job: Job, wait: bool, as_json: bool) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -19,6 +18,8 @@ from app.cli.common import (
     policy_ref,
     print_json,
     version_arg,
+    version_number,
+    write_file,
 )
 from app.cli.tables import (
     action_text,
@@ -237,18 +238,10 @@ def export(
         fail(f"--format must be one of {', '.join(ARTIFACT_SUFFIX)}, not {fmt!r}", 2)
     name, wanted = policy_ref(ref)
     with connect(url) as client:
-        chosen = default_version(client, name, wanted)
-        if isinstance(chosen, str):  # an alias: the file is named, and taken, by its number
-            chosen = client.policies.version(name, chosen).version
+        chosen = version_number(client, name, wanted)
         data = client.policies.artifact(name, chosen, format=fmt)
     path = output or Path(f"{name}-v{chosen}.{ARTIFACT_SUFFIX[fmt]}")
-    partial = path.with_name(f".{path.name}.partial")
-    try:
-        partial.write_bytes(data)
-        os.replace(partial, path)  # never a half-written file under the name asked for
-    except OSError as exc:
-        partial.unlink(missing_ok=True)
-        fail(f"cannot write {path}: {exc.strerror or exc}")
+    write_file(path, data)
     typer.echo(f"wrote {name}@{chosen} ({fmt}, {len(data):,} bytes) to {path}")
 
 

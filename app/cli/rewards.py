@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import typer
 
-from app.cli.common import JsonOpt, UrlOpt, connect, default_version, fail, print_json, version_arg
+from app.cli.common import JsonOpt, UrlOpt, connect, fail, print_json, version_arg, version_number, write_file
 from app.cli.tables import table
 
 reward_cli = typer.Typer(help="Learned rewards (airl, gail versions): download one, score rows with it.",
@@ -35,18 +34,10 @@ def get(
     if fmt not in SUFFIX:
         fail(f"--format must be one of {', '.join(SUFFIX)}, not {fmt!r}", 2)
     with connect(url) as client:
-        chosen = default_version(client, name, version_arg(version))
-        if isinstance(chosen, str):  # an alias: the file is named, and taken, by its number
-            chosen = client.policies.version(name, chosen).version
+        chosen = version_number(client, name, version_arg(version))
         data = client.policies.reward(name, chosen, format=fmt)
     path = output or Path(f"{name}-v{chosen}-reward.{SUFFIX[fmt]}")
-    partial = path.with_name(f".{path.name}.partial")
-    try:
-        partial.write_bytes(data)
-        os.replace(partial, path)  # never a half-written file under the name asked for
-    except OSError as exc:
-        partial.unlink(missing_ok=True)
-        fail(f"cannot write {path}: {exc.strerror or exc}")
+    write_file(path, data)
     typer.echo(f"wrote the reward of {name}@{chosen} ({fmt}, {len(data):,} bytes) to {path}")
 
 
