@@ -49,14 +49,16 @@ class GMMConfig(FamilyConfig):
     vary) do not drown the mean gradients of broad ones and hard samples are fitted rather
     than explained away by a wide component; 0 is the plain NLL."""
 
-    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 200, "keep_best": False}
-    """200 epochs, the last weights kept. The mixture splits its modes late and in jumps, and
-    no validation choice of epoch held on every set (training seeds 0/1/2, 10 episodes):
+    TRAINING: ClassVar[dict[str, Any]] = {"epochs": 200, "val_split": 0.0}
+    """200 epochs on every episode, the last weights kept. The mixture splits its modes late
+    and in jumps, and no validation choice of epoch held on every set (training seeds 0/1/2,
+    10 episodes):
     bimodal Reacher success 0.7 / 0.6 / 0.0 keeping the epoch of the best most-likely-mean
     error, 0.9 / 0.7 / 0.9 that of the closest mean of weight >= 0.1; Pendulum-v1 1.005 /
     1.006 / 0.994 and 1.005 / 0.736 / 0.948 normalised; the last of 200 epochs (no validation)
-    0.9 / 1.0 / 0.9 and 1.006 / 1.005 / 1.004.
-    Early stopping (patience 50) kept epoch 6 on Pendulum-v1's 2 validation episodes (-0.27)."""
+    0.9 / 1.0 / 0.9 and 1.006 / 1.005 / 1.004 (20 episodes: Pendulum 0.998 / 0.997 / 0.996;
+    the last epoch with 2 of its 20 episodes held out: 0.645 / 0.661 / 0.990). Early stopping
+    (patience 50) kept epoch 6 on Pendulum-v1's 2 validation episodes (-0.27)."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"num_modes": 2},
         "aggressive": {"num_modes": 8},

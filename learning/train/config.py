@@ -188,11 +188,18 @@ class TrainConfig:
 
 def _training_defaults(training: dict[str, Any], d: dict[str, Any]) -> dict[str, Any]:
     """The request's common keys ``d`` completed with the family's ``TRAINING`` defaults: its
-    length (epochs or max_steps) unless the request chose one, any other key unless the
-    request sent it."""
+    length (epochs or max_steps) unless the request chose one, its val_split unless the
+    request asks something of validation (keep_best, a patience: then it keeps the best
+    epoch), any other key unless the request sent it."""
     length = ("epochs", "max_steps")
-    chose_length = any(k in d for k in length)
-    return {k: v for k, v in training.items() if k not in d and not (chose_length and k in length)} | d
+    skip = set(d)
+    if skip & set(length):
+        skip |= set(length)
+    if d.get("early_stopping_patience") is not None:  # stopping on validation keeps the best
+        skip |= {"val_split", "keep_best"}
+    if "keep_best" in d:
+        skip.add("val_split")
+    return {k: v for k, v in training.items() if k not in skip} | d
 
 
 PRESETS: dict[str, TrainConfig] = {

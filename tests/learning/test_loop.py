@@ -225,12 +225,14 @@ class TestTrainingLength:
         training = registry.get_family(policy_type).config.TRAINING
         default = TrainConfig.from_dict({"policy_type": policy_type})
         assert (default.epochs, default.max_steps) == (training["epochs"], None) != (100, None)
-        assert default.keep_best is training["keep_best"] is False
+        assert not default.keep_best or default.val_split == 0  # the last weights
         by_epochs = TrainConfig.from_dict({"policy_type": policy_type, "epochs": 7})
-        assert by_epochs.max_steps is None and by_epochs.epochs == 7 and by_epochs.keep_best is False
+        assert by_epochs.max_steps is None and by_epochs.epochs == 7
         by_steps = TrainConfig.from_dict({"policy_type": policy_type, "max_steps": 9})
         assert (by_steps.max_steps, by_steps.epochs) == (9, 100)
-        assert TrainConfig.from_dict({"policy_type": policy_type, "keep_best": True}).keep_best is True
+        for asks in ({"keep_best": True}, {"early_stopping_patience": 3}):  # validation it asks for
+            config = TrainConfig.from_dict({"policy_type": policy_type, **asks})
+            assert config.keep_best is True and config.val_split == 0.1
 
     def test_mlp_keeps_the_presets_epochs(self):
         config = TrainConfig.from_dict({"policy_type": "mlp"})
