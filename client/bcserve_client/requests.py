@@ -127,8 +127,8 @@ class GmmTrainConfig(TypedDict, total=False):
     """Cap on gradient steps; when set it replaces epochs (the last epoch may be partial). Range [1,
     100000000]."""
     val_split: float
-    """Fraction of episodes held out for validation (0 keeps the last weights, no validation). Range
-    [0.0, 1.0). Default 0.1."""
+    """Fraction of episodes held out for validation (0 keeps the last weights, no validation). gmm
+    default 0.0 (unless the request sets epochs or max_steps). Range [0.0, 1.0). Default 0.0."""
     dropout: float
     """Dropout probability after every hidden activation, during training only. Range [0.0, 1.0).
     Default 0.0."""
@@ -157,8 +157,7 @@ class GmmTrainConfig(TypedDict, total=False):
     keep_best: bool
     """Keep the weights of the epoch with the best validation loss (or the family's selection
     metric); false keeps the last epoch's, validation is still reported (the default of gmm and
-    diffusion, ``FamilyConfig.TRAINING``). gmm default False (unless the request sets epochs or
-    max_steps). Default false."""
+    diffusion, ``FamilyConfig.TRAINING``). Default true."""
     early_stopping_patience: int | None
     """Stop after this many epochs without a better validation loss; None trains all epochs. Range
     [1, inf)."""
@@ -450,7 +449,7 @@ class AdversarialOptions(TypedDict, total=False):
     """SAC's replay batch. Range [16, 4096]. Default 256."""
     disc_updates: int
     """Discriminator updates per round (each round: ``round_steps`` env steps). Range [1, 10000].
-    Default 100."""
+    Default 50."""
     demo_batch: int
     """Demonstration transitions (and as many learner ones) per discriminator batch. Range [16,
     4096]. Default 256."""

@@ -39,6 +39,8 @@ EPISODE_SEED_OFFSET = 20_000
 """Training episodes reset with seeds from ``seed + EPISODE_SEED_OFFSET`` on, away from the
 seeds evaluations use."""
 RewardSource = Literal["discriminator", "learned", "env"]
+SCORE_EVERY = 64
+"""New rows are scored in batches of this many; until then they are not sampled."""
 
 
 @dataclass(frozen=True)
@@ -240,9 +242,10 @@ class AdversarialLoop:
         normalised this way, 0.603 with the flag penalised too (the same 4 of 10 starts
         ended within 16 steps in every variant tried), 0.011 without absorbing states."""
         assert self.net is not None
-        mix = torch.rand(len(expert[0]), 1, generator=self.generator)
+        n = max(len(expert[0]) // 2, 1)  # half the batch: a regulariser, at half the double backward
+        mix = torch.rand(n, 1, generator=self.generator)
         state, actions, next_state = (
-            (mix * e + (1 - mix) * other).requires_grad_(True)
+            (mix * e[:n].detach() + (1 - mix) * other[:n].detach()).requires_grad_(True)
             for e, other in zip(expert, learner, strict=True)
         )
         mixed = [state, actions, next_state]
@@ -297,9 +300,11 @@ class AdversarialLoop:
                 self._set_statistics(np.concatenate([self._demo_observations, explored]))
                 self.refresh_rewards(all_rows=True)
             if st.env_steps >= s.random_steps:
-                self.refresh_rewards()
+                if self.scored == 0 or self.buffer.size - self.scored >= SCORE_EVERY:
+                    self.refresh_rewards()
+                scored = None if self.source == "env" else self.scored
                 for _ in range(s.updates_per_step):
-                    batch = self.buffer.sample(self.rng, s.sac.batch_size)
+                    batch = self.buffer.sample(self.rng, s.sac.batch_size, rows_below=scored)
                     figures = self.sac.update(
                         batch["observations"], batch["absorbing"], batch["actions"], self.rewards(batch),
                         batch["next_observations"], batch["next_absorbing"], batch["done"], self.generator,

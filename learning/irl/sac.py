@@ -73,6 +73,8 @@ class Sac(nn.Module):
         super().__init__()
         self.settings, self.action, self.observation_dim = settings, action, observation_dim
         self.act_dim = action.dim
+        low, high = torch.tensor(action.low), torch.tensor(action.high)
+        self._mid, self._half = (high + low) / 2, (high - low) / 2
         mean = np.zeros(observation_dim) if observation_mean is None else observation_mean
         std = np.ones(observation_dim) if observation_std is None else observation_std
         self.register_buffer("observation_mean", torch.as_tensor(mean, dtype=torch.float32).clone())
@@ -131,8 +133,7 @@ class Sac(nn.Module):
 
     def to_env_tensor(self, actions: Tensor) -> Tensor:
         """(N, A) actions in [-1, 1] -> the env's box, as a tensor."""
-        low, high = torch.tensor(self.action.low), torch.tensor(self.action.high)
-        return (high + low) / 2 + (high - low) / 2 * actions
+        return self._mid + self._half * actions
 
     def from_env(self, actions: np.ndarray) -> np.ndarray:
         low, high = np.asarray(self.action.low, np.float32), np.asarray(self.action.high, np.float32)
@@ -279,8 +280,11 @@ class ReplayBuffer:
         self.position = (self.position + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, rng: np.random.Generator, batch: int) -> dict[str, Tensor]:
-        rows = rng.integers(self.size, size=batch)
+    def sample(
+        self, rng: np.random.Generator, batch: int, rows_below: int | None = None
+    ) -> dict[str, Tensor]:
+        """``batch`` rows drawn uniformly from the first ``rows_below`` (default: all)."""
+        rows = rng.integers(self.size if rows_below is None else rows_below, size=batch)
         return {name: torch.from_numpy(a[rows]) for name, a in self.arrays.items()}
 
     def state_tensors(self) -> dict[str, Tensor]:
