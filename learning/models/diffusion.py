@@ -49,7 +49,11 @@ action range). A fixed +-5 std cut off InvertedPendulum-v5's corrective first ac
 
 @dataclass(frozen=True)
 class DiffusionConfig(FamilyConfig):
-    """Options of ``diffusion``; the denoiser MLP takes the common hidden_dims."""
+    """Options of ``diffusion``; the denoiser MLP takes the common hidden_dims. Trains 300 epochs
+    and keeps the last weights (``TRAINING``): for pauses and several ways of acting (pausing
+    Reacher success 0.83, bimodal 0.78, 0.88 executing 4 per chunk; Pendulum-v1 0.999,
+    InvertedPendulum-v5 0.946 normalised; mean of 3 training seeds); the slowest to train and
+    predict (DDIM, 10 steps, 4 samples)."""
 
     horizon: int = bounded(8, 1, MAX_HORIZON)
     """Actions per denoised chunk."""

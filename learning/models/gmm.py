@@ -37,7 +37,10 @@ away, e.g. Pendulum's bang-bang swing-up, instead of fitting them)."""
 
 @dataclass(frozen=True)
 class GMMConfig(FamilyConfig):
-    """Options of ``gmm``; the trunk takes the common hidden_dims, activation, dropout, ensemble_size."""
+    """Options of ``gmm``; the trunk takes the common hidden_dims, activation, dropout, ensemble_size.
+    Trains 200 epochs on every episode (``TRAINING``) and keeps its mode through a rollout: for
+    two ways of acting in one state (bimodal Reacher success 0.93, Pendulum-v1 0.997 normalised,
+    mean of 3 training seeds, ``benchmarks/families_quality.py``); not for pauses (0.23)."""
 
     num_modes: int = bounded(3, 1, MAX_MODES)
     """Mixture components K per ensemble member. 3 rather than 5: on Pendulum-v1's swing-up
