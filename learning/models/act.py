@@ -110,6 +110,10 @@ class ACTConfig(FamilyConfig):
     pause (pausing Reacher success 0.7 against 0.2 re-planning every step) but lags behind a
     fast feedback task (Pendulum-v1 0.57 normalised against 0.96), so it is not the default."""
 
+    TRAINING: ClassVar[dict[str, Any]] = {"keep_best": False, "ema_decay": 0.99}
+    """The standard 100 epochs, the moving average of the weights (decay 0.99) kept: the
+    first-action selection kept weakly swinging epochs on Pendulum-v1 (training seeds 1/2,
+    20 episodes: 0.688 / 0.921 normalised, the average of the last weights 0.820 / 0.998)."""
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "conservative": {"d_model": 16, "feedforward_dim": 32},
         "aggressive": {"d_model": 64, "num_layers": 2, "num_heads": 4, "feedforward_dim": 128},

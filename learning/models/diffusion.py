@@ -73,7 +73,12 @@ class DiffusionConfig(FamilyConfig):
     """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps."""
 
     TRAINING: ClassVar[dict[str, Any]] = {"epochs": 300, "keep_best": False}
-    """300 epochs, the last weights kept. Denoising needs many more passes than regression:
+    """300 epochs, the last weights kept. A moving average of the weights (ema_decay 0.999,
+    as Diffusion Policy keeps) helped the larger sets (training seeds 0/1/2, 20 episodes:
+    bimodal Reacher success 0.78 -> 0.92, pausing 0.83 -> 0.95, InvertedPendulum-v5 0.946 ->
+    0.971 normalised) but lagged on the small ones (Pendulum-v1 0.999 -> 0.878, seed 0 0.845
+    with a warm-up; Reacher-v5 0.997 -> 0.975), so it is not the default. Denoising needs
+    many more passes than regression:
     bimodal Reacher success 0.45 with the standard 100 epochs (3500 steps), 0.9 with 286
     (10000 steps, kept epoch 266, training seed 0). In epochs, so a small set trains fewer
     steps (a fixed 10000 steps took 103 s on Pendulum-v1's 20 demonstrations, 714 epochs).

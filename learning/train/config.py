@@ -90,6 +90,10 @@ class TrainConfig:
     """Keep the weights of the epoch with the best validation loss (or the family's selection
     metric); false keeps the last epoch's, validation is still reported (the default of gmm
     and diffusion, ``FamilyConfig.TRAINING``)."""
+    ema_decay: float | None = bounded(None, 0.0, lt=1.0)
+    """Keep an exponential moving average of the weights (this decay per step) and store it
+    instead of the raw weights (validation still scores the raw ones); null: off (the
+    default but for act, 0.99: ``FamilyConfig.TRAINING``)."""
     early_stopping_patience: int | None = bounded(None, 1)
     """Stop after this many epochs without a better validation loss; None trains all epochs."""
     seed: int = bounded(0, 0, 2**63 - 1)

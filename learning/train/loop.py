@@ -4,10 +4,11 @@ Per step: ``loss, metrics = model.loss(batch)`` -> ``loss.backward()`` (the engi
 directly, :func:`learning.private_torch.backward`) -> one fused AdamW
 step (``learning.train.optim``). Batches are slices of a per-epoch gathered permutation
 (one member) or of one bootstrap draw per member, as rows or as sequence windows
-(``learning.models.base.Batch``). Metrics are reduced once per epoch (one sync); the
-best-validation weights are kept (lowest validation ``"selection"`` where the family reports
-one, else lowest validation loss); ``checkpoint``/``restore`` make training resumable
-bit for bit.
+(``learning.models.base.Batch``), with an optional moving average of the weights
+(``ema_decay``). Metrics are reduced once per epoch (one sync); the best-validation weights
+are kept (lowest validation ``"selection"`` where the family reports one, else lowest
+validation loss), or the last (``keep_best`` false); the notes end with why training stopped.
+``checkpoint``/``restore`` make training resumable bit for bit.
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ EVAL_CHUNK = 8192
 """Validation rows per forward pass."""
 EVAL_CHUNK_FRAMES = 256
 """Validation rows per forward pass of a model with cameras (its encoders' activations)."""
+EMA_WARMUP = 10
+"""The weight average's decay at step n is min(ema_decay, (1 + n) / (EMA_WARMUP + n)): it
+forgets the first weights quickly, and a short run averages over fewer of its last steps."""
 STOP_REASONS = ("epochs", "max_steps", "early_stopping")
 """Why training ended: all ``epochs`` run, the ``max_steps`` budget spent, or
 ``early_stopping_patience`` epochs without a better validation selection."""
@@ -126,6 +130,10 @@ class Trainer:
         # Action ids get a trailing axis so batches gather straight into (E, B, 1).
         self.train_targets = data.train_y[:, None] if model.discrete else data.train_y
         self.best = [p.detach().clone() for p in self.params]
+        self.ema = None if config.ema_decay is None else [p.detach().clone() for p in self.params]
+        """The moving average of the weights (``ema_decay``), what ``best`` copies; None: off."""
+        self._weights = [p.detach() for p in self.params]
+        self._ema_updates = 0
         self.epoch = 0  # epochs completed
         self.step = 0
         self.best_val_loss: float | None = None
@@ -146,6 +154,7 @@ class Trainer:
 
     def run(self, on_epoch: OnEpoch | None, checkpoint_every: int) -> None:
         self.model.train()
+        self._ema_updates = self.step
         while not self._done():
             started = time.perf_counter()
             steps = min(self.steps_per_epoch, self.total_steps - self.step)
@@ -170,6 +179,13 @@ class Trainer:
         # loss.backward() without its Python wrapper; no ones_like per step
         backward(loss, LOSS_GRAD if loss.dtype == LOSS_GRAD.dtype else torch.ones_like(loss))
         self.optimizer.step()
+        if self.ema is not None:
+            assert self.config.ema_decay is not None
+            n = self._ema_updates  # steps averaged so far
+            decay = min(self.config.ema_decay, (1 + n) / (EMA_WARMUP + n))
+            self._ema_updates += 1
+            for e, w in zip(self.ema, self._weights, strict=True):
+                e.lerp_(w, 1.0 - decay)
         return metrics
 
     def _done(self) -> bool:
@@ -323,8 +339,8 @@ class Trainer:
         if last or selection is None or self.best_selection is None or selection < self.best_selection:
             self.best_val_loss, self.best_epoch, self.epochs_since_best = val_loss, self.epoch, 0
             self.best_selection = selection
-            for b, p in zip(self.best, self.params, strict=True):
-                b.copy_(p.detach())
+            for b, p in zip(self.best, self.ema or self._weights, strict=True):
+                b.copy_(p)
         else:
             self.epochs_since_best += 1
         return EpochMetrics(
@@ -360,6 +376,8 @@ class Trainer:
             tensors[f"best.{name}"] = b.clone()
             tensors[f"adam.exp_avg.{name}"] = m.clone()
             tensors[f"adam.exp_avg_sq.{name}"] = v.clone()
+        for name, e in zip(self.names, self.ema or [], strict=False):
+            tensors[f"ema.{name}"] = e.clone()
         state = {
             "epoch": self.epoch,
             "step": self.step,
@@ -386,6 +404,8 @@ class Trainer:
                     m.copy_(tensors[f"adam.exp_avg.{name}"])
                     v.copy_(tensors[f"adam.exp_avg_sq.{name}"])
                 opt.step_count.copy_(tensors["adam.step"][0])
+                for name, e in zip(self.names, self.ema or [], strict=False):
+                    e.copy_(tensors[f"ema.{name}"])
             self.generator.set_state(tensors["rng"])
             self.epoch, self.step = int(state["epoch"]), int(state["step"])
             self.best_val_loss, self.best_epoch = state["best_val_loss"], int(state["best_epoch"])

@@ -281,3 +281,32 @@ class TestTrainingLength:
         assert result.best_epoch == 1 + int(np.argmin(selection))
         assert len(result.history) == result.best_epoch + 2 < 30
         assert "no better validation selection for 2 epochs" in result.notes[-1]
+
+
+class TestWeightAverage:
+    """``ema_decay``: the stored weights are the moving average of the trained ones."""
+
+    def test_the_average_follows_the_weights_by_its_decay_and_resumes_exactly(self):
+        demos = make_demos(episodes=10, steps=20)
+        base = TrainConfig(hidden_dims=(16,), batch_size=32, epochs=4, lr=0.01, keep_best=False)
+        raw, same = train_bc(base, demos), train_bc(replace(base, ema_decay=0.0), demos)
+        for a, b in zip(raw.policy.model.parameters(), same.policy.model.parameters(), strict=True):
+            assert torch.equal(a, b)  # decay 0: the average is the weights themselves
+        config = replace(base, ema_decay=0.9)
+        full, saved = train_bc(config, demos), []
+
+        def stop(metrics, state):
+            saved.append(state.to_bytes())
+            if metrics.epoch == 2:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            train_bc(config, demos, on_epoch=stop)
+        resumed = train_bc(config, demos, resume=saved[-1])
+        for a, b, r in zip(
+            full.policy.model.parameters(),
+            resumed.policy.model.parameters(),
+            raw.policy.model.parameters(),
+            strict=True,
+        ):
+            assert torch.equal(a, b) and not torch.equal(a, r)
