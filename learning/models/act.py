@@ -58,8 +58,9 @@ class ACTConfig(FamilyConfig):
     """Options of ``act``; the observation encoder takes the common hidden_dims and activation.
     The default sizes train the standard 100 epochs in 5-22 s on the benchmark sets (2 shared
     CPU cores) and predict in a few milliseconds; presets change the common options only.
-    For chunked control of experts (InvertedPendulum-v5 1.00 normalised, pausing Reacher 0.43,
-    0.67 with temporal_ensemble 0.01, bimodal 0.68; Pendulum-v1 0.69-1.00 by training seed)."""
+    For pauses and several ways of acting (pausing Reacher success 0.80, bimodal 0.78, 0.92 /
+    0.93 with temporal_ensemble 0.01; InvertedPendulum-v5 1.00 normalised, Pendulum-v1 0.82-1.00
+    by training seed; mean of 3 training seeds, ``benchmarks/families_quality.py``)."""
 
     chunk_size: int = bounded(10, 1, MAX_CHUNK)
     """Future actions predicted per observation."""
