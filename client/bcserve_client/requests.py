@@ -84,6 +84,10 @@ class MlpTrainConfig(TypedDict, total=False):
     """Keep the weights of the epoch with the best validation loss (or the family's selection
     metric); false keeps the last epoch's, validation is still reported (the default of gmm and
     diffusion, ``FamilyConfig.TRAINING``). Default true."""
+    ema_decay: float | None
+    """Keep an exponential moving average of the weights (this decay per step) and store it instead
+    of the raw weights (validation still scores the raw ones); null: off (the default but for
+    act, 0.99: ``FamilyConfig.TRAINING``). Range [0.0, 1.0)."""
     early_stopping_patience: int | None
     """Stop after this many epochs without a better validation loss; None trains all epochs. Range
     [1, inf)."""
@@ -105,7 +109,10 @@ class MlpTrainConfig(TypedDict, total=False):
 
 class GmmTrainConfig(TypedDict, total=False):
     """policy_type gmm. Options of ``gmm``; the trunk takes the common hidden_dims, activation,
-    dropout, ensemble_size. Defaults: the standard preset."""
+    dropout, ensemble_size. Trains 200 epochs on every episode (``TRAINING``) and keeps its mode
+    through a rollout: for two ways of acting in one state (bimodal Reacher success 0.93,
+    Pendulum-v1 0.997 normalised, mean of 3 training seeds, ``benchmarks/families_quality.py``);
+    not for pauses (0.23). Defaults: the standard preset."""
     hidden_dims: list[int]
     """Widths of the hidden layers of every ensemble member; () gives a linear policy. Presets:
     conservative [128, 128], aggressive [512, 512, 256]. At most 16 items; items in [1, 8192].
@@ -158,6 +165,10 @@ class GmmTrainConfig(TypedDict, total=False):
     """Keep the weights of the epoch with the best validation loss (or the family's selection
     metric); false keeps the last epoch's, validation is still reported (the default of gmm and
     diffusion, ``FamilyConfig.TRAINING``). Default true."""
+    ema_decay: float | None
+    """Keep an exponential moving average of the weights (this decay per step) and store it instead
+    of the raw weights (validation still scores the raw ones); null: off (the default but for
+    act, 0.99: ``FamilyConfig.TRAINING``). Range [0.0, 1.0)."""
     early_stopping_patience: int | None
     """Stop after this many epochs without a better validation loss; None trains all epochs. Range
     [1, inf)."""
@@ -188,9 +199,12 @@ class GmmTrainConfig(TypedDict, total=False):
 
 class ActTrainConfig(TypedDict, total=False):
     """policy_type act. Options of ``act``; the observation encoder takes the common hidden_dims and
-    activation. The default sizes train in a couple of minutes on 2 CPU cores and predict in a
-    few milliseconds; presets change the common options only (sizes, lr, batch). Defaults: the
-    standard preset."""
+    activation. The default sizes train the standard 100 epochs in 5-22 s on the benchmark sets
+    (2 shared CPU cores) and predict in a few milliseconds; presets change the common options
+    only. For pauses and several ways of acting (pausing Reacher success 0.80, bimodal 0.78, 0.92
+    / 0.93 with temporal_ensemble 0.01; InvertedPendulum-v5 1.00 normalised, Pendulum-v1
+    0.82-1.00 by training seed; mean of 3 training seeds, ``benchmarks/families_quality.py``).
+    Defaults: the standard preset."""
     hidden_dims: list[int]
     """Widths of the hidden layers of every ensemble member; () gives a linear policy. Presets:
     conservative [128, 128], aggressive [512, 512, 256]. At most 16 items; items in [1, 8192].
@@ -241,7 +255,13 @@ class ActTrainConfig(TypedDict, total=False):
     keep_best: bool
     """Keep the weights of the epoch with the best validation loss (or the family's selection
     metric); false keeps the last epoch's, validation is still reported (the default of gmm and
-    diffusion, ``FamilyConfig.TRAINING``). Default true."""
+    diffusion, ``FamilyConfig.TRAINING``). act default False (unless the request sets epochs or
+    max_steps). Default false."""
+    ema_decay: float | None
+    """Keep an exponential moving average of the weights (this decay per step) and store it instead
+    of the raw weights (validation still scores the raw ones); null: off (the default but for
+    act, 0.99: ``FamilyConfig.TRAINING``). act default 0.99 (unless the request sets epochs or
+    max_steps). Range [0.0, 1.0). Default 0.99."""
     early_stopping_patience: int | None
     """Stop after this many epochs without a better validation loss; None trains all epochs. Range
     [1, inf)."""
@@ -313,7 +333,10 @@ class ActTrainConfig(TypedDict, total=False):
 
 class DiffusionTrainConfig(TypedDict, total=False):
     """policy_type diffusion. Options of ``diffusion``; the denoiser MLP takes the common
-    hidden_dims. Defaults: the standard preset."""
+    hidden_dims. Trains 300 epochs and keeps the last weights (``TRAINING``): for pauses and
+    several ways of acting (pausing Reacher success 0.83, bimodal 0.78, 0.88 executing 4 per
+    chunk; Pendulum-v1 0.999, InvertedPendulum-v5 0.946 normalised; mean of 3 training seeds);
+    the slowest to train and predict (DDIM, 10 steps, 4 samples). Defaults: the standard preset."""
     hidden_dims: list[int]
     """Widths of the hidden layers of every ensemble member; () gives a linear policy. Presets:
     conservative [128, 128], aggressive [512, 512, 256]. At most 16 items; items in [1, 8192].
@@ -367,6 +390,10 @@ class DiffusionTrainConfig(TypedDict, total=False):
     metric); false keeps the last epoch's, validation is still reported (the default of gmm and
     diffusion, ``FamilyConfig.TRAINING``). diffusion default False (unless the request sets
     epochs or max_steps). Default false."""
+    ema_decay: float | None
+    """Keep an exponential moving average of the weights (this decay per step) and store it instead
+    of the raw weights (validation still scores the raw ones); null: off (the default but for
+    act, 0.99: ``FamilyConfig.TRAINING``). Range [0.0, 1.0)."""
     early_stopping_patience: int | None
     """Stop after this many epochs without a better validation loss; None trains all epochs. Range
     [1, inf)."""
@@ -449,7 +476,7 @@ class AdversarialOptions(TypedDict, total=False):
     """SAC's replay batch. Range [16, 4096]. Default 256."""
     disc_updates: int
     """Discriminator updates per round (each round: ``round_steps`` env steps). Range [1, 10000].
-    Default 50."""
+    Default 100."""
     demo_batch: int
     """Demonstration transitions (and as many learner ones) per discriminator batch. Range [16,
     4096]. Default 256."""
@@ -545,7 +572,7 @@ PRESETS: tuple[str, ...] = ("conservative", "standard", "aggressive")
 COMMON_OPTIONS: tuple[str, ...] = (
     "hidden_dims", "activation", "lr", "batch_size", "epochs", "max_steps", "val_split", "dropout",
     "weight_decay", "ensemble_size", "augmentation", "noise_injection_std", "action_reg_coef",
-    "normalize_observations", "bound_actions", "observation_mask", "keep_best",
+    "normalize_observations", "bound_actions", "observation_mask", "keep_best", "ema_decay",
     "early_stopping_patience", "seed", "image_encoder", "random_shift",
 )
 """``config`` keys every policy family takes."""

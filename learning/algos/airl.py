@@ -30,7 +30,7 @@ from learning.train.config import TrainConfig
 class AdversarialOptions(RlOptions):
     """Options of ``airl`` and ``gail``: SAC's (those of ``rl``) and the discriminator's."""
 
-    disc_updates: int = bounded(50, 1, 10_000)
+    disc_updates: int = bounded(100, 1, 10_000)
     """Discriminator updates per round (each round: ``round_steps`` env steps)."""
     demo_batch: int = bounded(256, 16, 4096)
     """Demonstration transitions (and as many learner ones) per discriminator batch."""

@@ -242,10 +242,9 @@ class AdversarialLoop:
         normalised this way, 0.603 with the flag penalised too (the same 4 of 10 starts
         ended within 16 steps in every variant tried), 0.011 without absorbing states."""
         assert self.net is not None
-        n = max(len(expert[0]) // 2, 1)  # half the batch: a regulariser, at half the double backward
-        mix = torch.rand(n, 1, generator=self.generator)
+        mix = torch.rand(len(expert[0]), 1, generator=self.generator)
         state, actions, next_state = (
-            (mix * e[:n].detach() + (1 - mix) * other[:n].detach()).requires_grad_(True)
+            (mix * e + (1 - mix) * other).requires_grad_(True)
             for e, other in zip(expert, learner, strict=True)
         )
         mixed = [state, actions, next_state]
