@@ -182,7 +182,8 @@ def family_model(name: str, family: Family) -> type[BaseModel]:
     return create_model(  # type: ignore[call-overload, no-any-return]
         model_name(name),
         __config__=ConfigDict(extra="forbid", title=f"policy_type {name}"),
-        __doc__=f"policy_type {name}. {doc} Defaults: the standard preset.",
+        __doc__=f"policy_type {name}. {doc} Defaults: the standard preset"
+        + (f", with the family's own {_json(family.config.TRAINING)}." if family.config.TRAINING else "."),
         **model_fields(TrainConfig, skip=("options",), changes=changes, described=described),
         **family_fields,
     )

@@ -112,7 +112,8 @@ class GmmTrainConfig(TypedDict, total=False):
     dropout, ensemble_size. Trains 200 epochs on every episode (``TRAINING``) and keeps its mode
     through a rollout: for two ways of acting in one state (bimodal Reacher success 0.93,
     Pendulum-v1 0.997 normalised, mean of 3 training seeds, ``benchmarks/families_quality.py``);
-    not for pauses (0.23). Defaults: the standard preset."""
+    not for pauses (0.23). Defaults: the standard preset, with the family's own {'epochs': 200,
+    'val_split': 0.0}."""
     hidden_dims: list[int]
     """Widths of the hidden layers of every ensemble member; () gives a linear policy. Presets:
     conservative [128, 128], aggressive [512, 512, 256]. At most 16 items; items in [1, 8192].
@@ -204,7 +205,7 @@ class ActTrainConfig(TypedDict, total=False):
     only. For pauses and several ways of acting (pausing Reacher success 0.80, bimodal 0.78, 0.92
     / 0.93 with temporal_ensemble 0.01; InvertedPendulum-v5 1.00 normalised, Pendulum-v1
     0.82-1.00 by training seed; mean of 3 training seeds, ``benchmarks/families_quality.py``).
-    Defaults: the standard preset."""
+    Defaults: the standard preset, with the family's own {'keep_best': False, 'ema_decay': 0.99}."""
     hidden_dims: list[int]
     """Widths of the hidden layers of every ensemble member; () gives a linear policy. Presets:
     conservative [128, 128], aggressive [512, 512, 256]. At most 16 items; items in [1, 8192].
@@ -336,7 +337,8 @@ class DiffusionTrainConfig(TypedDict, total=False):
     hidden_dims. Trains 300 epochs and keeps the last weights (``TRAINING``): for pauses and
     several ways of acting (pausing Reacher success 0.83, bimodal 0.78, 0.88 executing 4 per
     chunk; Pendulum-v1 0.999, InvertedPendulum-v5 0.946 normalised; mean of 3 training seeds);
-    the slowest to train and predict (DDIM, 10 steps, 4 samples). Defaults: the standard preset."""
+    the slowest to train and predict (DDIM, 10 steps, 4 samples). Defaults: the standard preset,
+    with the family's own {'epochs': 300, 'keep_best': False}."""
     hidden_dims: list[int]
     """Widths of the hidden layers of every ensemble member; () gives a linear policy. Presets:
     conservative [128, 128], aggressive [512, 512, 256]. At most 16 items; items in [1, 8192].
@@ -479,7 +481,7 @@ class AdversarialOptions(TypedDict, total=False):
     Default 100."""
     demo_batch: int
     """Demonstration transitions (and as many learner ones) per discriminator batch. Range [16,
-    4096]. Default 256."""
+    4096]. Default 128."""
     gradient_penalty: float
     """Weight of the gradient penalty (||grad|| - 1)^2 on interpolated transitions. Range [0.0,
     1000.0]. Default 10.0."""
