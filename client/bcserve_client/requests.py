@@ -481,7 +481,7 @@ class AdversarialOptions(TypedDict, total=False):
     Default 100."""
     demo_batch: int
     """Demonstration transitions (and as many learner ones) per discriminator batch. Range [16,
-    4096]. Default 128."""
+    4096]. Default 256."""
     gradient_penalty: float
     """Weight of the gradient penalty (||grad|| - 1)^2 on interpolated transitions. Range [0.0,
     1000.0]. Default 10.0."""

@@ -32,7 +32,7 @@ class AdversarialOptions(RlOptions):
 
     disc_updates: int = bounded(100, 1, 10_000)
     """Discriminator updates per round (each round: ``round_steps`` env steps)."""
-    demo_batch: int = bounded(128, 16, 4096)
+    demo_batch: int = bounded(256, 16, 4096)
     """Demonstration transitions (and as many learner ones) per discriminator batch."""
     gradient_penalty: float = bounded(10.0, 0.0, 1000.0)
     """Weight of the gradient penalty (||grad|| - 1)^2 on interpolated transitions."""
