@@ -42,6 +42,15 @@ class Transport(SQLAlchemyTransport):
     Channel = Channel
 
 
+def prepare(url: str) -> None:
+    """Create the broker's tables now, before any API or worker uses them (``bcserve up``)."""
+    from kombu import Connection
+
+    install()
+    with Connection(url) as connection:
+        _ = connection.default_channel.session  # opening the session creates the tables
+
+
 def install() -> None:
     """``sqla+…`` broker URLs use this transport (kombu resolves transports by alias)."""
     for alias in ("sqla", "sqlalchemy"):

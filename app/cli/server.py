@@ -188,13 +188,18 @@ def up(
     data_dir: Annotated[Path, typer.Option()] = Path("./var"),
     workers: Annotated[int, typer.Option(help="worker processes")] = 1,
 ) -> None:
-    """Migrate, then run the API and worker(s) in the foreground; Ctrl-C stops all."""
+    """Migrate (and create the embedded broker's tables), then run the API and worker(s) in the
+    foreground; Ctrl-C stops all."""
     env = _env(data_dir, host, port)
     settings = _settings(env)
     settings.ensure_dirs()
     from app.db.migrate import upgrade
 
     upgrade(settings.database_url)
+    if settings.broker_url.startswith("sqla+"):
+        from app.embedded_broker import prepare
+
+        prepare(settings.broker_url)
     me = [sys.executable, "-m", "app.cli"]
     children: list[subprocess.Popen] = []
     signalled = False
