@@ -1,7 +1,7 @@
 """The interaction loop of ``airl``, ``gail`` and ``rl``: SAC in one env, on a learnt reward.
 
 Every env step adds a transition to the replay buffer and (after ``random_steps`` uniform
-random ones) takes ``updates_per_step`` SAC steps whose rewards the current reward gives the
+random ones) takes one SAC step whose rewards the current reward gives the
 sampled batch. Every ``round_steps`` env steps a round ends: the discriminator (AIRL, GAIL)
 takes ``disc_updates`` steps on demonstration vs replay batches, one row of figures joins
 ``history``, and a checkpoint may be written. A checkpoint (``to_bytes``) holds the networks,
@@ -50,7 +50,6 @@ class LoopSettings:
     env_steps: int = 30_000
     random_steps: int = 1_000
     round_steps: int = 1_000
-    updates_per_step: int = 1
     disc_updates: int = 100
     demo_batch: int = 256
     gradient_penalty: float = 10.0
@@ -134,7 +133,7 @@ class AdversarialLoop:
         if source == "discriminator":
             assert demos is not None and reward_spec is not None
             self.demos = Demonstrated(demos, self.sac.from_env)
-            self.net = RewardNet(reward_spec)
+            self.net = RewardNet(reward_spec, generator=self.generator)
             self.disc_opt = FusedAdamW(list(self.net.parameters()), lr=settings.disc_lr, weight_decay=0.0)
             self._set_statistics(demos.observations)
             self._demo_observations = demos.observations
@@ -302,12 +301,11 @@ class AdversarialLoop:
                 if self.scored == 0 or self.buffer.size - self.scored >= SCORE_EVERY:
                     self.refresh_rewards()
                 scored = None if self.source == "env" else self.scored
-                for _ in range(s.updates_per_step):
-                    batch = self.buffer.sample(self.rng, s.sac.batch_size, rows_below=scored)
-                    figures = self.sac.update(
-                        batch["observations"], batch["absorbing"], batch["actions"], self.rewards(batch),
-                        batch["next_observations"], batch["next_absorbing"], batch["done"], self.generator,
-                    )
+                batch = self.buffer.sample(self.rng, s.sac.batch_size, rows_below=scored)
+                figures = self.sac.update(
+                    batch["observations"], batch["absorbing"], batch["actions"], self.rewards(batch),
+                    batch["next_observations"], batch["next_absorbing"], batch["done"], self.generator,
+                )
             if st.env_steps % s.round_steps == 0 or st.env_steps == s.env_steps:
                 learning = self.source == "discriminator" and st.env_steps >= s.random_steps
                 disc = self.train_discriminator() if learning else {}

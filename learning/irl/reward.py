@@ -96,14 +96,22 @@ class RewardSpec:
             raise ValueError("reward config: gamma must be in (0, 1] and reward_scale > 0")
 
 
-def mlp(input_dim: int, hidden_dims: Sequence[int], output_dim: int = 1) -> nn.Sequential:
-    """A plain ReLU MLP (the discriminator needs double backward for its gradient penalty)."""
+def mlp(
+    input_dim: int, hidden_dims: Sequence[int], output_dim: int = 1, generator: torch.Generator | None = None
+) -> nn.Sequential:
+    """A plain ReLU MLP (the discriminator needs double backward for its gradient penalty), its
+    weights drawn as ``nn.Linear`` draws them but from ``generator`` when one is given."""
     layers: list[nn.Module] = []
-    for width in hidden_dims:
-        layers += [nn.Linear(input_dim, width), nn.ReLU()]
+    for width in [*hidden_dims, output_dim]:
+        layer = nn.Linear(input_dim, width)
+        if generator is not None:
+            bound = input_dim**-0.5
+            with torch.no_grad():
+                layer.weight.uniform_(-bound, bound, generator=generator)
+                layer.bias.uniform_(-bound, bound, generator=generator)
+        layers += [layer, nn.ReLU()]
         input_dim = width
-    layers.append(nn.Linear(input_dim, output_dim))
-    return nn.Sequential(*layers)
+    return nn.Sequential(*layers[:-1])
 
 
 class RewardNet(nn.Module):
@@ -114,7 +122,7 @@ class RewardNet(nn.Module):
     action_mid: Tensor
     action_half: Tensor
 
-    def __init__(self, spec: RewardSpec) -> None:
+    def __init__(self, spec: RewardSpec, generator: torch.Generator | None = None) -> None:
         super().__init__()
         self.spec = spec
         dim, act_dim = spec.observation_dim, spec.action.dim
@@ -123,8 +131,8 @@ class RewardNet(nn.Module):
         low, high = np.asarray(spec.action.low, np.float32), np.asarray(spec.action.high, np.float32)
         self.register_buffer("action_mid", torch.from_numpy((high + low) / 2))
         self.register_buffer("action_half", torch.from_numpy(np.maximum((high - low) / 2, 1e-6)))
-        self.g = mlp(dim + 1 + (0 if spec.state_only else act_dim), spec.hidden_dims)
-        self.h = mlp(dim + 1, spec.hidden_dims) if spec.kind == "airl" else None
+        self.g = mlp(dim + 1 + (0 if spec.state_only else act_dim), spec.hidden_dims, generator=generator)
+        self.h = mlp(dim + 1, spec.hidden_dims, generator=generator) if spec.kind == "airl" else None
 
     def state(self, observations: Tensor, absorbing: Tensor) -> Tensor:
         """(N, obs_dim) raw states, (N,) absorbing flags -> (N, obs_dim + 1) features (an

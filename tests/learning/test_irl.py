@@ -201,7 +201,9 @@ class TestLearning:
         np.testing.assert_allclose(actions, pendulum_airl.policy.predict(obs).actions, atol=1e-5)
 
     def test_rl_on_the_learned_reward_alone(self, pendulum_airl, pendulum_demos):
-        options = RlOptions(env_steps=8000, round_steps=2000, rl_batch_size=128)
+        # from scratch, rl needs the steps AIRL took: 12k gave 0.88 and 0.89 normalised on the
+        # rewards of AIRL seeds 0 and 1, 8k 0.39 and 0.41 (the swing-up not yet learnt)
+        options = RlOptions(env_steps=12000, round_steps=2000, rl_batch_size=128)
         inputs = RunInputs(config=QUICK_CONFIG, options=options, env_id=PENDULUM, reward=pendulum_airl.reward)
         result = train_rl(inputs)
         score, _ = normalised(result.policy, pendulum_demos)
