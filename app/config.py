@@ -8,7 +8,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Role = Literal["admin", "read"]
@@ -55,6 +55,11 @@ class Settings(BaseSettings):
     max_job_attempts: int = 3
     policy_cache_size: int = 32
     torch_threads: int = 1
+    device: str = "auto"
+    """Where training jobs run: ``auto`` (a CUDA device when the worker's torch sees one, else
+    the CPU), ``cpu``, ``cuda`` or ``cuda:N``; an explicit CUDA device the worker does not have
+    stops ``bcserve worker`` / ``bcserve up`` at start (and fails a training job that reaches
+    such a worker anyway). Served policies always load and predict on the CPU."""
     job_visibility_timeout_s: int = 6 * 3600
     heartbeat_every_s: float = 5.0
     """A running job's heartbeat period (a thread in the worker, whatever the job does)."""
@@ -69,6 +74,14 @@ class Settings(BaseSettings):
     checkpoint_every_s: float = 10.0
     sweep_orphans_after_s: float = 3600.0
     """At API start, temp files and unreferenced artifacts older than this are removed."""
+
+    @field_validator("device")
+    @classmethod
+    def _device_setting(cls, value: str) -> str:
+        kind, _, index = value.partition(":")
+        if value in ("auto", "cpu", "cuda") or (kind == "cuda" and index.isdigit()):
+            return value
+        raise ValueError(f"must be auto, cpu, cuda or cuda:N, got {value!r}")
 
     @model_validator(mode="after")
     def _fill_defaults_and_refuse_unsafe(self) -> Settings:

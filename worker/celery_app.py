@@ -37,13 +37,24 @@ def resources():  # type: ignore[no-untyped-def]
 @worker_process_init.connect
 def _init_process(**_: object) -> None:
     # In each pool process, after fork: never in the parent, whose threads would not survive.
-    from learning.runtime import configure_torch, subnormals_flushed
+    from learning.runtime import (
+        DeviceUnavailable,
+        configure_torch,
+        describe_device,
+        resolve_device,
+        subnormals_flushed,
+    )
 
     os.environ["OMP_NUM_THREADS"] = str(settings.torch_threads)
     configure_torch(settings.torch_threads)
+    try:  # here, after the fork: CUDA does not survive one
+        device = describe_device(resolve_device(settings.device))
+    except DeviceUnavailable as exc:  # bcserve worker refuses to start so; a bare celery gets here
+        log.error("pool process %d: %s; its training jobs will fail", os.getpid(), exc)
+        device = "none"
     log.info(
-        "pool process %d: torch threads %d, subnormals flushed: %s",
-        os.getpid(), settings.torch_threads, "yes" if subnormals_flushed() else "NO",
+        "pool process %d: torch threads %d, subnormals flushed: %s, training device: %s",
+        os.getpid(), settings.torch_threads, "yes" if subnormals_flushed() else "NO", device,
     )
 
 

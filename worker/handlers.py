@@ -30,6 +30,7 @@ from learning.algos.jobs import RunInputs
 from learning.algos.registry import get_algorithm
 from learning.envs import rollout
 from learning.envs.experts import get_expert
+from learning.runtime import resolve_device
 from learning.serving.actor import policy_actor
 from worker.runner import JobContext
 
@@ -62,6 +63,7 @@ class JobHooks:
 def train_policy(ctx: JobContext) -> dict[str, Any]:
     """Any registered algorithm (``learning.algos.registry``), from claim to published version."""
     params = TrainJobParams.model_validate(ctx.params)
+    device = resolve_device(ctx.settings.device)  # BCSERVE_DEVICE=cuda without one fails the job here
     dataset = demos = reward = None
     if params.dataset_id is not None:  # ``rl`` trains on a stored reward, with no dataset
         dataset = ctx.transaction("load dataset", lambda session: get_dataset(session, params.dataset_id))
@@ -74,7 +76,7 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
     hooks = JobHooks(ctx)
     inputs = RunInputs(
         config=params.config, options=params.options, demos=demos, env_id=params.env_id,
-        goal_dims=() if dataset is None else tuple(dataset.goal_dims), reward=reward,
+        goal_dims=() if dataset is None else tuple(dataset.goal_dims), reward=reward, device=device,
     )
     result = get_algorithm(params.algorithm).run(inputs, hooks)
     metrics = {

@@ -48,6 +48,20 @@ def _settings(env: dict):  # type: ignore[no-untyped-def]
         raise typer.Exit(2) from None
 
 
+def _check_device(settings) -> None:  # type: ignore[no-untyped-def]
+    """Refuse to start workers whose ``BCSERVE_DEVICE`` names a CUDA device this machine lacks
+    (``auto`` and ``cpu`` never fail, and need no torch here)."""
+    if settings.device in ("auto", "cpu"):
+        return
+    from learning.runtime import DeviceUnavailable, resolve_device
+
+    try:
+        resolve_device(settings.device)  # CUDA is initialised in this process only: it execs or spawns
+    except DeviceUnavailable as exc:
+        typer.echo(f"bcserve: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
 def worker_command(concurrency: int, queues: str = "") -> list[str]:
     """The Celery worker command line; ``queues`` like ``train,evaluate`` (empty: all)."""
     from app.queue import QUEUES, parse_queues
@@ -157,6 +171,7 @@ def worker(
 ) -> None:
     """Start one Celery worker (it also runs the job reaper, see worker.reaper)."""
     settings = _settings(_env(data_dir))
+    _check_device(settings)
     settings.ensure_dirs()
     try:
         command = worker_command(concurrency, queues)
@@ -192,6 +207,7 @@ def up(
     foreground; Ctrl-C stops all."""
     env = _env(data_dir, host, port)
     settings = _settings(env)
+    _check_device(settings)
     settings.ensure_dirs()
     from app.db.migrate import upgrade
 

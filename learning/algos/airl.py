@@ -17,7 +17,7 @@ from typing import Any
 
 from learning.algos.bc import TrainResult, train_bc
 from learning.algos.jobs import Algorithm, JobHooks, Requirements, RunInputs
-from learning.algos.rl import RlOptions, RoundReporter
+from learning.algos.rl import IRL_DEVICE_NOTE, RlOptions, RoundReporter
 from learning.checks import bounded
 from learning.data.demonstrations import Demonstrations
 from learning.envs.interactive import check_demonstrations
@@ -105,6 +105,7 @@ def train_adversarial(
         f"{kind}: {loop.state.env_steps} env steps, {loop.state.episodes} episodes; last round: "
         f"discriminator accuracy {last.get('disc_accuracy')}, training return {last.get('true_return')}"
     )
+    notes.append(IRL_DEVICE_NOTE)
     policy = loop.sac.to_policy(extra={"train_config": config.to_dict(), "algorithm": kind})
     return TrainResult(
         policy=policy, history=loop.state.history, best_val_loss=None, best_epoch=0,

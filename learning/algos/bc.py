@@ -16,6 +16,7 @@ import torch
 
 from learning.algos.jobs import Algorithm, EpochReporter, JobHooks, Requirements, RunInputs
 from learning.data.demonstrations import Demonstrations
+from learning.runtime import describe_device
 from learning.serving.policy import Policy
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
@@ -59,6 +60,7 @@ def train_bc(
     on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
     resume: bytes | None = None,
     checkpoint_every: int = 1,
+    device: torch.device | str = "cpu",
 ) -> TrainResult:
     """Train a BC policy on ``demos``; see the module docstring for how.
 
@@ -67,7 +69,9 @@ def train_bc(
     (deterministic, so validation losses compare across epochs). ``on_epoch`` is called
     after every epoch; an exception it raises stops training and propagates. ``resume``
     takes ``TrainState.to_bytes()`` output of the same config and data and continues
-    exactly where it stopped.
+    exactly where it stopped (bit for bit on the same device). ``device`` trains there (the
+    worker's ``BCSERVE_DEVICE``); the returned policy is on the CPU either way, and the notes
+    say which device trained it.
     """
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise ValueError(f"checkpoint_every: must be an integer >= 1, got {checkpoint_every!r}")
@@ -75,12 +79,13 @@ def train_bc(
     generator = torch.Generator().manual_seed(config.seed)
     spec, model, data = prepare(config, demos, goal_dims, generator)
     fingerprint = checkpoints.training_fingerprint(config, demos, goal_dims)
-    trainer = Trainer(config, model, data, generator, fingerprint)
+    trainer = Trainer(config, model, data, generator, fingerprint, device=device)
     if resume is not None:
         trainer.restore(resume)
     trainer.run(on_epoch, checkpoint_every)
     trainer.load_best()
-    notes = data.notes + tuple(trainer.notes)
+    model.to("cpu")  # served (and stored as safetensors) from CPU tensors
+    notes = (*data.notes, f"trained on {describe_device(trainer.device)}", *trainer.notes)
     return TrainResult(
         policy=Policy(replace(spec, extra={"train_config": config.to_dict()}), model),
         history=list(trainer.history),
@@ -97,6 +102,7 @@ def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
     return train_bc(
         inputs.config, inputs.demos, goal_dims=inputs.goal_dims,
         on_epoch=EpochReporter(hooks, inputs.config), resume=hooks.load_checkpoint(),
+        device=inputs.device,
     )
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -106,8 +107,11 @@ def inverse_dynamics_config(config: TrainConfig) -> TrainConfig:
     )
 
 
-def train_inverse_dynamics(config: TrainConfig, transitions: Demonstrations) -> InverseDynamics:
-    """Fit a = f(s, s' - s) on ``transitions`` (with actions and next_observations) by ``config``."""
+def train_inverse_dynamics(
+    config: TrainConfig, transitions: Demonstrations, device: Any = "cpu"
+) -> InverseDynamics:
+    """Fit a = f(s, s' - s) on ``transitions`` (with actions and next_observations) by ``config``,
+    on ``device``."""
     if transitions.actions is None or transitions.next_observations is None:
         raise ValueError("transitions: inverse dynamics needs actions and next_observations")
     features = Demonstrations(
@@ -116,7 +120,7 @@ def train_inverse_dynamics(config: TrainConfig, transitions: Demonstrations) -> 
         episode_ids=transitions.episode_ids,
         action_spec=transitions.action_spec,
     )
-    result = train_bc(config, features)
+    result = train_bc(config, features, device=device)
     best = result.history[result.best_epoch - 1]
     return InverseDynamics(
         model=result.policy,
@@ -180,6 +184,7 @@ def train_bco(
     on_epoch: Callable[[EpochMetrics, TrainState], None] | None = None,
     resume: bytes | None = None,
     idm_config: TrainConfig | None = None,
+    device: Any = "cpu",
 ) -> TrainResult:
     """BCO(alpha): a BC policy for ``env_id`` from observation-only ``demos``.
 
@@ -190,7 +195,8 @@ def train_bco(
     ``inverse_dynamics_config(config)``), relabels the demos and retrains the policy.
     ``options.iterations`` = 1 is plain BCO(0). ``on_epoch`` and ``resume`` go to the final
     policy training only (every step before it is deterministic in the seeds, so a resumed
-    run relabels the same actions). The IDM's figures are appended to ``notes``.
+    run relabels the same actions). The IDM's figures are appended to ``notes``. The IDM and
+    the policy train on ``device`` (``train_bc``).
     """
     spec = _check_inputs(demos, env_id)
     exploration_episodes, iterations = options.exploration_episodes, options.iterations
@@ -202,11 +208,12 @@ def train_bco(
         start = seed + EXPLORATION_SEED_OFFSET + k * exploration_episodes
         batch = explore(act, env_id, episodes=exploration_episodes, seed=start)
         explored = batch if explored is None else aggregate(explored, batch)
-        idm = train_inverse_dynamics(idm_config, explored)
+        idm = train_inverse_dynamics(idm_config, explored, device)
         labelled = label_demonstrations(demos, idm, spec)
         final = k == iterations - 1
         result = train_bc(
-            config, labelled, on_epoch=on_epoch if final else None, resume=resume if final else None
+            config, labelled, on_epoch=on_epoch if final else None, resume=resume if final else None,
+            device=device,
         )
         act = _policy_act(result.policy)
     return replace(result, notes=(*result.notes, _idm_note(idm, iterations, exploration_episodes)))
@@ -245,7 +252,7 @@ def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
     assert inputs.demos is not None and inputs.env_id is not None  # the route checked
     return train_bco(
         inputs.config, inputs.demos, inputs.env_id, inputs.options, seed=inputs.config.seed,
-        on_epoch=EpochReporter(hooks, inputs.config), resume=hooks.load_checkpoint(),
+        on_epoch=EpochReporter(hooks, inputs.config), resume=hooks.load_checkpoint(), device=inputs.device,
     )
 
 

@@ -73,6 +73,7 @@ def train_dagger(
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
     on_checkpoint: Callable[[bytes], None] | None = None,
     resume: bytes | None = None,
+    device: Any = "cpu",
 ) -> TrainResult:
     """Train a policy for ``env_id`` by DAgger, starting from ``demos`` (which have actions).
 
@@ -90,6 +91,7 @@ def train_dagger(
     ``resume`` takes to continue the same run after that iteration: the aggregated dataset,
     the iteration's policy and the figures so far (``learning.algos.dagger_state``). A resumed
     run draws the same rollouts as an uninterrupted one: every iteration's seeds are fixed.
+    Every iteration trains on ``device`` (``train_bc``); the rollouts act on the CPU.
     """
     spec = _check_inputs(demos, env_id)
     iterations, episodes_per_iteration, beta = (
@@ -108,7 +110,7 @@ def train_dagger(
         dataset, result, returns, first = state.dataset, state.result, state.returns, state.iteration + 1
     else:
         dataset = replace(demos, action_spec=spec)
-        result = train_bc(config, dataset, on_epoch=on_epoch)
+        result = train_bc(config, dataset, on_epoch=on_epoch, device=device)
         _report(on_iteration, _figures(0, 1.0, dataset, None, None, result))
         checkpoint(0)
         first = 1
@@ -121,7 +123,7 @@ def train_dagger(
         rollouts = demonstrations(episodes, action_spec(env_id))
         full = np.concatenate([e.full_observations for e in episodes])  # (T, P) what the expert reads
         dataset = aggregate(dataset, relabel(rollouts, expert, full))
-        result = train_bc(config, dataset, on_epoch=on_epoch)
+        result = train_bc(config, dataset, on_epoch=on_epoch, device=device)
         episode_returns = rollouts.episode_returns()
         assert episode_returns is not None  # collect records rewards
         returns.append(float(episode_returns.mean()))
@@ -240,6 +242,7 @@ def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
     return train_dagger(
         inputs.config, inputs.demos, inputs.env_id, options, seed=inputs.config.seed,
         on_epoch=reporter, on_iteration=on_iteration, on_checkpoint=on_checkpoint, resume=resume,
+        device=inputs.device,
     )
 
 

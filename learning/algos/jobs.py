@@ -53,6 +53,10 @@ class RunInputs:
     goal_dims: tuple[int, ...] = ()
     reward: LearnedReward | None = None
     """A stored learned reward to train on (``rl``)."""
+    device: Any = "cpu"
+    """Where to train (a ``torch.device`` or its name): the worker's ``BCSERVE_DEVICE``,
+    resolved (``learning.runtime.resolve_device``). The IRL loops (``airl``, ``gail``, ``rl``)
+    train on the CPU whatever it says."""
 
 
 @dataclass(frozen=True)

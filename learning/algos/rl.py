@@ -84,12 +84,16 @@ def train_rl(inputs: RunInputs, hooks: JobHooks | None = None) -> TrainResult:
             hooks.metrics.setdefault("resumed_at_env_step", []).append(loop.state.env_steps)
     loop.run(None if hooks is None else RoundReporter(hooks, settings.env_steps, key))
     notes = (f"rl: {loop.state.env_steps} env steps on the learned {reward.spec.kind} reward of "
-             f"{reward.spec.env_id or 'its env'}",)
+             f"{reward.spec.env_id or 'its env'}", IRL_DEVICE_NOTE)
     policy = loop.sac.to_policy(extra={"train_config": config.to_dict(), "algorithm": "rl"})
     return TrainResult(
         policy=policy, history=loop.state.history, best_val_loss=None, best_epoch=0,
         steps=loop.state.env_steps, notes=notes,
     )
+
+
+IRL_DEVICE_NOTE = "trained on cpu (the SAC loop of airl, gail and rl has no device path)"
+"""What the IRL loops' notes say of ``BCSERVE_DEVICE``: they step an env per action, on the CPU."""
 
 
 def check_reward_fits(observation_dim: int, action_dim: int, env_id: str) -> None:

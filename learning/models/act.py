@@ -215,7 +215,9 @@ class ACTModel(PolicyModel):
         if self.cvae:
             stats = self.posterior(torch.cat([window.flatten(1), (actions * weights).flatten(1)], dim=1))
             mu, log_var = stats.chunk(2, dim=-1)  # (B, latent_dim) each
-            noise = torch.randn(mu.shape, generator=batch.generator) if batch.training else 0.0
+            noise: Tensor | float = 0.0
+            if batch.training:
+                noise = torch.randn(mu.shape, generator=batch.generator, device=mu.device)
             latent = mu + torch.exp(0.5 * log_var) * noise
             kl = (-0.5 * (1 + log_var - mu.square() - log_var.exp()).sum(dim=-1)).mean()
         chunks, log_p = self.hypotheses(window, latent)  # (B, K, C, A), (B, K) | None
@@ -244,7 +246,8 @@ class ACTModel(PolicyModel):
         posterior has seen the demonstrated chunk), and of the closest hypothesis of probability
         >= SELECTION_FLOOR (a right answer in the demonstrator's other mode is no error)."""
         if posterior:
-            chunks, log_p = self.hypotheses(window, torch.zeros(window.shape[0], self.latent_dim))
+            prior = torch.zeros(window.shape[0], self.latent_dim, device=window.device)
+            chunks, log_p = self.hypotheses(window, prior)
         diff = chunks[:, :, 0] - actions[:, None, 0]
         err = (diff.abs() if self.loss_type == "l1" else diff.square()).mean(dim=-1)  # (B, K)
         if log_p is not None:
@@ -265,7 +268,7 @@ class ACTModel(PolicyModel):
         ``actions`` (B, A), the chunk's first (the most likely hypothesis's), and ``std`` (B, A):
         the hypotheses' spread of first actions (zeros with one)."""
         window = self.window_inputs(observations, goals, history, images, image_history)
-        latent = torch.zeros(window.shape[0], self.latent_dim) if self.cvae else None
+        latent = torch.zeros(window.shape[0], self.latent_dim, device=window.device) if self.cvae else None
         chunks, log_p = self.hypotheses(window, latent)
         if log_p is None:
             chunk = self.normalizer.to_env(chunks[:, 0])  # (B, C, A)

@@ -57,7 +57,21 @@ if TYPE_CHECKING:
 
 LOSS_GRAD = torch.ones(())
 """The gradient the training loop starts ``loss.backward`` with (a shared float32 1, never
-written): a hand-written backward may skip multiplying by it when it receives this tensor."""
+written): a hand-written backward may skip multiplying by it when it receives this tensor
+(``is_loss_grad``; on another device the loop starts with ``loss_grad(device)``)."""
+_LOSS_GRADS: dict[torch.device, Tensor] = {LOSS_GRAD.device: LOSS_GRAD}
+
+
+def loss_grad(device: torch.device) -> Tensor:
+    """``LOSS_GRAD`` on ``device`` (one shared tensor per device)."""
+    if device not in _LOSS_GRADS:
+        _LOSS_GRADS[device] = torch.ones((), device=device)
+    return _LOSS_GRADS[device]
+
+
+def is_loss_grad(grad: Tensor) -> bool:
+    """Whether ``grad`` is the loop's shared 1 (``LOSS_GRAD`` or its copy on another device)."""
+    return grad is LOSS_GRAD or grad is _LOSS_GRADS.get(grad.device)
 
 
 @dataclass(frozen=True)

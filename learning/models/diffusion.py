@@ -30,6 +30,7 @@ from learning.checks import bounded, check_bounds, check_int, fail
 from learning.models.base import Batch, FamilyConfig, PolicyModel
 from learning.models.normalizer import Normalizer
 from learning.models.windows import window_batch
+from learning.runtime import device_generator
 
 if TYPE_CHECKING:
     from learning.spec import PolicySpec, TrainingTerms
@@ -108,7 +109,7 @@ def squared_cosine_alphas_cumprod(steps: int, s: float = 0.008) -> Tensor:
 def time_features(t: Tensor, steps: int) -> Tensor:
     """(B,) integer steps -> (B, TIME_FEATURES) sinusoidal embedding."""
     half = TIME_FEATURES // 2
-    freqs = torch.exp(-math.log(1000.0) * torch.arange(half) / half)  # (half,)
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=t.device) / half)  # (half,)
     angles = (t.float() / steps * 1000.0)[:, None] * freqs  # (B, half)
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
@@ -171,10 +172,10 @@ class DiffusionModel(PolicyModel):
         all 1000 bimodal validation rows was 60 % of an epoch's time.
         """
         window, actions, _ = window_batch(batch)  # padded chunks: every step is learnt
-        b = actions.shape[0]
-        g = batch.generator if batch.training else torch.Generator().manual_seed(0)
-        t = torch.randint(self.diffusion_steps, (b,), generator=g)  # (B,)
-        noise = torch.randn(actions.shape, generator=g)  # (B, C, A)
+        b, device = actions.shape[0], actions.device
+        g = batch.generator if batch.training else device_generator(device, 0)
+        t = torch.randint(self.diffusion_steps, (b,), generator=g, device=device)  # (B,)
+        noise = torch.randn(actions.shape, generator=g, device=device)  # (B, C, A)
         abar = self.alphas_cumprod[t][:, None, None]  # (B, 1, 1)
         noisy = abar.sqrt() * actions + (1 - abar).sqrt() * noise
         mse = (self.denoise(noisy, t, window.flatten(1)) - actions).square().mean()
@@ -189,16 +190,17 @@ class DiffusionModel(PolicyModel):
 
     def sample(self, condition: Tensor, generator: torch.Generator | None) -> Tensor:
         """DDIM from (N, cond) flat normalised windows -> (N, C, A) standardised chunks."""
-        n = condition.shape[0]
+        n, device = condition.shape[0], condition.device
         if self.box is None:
-            low, high = torch.full((self.action_dim,), -CLIP), torch.full((self.action_dim,), CLIP)
+            low = torch.full((self.action_dim,), -CLIP, device=device)
+            high = torch.full((self.action_dim,), CLIP, device=device)
         else:
-            low, high = (self.normalizer.standardize_actions(b.to(condition.dtype)) for b in self.box)
-        x = torch.randn((n, self.chunk_size, self.action_dim), generator=generator)
+            low, high = (self.normalizer.standardize_actions(b.to(device, condition.dtype)) for b in self.box)
+        x = torch.randn((n, self.chunk_size, self.action_dim), generator=generator, device=device)
         steps = torch.linspace(self.diffusion_steps - 1, 0, self.sampling_steps).round().long().tolist()
         for i, t in enumerate(steps):
             abar = self.alphas_cumprod[t]
-            x0 = self.denoise(x, torch.full((n,), t), condition).clamp(low, high)
+            x0 = self.denoise(x, torch.full((n,), t, device=device), condition).clamp(low, high)
             if i + 1 == len(steps):
                 return x0
             abar_prev = self.alphas_cumprod[steps[i + 1]]

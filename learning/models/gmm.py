@@ -105,7 +105,7 @@ class GMMModel(PolicyModel):
         if self.dropout and generator is not None:
             e, b, p = self.mlp.ensemble_size, x.shape[-2], self.dropout
             masks = [
-                torch.empty(e, b, h).bernoulli_(1 - p, generator=generator).div_(1 - p)
+                torch.empty(e, b, h, device=x.device).bernoulli_(1 - p, generator=generator).div_(1 - p)
                 for h in self.spec.hidden_dims
             ]
         out = self.mlp(x, dropout_masks=masks)  # (E, B, K * (1 + 2A))
@@ -177,7 +177,7 @@ class GMMModel(PolicyModel):
             chosen = _component(means, weights.argmax(dim=-1))  # (B, A)
         else:
             pick = torch.multinomial(weights, 1, generator=generator)[:, 0]  # (B,)
-            noise = torch.randn(b, a, generator=generator)
+            noise = torch.randn(b, a, generator=generator, device=means.device)
             chosen = _component(means, pick) + _component(stds, pick) * noise
         mean = (weights[..., None] * means).sum(dim=1)  # (B, A) mixture mean
         second = (weights[..., None] * (stds.square() + means.square())).sum(dim=1)

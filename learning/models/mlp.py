@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from learning.models.base import LOSS_GRAD, Batch, FamilyConfig, PolicyModel
+from learning.models.base import Batch, FamilyConfig, PolicyModel, is_loss_grad
 from learning.models.normalizer import Normalizer
 from learning.private_torch import apply
 from learning.spec import ACTIVATIONS
@@ -219,7 +219,7 @@ class MLPLoss(torch.autograd.Function):
         z = model.mlp.forward(x, dropout_masks=masks, cache=cache, operands=model.mlp.cached_operands())
         members, batch, width = z.shape
         reg = model.train_config.action_reg_coef if model.train_config else 0.0
-        weights, scale = model.loss_constants(members, batch, width, z.dtype)
+        weights, scale = model.loss_constants(members, batch, width, z.dtype, z.device)
         if model.discrete:
             logp = torch.log_softmax(z, dim=-1)  # (E, B, K)
             fit = torch.dot(logp.gather(-1, y).view(-1), weights)  # sum of the members' mean nll
@@ -248,7 +248,7 @@ class MLPLoss(torch.autograd.Function):
             return (None,) * (4 + 2 * ctx.model.mlp.num_layers)
         mlp = ctx.model.mlp
         weights, biases, grad_x = mlp.backward(
-            ctx.grad if grad_loss is LOSS_GRAD else ctx.grad.mul_(grad_loss),  # LOSS_GRAD is 1
+            ctx.grad if is_loss_grad(grad_loss) else ctx.grad.mul_(grad_loss),  # LOSS_GRAD is 1
             ctx.cache,
             ctx.masks,
             mlp.cached_operands(),
@@ -295,7 +295,12 @@ class MLPPolicy(PolicyModel):
         )
         self._params = [*self.mlp.weights, *self.mlp.biases]
         self._minus_ones: Tensor | None = None
-        self._constants: tuple[tuple[int, int, int, torch.dtype], tuple[Tensor, Tensor]] | None = None
+        self._constants: tuple[tuple[Any, ...], tuple[Tensor, Tensor]] | None = None
+
+    def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
+        out = super()._apply(fn, recurse)
+        self._params = [*self.mlp.weights, *self.mlp.biases]  # .to() may make new Parameters
+        return out
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         if not batch.training:
@@ -326,20 +331,21 @@ class MLPPolicy(PolicyModel):
         if p == 0:
             return None
         members, size = batch.observations.shape[:2]
+        device, generator = batch.observations.device, batch.generator
         return [
-            torch.empty(members, size, h).bernoulli_(1 - p, generator=batch.generator).div_(1 - p)
+            torch.empty(members, size, h, device=device).bernoulli_(1 - p, generator=generator).div_(1 - p)
             for h in self.spec.hidden_dims
         ]
 
     def minus_ones(self, like: Tensor, dtype: torch.dtype) -> Tensor:
         """A cached tensor of -1 shaped like ``like`` (the one-hot subtraction)."""
         cached = self._minus_ones
-        if cached is None or cached.shape != like.shape or cached.dtype != dtype:
-            self._minus_ones = cached = torch.full(like.shape, -1.0, dtype=dtype)
+        if cached is None or (cached.shape, cached.dtype, cached.device) != (like.shape, dtype, like.device):
+            self._minus_ones = cached = torch.full(like.shape, -1.0, dtype=dtype, device=like.device)
         return cached
 
     def loss_constants(
-        self, members: int, batch: int, width: int, dtype: torch.dtype
+        self, members: int, batch: int, width: int, dtype: torch.dtype, device: torch.device | None = None
     ) -> tuple[Tensor, Tensor]:
         """The loss's row weights and gradient scale, built once per shape.
 
@@ -348,14 +354,14 @@ class MLPPolicy(PolicyModel):
         tensors, the squared error's weight and the gradient's. An op with a Python number
         makes a tensor of it every call.
         """
-        key = (members, batch, width, dtype)
+        key = (members, batch, width, dtype, device)
         if self._constants is None or self._constants[0] != key:
             if self.discrete:
-                weights = torch.full((members * batch,), -1.0 / batch, dtype=dtype)
-                scale = torch.tensor(1.0 / batch, dtype=dtype)
+                weights = torch.full((members * batch,), -1.0 / batch, dtype=dtype, device=device)
+                scale = torch.tensor(1.0 / batch, dtype=dtype, device=device)
             else:
-                weights = torch.tensor(1.0 / (batch * width), dtype=dtype)
-                scale = torch.tensor(2.0 / (batch * width), dtype=dtype)
+                weights = torch.tensor(1.0 / (batch * width), dtype=dtype, device=device)
+                scale = torch.tensor(2.0 / (batch * width), dtype=dtype, device=device)
             self._constants = (key, (weights, scale))
         return self._constants[1]
 

@@ -158,7 +158,9 @@ def random_shift(frames: Tensor, pad: int, generator: torch.Generator) -> Tensor
     if pad == 0:
         return frames
     n, h, w, _ = frames.shape
-    dy, dx = torch.randint(-pad, pad + 1, (2, n, 1), generator=generator)  # (N, 1) each
-    rows = (torch.arange(h) + dy).clamp_(0, h - 1)  # (N, H)
-    cols = (torch.arange(w) + dx).clamp_(0, w - 1)  # (N, W)
-    return frames[torch.arange(n)[:, None, None], rows[:, :, None], cols[:, None, :]]  # (N, H, W, C)
+    device = frames.device  # ``generator`` is a stream on it
+    dy, dx = torch.randint(-pad, pad + 1, (2, n, 1), generator=generator, device=device)  # (N, 1) each
+    rows = (torch.arange(h, device=device) + dy).clamp_(0, h - 1)  # (N, H)
+    cols = (torch.arange(w, device=device) + dx).clamp_(0, w - 1)  # (N, W)
+    index = torch.arange(n, device=device)[:, None, None]
+    return frames[index, rows[:, :, None], cols[:, None, :]]  # (N, H, W, C)

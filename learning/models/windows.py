@@ -57,5 +57,8 @@ def window_batch(batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
         window = window[:, None]  # (B, 1, in)
     if actions.dim() == 2:
         actions = actions[:, None]  # (B, 1, A)
-    mask = batch.mask[0] if batch.mask is not None else torch.ones(actions.shape[:2], dtype=torch.bool)
+    if batch.mask is not None:
+        mask = batch.mask[0]
+    else:
+        mask = torch.ones(actions.shape[:2], dtype=torch.bool, device=actions.device)
     return window, actions, mask

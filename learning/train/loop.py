@@ -9,6 +9,12 @@ step (``learning.train.optim``). Batches are slices of a per-epoch gathered perm
 are kept (lowest validation ``"selection"`` where the family reports one, else lowest
 validation loss), or the last (``keep_best`` false); the notes end with why training stopped.
 ``checkpoint``/``restore`` make training resumable bit for bit.
+
+On another ``device`` (a CUDA GPU) the model, its optimiser state and the random draws of
+the step (noise, dropout, shifts) live there, with their own generator; the dataset stays in
+CPU memory (frames uint8) with the index permutations drawn on the CPU generator, and each
+gathered block of rows (each batch of frames) is copied over as it is used. Checkpoints hold
+CPU tensors, so they resume on either device (bit for bit on the same one).
 """
 
 from __future__ import annotations
@@ -21,9 +27,10 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
-from learning.models.base import LOSS_GRAD, Batch, PolicyModel
+from learning.models.base import Batch, PolicyModel, loss_grad
 from learning.models.vision import random_shift
 from learning.private_torch import backward
+from learning.runtime import device_generator
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
 from learning.train.optim import FusedAdamW
@@ -114,9 +121,22 @@ class Trainer:
         data: TrainingData,
         generator: torch.Generator,
         fingerprint: str,
+        *,
+        device: torch.device | str = "cpu",
+        step_generator: torch.Generator | None = None,
     ) -> None:
         self.config, self.model, self.data = config, model, data
         self.generator = generator
+        """The CPU stream: index permutations and bootstrap draws (the data is in CPU memory)."""
+        self.device = torch.device(device)
+        self.on_cpu = self.device.type == "cpu"
+        self.step_generator = (
+            generator if self.on_cpu else step_generator or device_generator(self.device, config.seed)
+        )
+        """The stream of the step's draws on ``device`` (noise, dropout, shifts; ``Batch.generator``);
+        on the CPU ``generator`` itself, so a CPU run draws exactly as before devices existed."""
+        model.to(self.device)
+        self._loss_grad = loss_grad(self.device)
         self.fingerprint = fingerprint
         self.members = config.ensemble_size
         n = data.train_x.shape[0]
@@ -177,7 +197,8 @@ class Trainer:
     def _train_step(self, batch: Batch) -> dict[str, Tensor]:
         loss, metrics = self.model.loss(self.model.encode(batch))
         # loss.backward() without its Python wrapper; no ones_like per step
-        backward(loss, LOSS_GRAD if loss.dtype == LOSS_GRAD.dtype else torch.ones_like(loss))
+        grad = self._loss_grad
+        backward(loss, grad if loss.dtype == grad.dtype else torch.ones_like(loss))
         self.optimizer.step()
         if self.ema is not None:
             assert self.config.ema_decay is not None
@@ -235,11 +256,17 @@ class Trainer:
             xs, ys, mask, frames = self._gather(
                 data.train_x, self.train_targets, data.train_windows, data.train_frames, block
             )
+            xs, ys = self._to_device(xs), self._to_device(ys)
+            mask = None if mask is None else self._to_device(mask)
             for s in range(0, block.shape[1], batch):
                 x = self._inject_noise(xs[:, s : s + batch])
                 m = None if mask is None else mask[:, s : s + batch]
                 images = None if frames is None else self._images(frames[:, s : s + batch], shift=True)
-                yield Batch(x, ys[:, s : s + batch], m, self.generator, images=images)
+                yield Batch(x, ys[:, s : s + batch], m, self.step_generator, images=images)
+
+    def _to_device(self, t: Tensor) -> Tensor:
+        """``t`` (on the CPU) on the training device: itself on the CPU."""
+        return t if self.on_cpu else t.to(self.device)
 
     def _gather(
         self, x: Tensor, y: Tensor, windows: Windows | None, frames: Tensor | None, index: Tensor
@@ -268,15 +295,15 @@ class Trainer:
         return xs, ys, mask, frame_rows
 
     def _images(self, rows: Tensor, *, shift: bool) -> dict[str, Tensor]:
-        """Dataset rows (E, B[, h+1]) -> {cam: (E, B[, h+1], H, W, C) uint8} frames; ``shift``:
-        random-shifted from the training stream (training batches only)."""
+        """Dataset rows (E, B[, h+1]) -> {cam: (E, B[, h+1], H, W, C) uint8} frames on the training
+        device; ``shift``: random-shifted from the step's stream (training batches only)."""
         assert self.data.frames is not None
         flat = rows.reshape(-1)
         out = {}
         for cam, frames in self.data.frames.items():
-            picked = frames.index_select(0, flat)  # (N, H, W, C)
+            picked = self._to_device(frames.index_select(0, flat))  # (N, H, W, C), copied as uint8
             if shift:
-                picked = random_shift(picked, self.config.random_shift, self.generator)
+                picked = random_shift(picked, self.config.random_shift, self.step_generator)
             out[cam] = picked.view(*rows.shape, *frames.shape[1:])
         return out
 
@@ -286,7 +313,7 @@ class Trainer:
         if std == 0:
             return x
         k = self.data.observation_features
-        noise = torch.randn((*x.shape[:-1], k), generator=self.generator).mul_(std)
+        noise = torch.randn((*x.shape[:-1], k), generator=self.step_generator, device=x.device).mul_(std)
         if k == x.shape[-1]:
             return x + noise
         return torch.cat([x[..., :k] + noise, x[..., k:]], dim=-1)
@@ -304,6 +331,8 @@ class Trainer:
             for start in range(0, x.shape[0], chunk):
                 index = torch.arange(start, min(start + chunk, x.shape[0]))[None]  # (1, b)
                 xs, ys, mask, rows = self._gather(x, y, self.data.val_windows, self.data.val_frames, index)
+                xs, ys = self._to_device(xs), self._to_device(ys)
+                mask = None if mask is None else self._to_device(mask)
                 xs = xs.expand(self.members, *xs.shape[1:])  # (E, b, ...): every member
                 ys = ys.expand(self.members, *ys.shape[1:])
                 mask = None if mask is None else mask.expand(self.members, *mask.shape[1:])
@@ -368,16 +397,18 @@ class Trainer:
         opt = self.optimizer
         tensors: dict[str, Tensor] = {
             "rng": self.generator.get_state(),
-            "adam.step": opt.step_count.reshape(1).clone(),
+            "adam.step": _host(opt.step_count.reshape(1)),
         }
+        if self.step_generator is not self.generator:
+            tensors["rng.device"] = self.step_generator.get_state()
         state_tensors = zip(self.names, self.params, self.best, opt.exp_avg, opt.exp_avg_sq, strict=True)
         for name, p, b, m, v in state_tensors:
-            tensors[f"model.{name}"] = p.detach().clone()
-            tensors[f"best.{name}"] = b.clone()
-            tensors[f"adam.exp_avg.{name}"] = m.clone()
-            tensors[f"adam.exp_avg_sq.{name}"] = v.clone()
+            tensors[f"model.{name}"] = _host(p)
+            tensors[f"best.{name}"] = _host(b)
+            tensors[f"adam.exp_avg.{name}"] = _host(m)
+            tensors[f"adam.exp_avg_sq.{name}"] = _host(v)
         for name, e in zip(self.names, self.ema or [], strict=False):
-            tensors[f"ema.{name}"] = e.clone()
+            tensors[f"ema.{name}"] = _host(e)
         state = {
             "epoch": self.epoch,
             "step": self.step,
@@ -407,6 +438,8 @@ class Trainer:
                 for name, e in zip(self.names, self.ema or [], strict=False):
                     e.copy_(tensors[f"ema.{name}"])
             self.generator.set_state(tensors["rng"])
+            if self.step_generator is not self.generator and "rng.device" in tensors:
+                self.step_generator.set_state(tensors["rng.device"])  # else: a CPU run's, reseeded
             self.epoch, self.step = int(state["epoch"]), int(state["step"])
             self.best_val_loss, self.best_epoch = state["best_val_loss"], int(state["best_epoch"])
             self.best_selection = state.get("best_selection", self.best_val_loss)
@@ -415,3 +448,8 @@ class Trainer:
             self.stopped = state.get("stopped")
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
             raise ValueError(f"resume: checkpoint is incomplete or mismatched ({e!r})") from None
+
+
+def _host(t: Tensor) -> Tensor:
+    """A CPU copy of ``t`` for a checkpoint (a clone on the CPU)."""
+    return t.detach().clone() if t.device.type == "cpu" else t.detach().cpu()

@@ -30,7 +30,7 @@ class FusedAdamW:
         self.lr, self.weight_decay = lr, weight_decay
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
-        self.step_count = torch.zeros(())
+        self.step_count = torch.zeros((), device=self.params[0].device if self.params else None)
         self._steps = [self.step_count] * len(self.params)  # one counter shared by all
 
     def step(self) -> None:

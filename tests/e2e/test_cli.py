@@ -226,3 +226,18 @@ def test_worker_refuses_an_unmigrated_database(tmp_path):
     r = run_cli("worker", "--data-dir", str(tmp_path / "var"), timeout=60)
     assert r.returncode == 2
     assert "bcserve migrate" in r.stderr
+
+
+@pytest.mark.parametrize("command", ["worker", "up"])
+def test_an_explicit_cuda_device_that_is_not_there_stops_the_workers_at_start(tmp_path, command):
+    """This machine's torch has no CUDA: BCSERVE_DEVICE=cuda is refused, not trained on the CPU."""
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    r = run_cli(command, "--data-dir", str(tmp_path / "var"), timeout=60, BCSERVE_DEVICE="cuda")
+    assert r.returncode == 2, r.stderr
+    assert "BCSERVE_DEVICE=cuda: no CUDA device in this worker" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "var").exists()  # nothing was started or created
+    bad = run_cli(command, "--data-dir", str(tmp_path / "var"), timeout=60, BCSERVE_DEVICE="gpu")
+    assert bad.returncode == 2 and "BCSERVE_DEVICE: must be auto, cpu, cuda or cuda:N" in bad.stderr

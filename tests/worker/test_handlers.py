@@ -172,3 +172,33 @@ class TestKeptEpoch:
         figure = curves_figure(metrics, "gmm")
         [marker] = [line for line in figure.axes[0].get_lines() if line.get_label().startswith("kept")]
         assert marker.get_label() == f"kept (epoch {best})" and list(marker.get_xdata()) == [best, best]
+
+
+def bc_job(dataset_id: str, name: str) -> dict:
+    return {"dataset_id": dataset_id, "policy_name": name, "algorithm": "bc", "preset": None,
+            "env_id": CARTPOLE, "config": SMALL, "options": {}}
+
+
+class TestTrainingDevice:
+    def test_a_job_says_which_device_trained_it(self, env, dataset_id):
+        settings, factory, store = env
+        cpu = (settings.model_copy(update={"device": "cpu"}), factory, store)
+        job = run(cpu, "train", bc_job(dataset_id, "where"), train_policy)
+        assert "trained on cpu" in job.metrics["notes"]
+
+    def test_an_explicit_cuda_device_the_worker_lacks_fails_the_job(self, env, dataset_id, monkeypatch):
+        import torch
+
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+        settings, factory, store = env
+        cuda = settings.model_copy(update={"device": "cuda"})
+        with factory.begin() as session:
+            job = Job(kind="train", params=bc_job(dataset_id, "gpu"))
+            session.add(job)
+            session.flush()
+            job_id = job.id
+        run_job(job_id, train_policy, factory=factory, store=store, settings=cuda)
+        with factory() as session:
+            job = session.get(Job, job_id)
+            assert job is not None and job.status == "failed"
+            assert job.error.startswith("DeviceUnavailable: BCSERVE_DEVICE=cuda: no CUDA device in this")
