@@ -24,6 +24,13 @@ from torch import Tensor, nn
 
 KEYPOINTS = 32
 """Spatial-softmax keypoints per camera; each gives an (x, y): 64 features a camera."""
+CHUNK_BYTES = 4 << 20
+"""On the CPU an encoder takes a batch in chunks whose largest activation is at most this
+(4 MiB: 32 frames of 64x64 for ``conv``). One 256-frame batch has activations of 32 MiB
+each, which glibc's malloc serves with fresh ``mmap`` pages (its threshold tops out at
+32 MiB), so every pass page-faults all of them in again: 3x the time of the same
+arithmetic in chunks that stay in the heap and in cache (``benchmarks/camera_training.py``).
+Each frame is encoded on its own (GroupNorm is per frame): chunks compute the same function."""
 
 
 class SpatialSoftmax(nn.Module):
@@ -42,11 +49,19 @@ class SpatialSoftmax(nn.Module):
         self.register_buffer("pos_y", ys.reshape(-1), persistent=False)
 
     def forward(self, maps: Tensor) -> Tensor:
-        logits = self.keypoints(maps).flatten(2) / self.log_temperature.exp()  # (N, K, H*W)
-        attention = torch.softmax(logits, dim=-1)
-        x = attention @ self.pos_x  # (N, K)
-        y = attention @ self.pos_y
-        return torch.cat([x, y], dim=-1)  # (N, 2K)
+        # softmax((W m + b) / T) over positions: the temperature scales the (K, C) weight
+        # rather than the (N, K, H*W) logits, and the bias (one constant per keypoint map,
+        # which a softmax over positions ignores) is left out: the same function, without
+        # three passes over the logits (a fifth of a training step, forward and backward).
+        weight = self.keypoints.weight * self.log_temperature.neg().exp()  # (K, C, 1, 1)
+        logits = nn.functional.conv2d(maps, weight)  # (N, K, H, W), in the layout of maps
+        n, k = logits.shape[:2]
+        positions = torch.stack([self.pos_x, self.pos_y])  # (2, H*W)
+        if logits.is_contiguous(memory_format=torch.channels_last):  # (N, H*W, K) is a view
+            xy = positions @ torch.softmax(logits.permute(0, 2, 3, 1).reshape(n, -1, k), dim=1)
+        else:
+            xy = (torch.softmax(logits.flatten(2), dim=-1) @ positions.T).transpose(1, 2)
+        return xy.reshape(n, -1)  # (N, 2, K) -> (N, 2K): every x, then every y
 
 
 def _group_norm(channels: int) -> nn.GroupNorm:
@@ -118,8 +133,21 @@ class ImageEncoder(nn.Module):
         side = (-(-height // stride), -(-width // stride))  # ceil: every trunk pads its convs
         self.pool = SpatialSoftmax(out_channels, *side)
         self.output_dim = 2 * KEYPOINTS
+        first = next(m for m in self.trunk.modules() if isinstance(m, nn.Conv2d))
+        widest = max(  # floats a frame in the largest activation: the first conv's, or the logits
+            first.out_channels * -(-height // first.stride[0]) * -(-width // first.stride[1]),
+            KEYPOINTS * side[0] * side[1],
+        )
+        self.chunk_frames = max(1, CHUNK_BYTES // (4 * widest))
+        """Frames a CPU pass encodes at once (``CHUNK_BYTES``)."""
 
     def forward(self, frames: Tensor) -> Tensor:
+        n = frames.shape[0]
+        if n <= self.chunk_frames or frames.device.type != "cpu" or torch.jit.is_tracing():
+            return self._encode(frames)
+        return torch.cat([self._encode(part) for part in frames.split(self.chunk_frames)])
+
+    def _encode(self, frames: Tensor) -> Tensor:
         # (N, C, H, W) in [-1, 1], kept channels-last (the frames' own layout: faster convs)
         x = frames.permute(0, 3, 1, 2).float().mul_(2 / 255).sub_(1)
         return self.pool(self.trunk(x))
