@@ -6,6 +6,7 @@ import dataclasses
 import time
 from typing import Any
 
+import torch
 from sqlalchemy.orm import Session
 
 from app.db.models import Dataset, PolicyVersion
@@ -78,7 +79,11 @@ def train_policy(ctx: JobContext) -> dict[str, Any]:
         config=params.config, options=params.options, demos=demos, env_id=params.env_id,
         goal_dims=() if dataset is None else tuple(dataset.goal_dims), reward=reward, device=device,
     )
-    result = get_algorithm(params.algorithm).run(inputs, hooks)
+    try:
+        result = get_algorithm(params.algorithm).run(inputs, hooks)
+    finally:
+        if device.type == "cuda":  # the job's tensors are gone: hand their cached blocks back
+            torch.cuda.empty_cache()  # to the GPU's other processes (other pool processes)
     metrics = {
         **hooks.metrics,
         "best_val_loss": result.best_val_loss,
