@@ -16,8 +16,8 @@ Run: ``python benchmarks/irl_quality.py [--only quality,ranking,rl,speed] [--env
 - ``rl``: a fresh SAC policy trained by ``rl`` on the Pendulum AIRL reward alone (defaults),
   evaluated like the others.
 - ``speed``: env steps/s of the AIRL loop against the same SAC on the true reward (and
-  stable-baselines3's SAC with the same sizes, if installed), 3000 learning steps each after
-  the random steps, interleaved in chunks of 750 so that all see the same load.
+  stable-baselines3's SAC with the same sizes, if installed), 4000 learning steps each after
+  the random steps, interleaved a round (1000 steps) at a time so that all see the same load.
 """
 
 from __future__ import annotations
@@ -178,12 +178,15 @@ def rl_on(env_id: str, reward: LearnedReward, score: Scorer) -> None:
     row("rl", env_id, figures, result.steps, time.perf_counter() - t)
 
 
-def speed(env_id: str, chunks: int = 4, chunk_steps: int = 750) -> None:
-    """Interleaved: each learner takes ``chunk_steps`` in turn, ``chunks`` times, so all of them
-    see the same machine load (it changes by the minute here)."""
+def speed(env_id: str, chunks: int = 4) -> None:
+    """Interleaved: each learner takes one round (``round_steps``) in turn, ``chunks`` times, so
+    all of them see the same machine load (it changes by the minute here). A chunk is a whole
+    round because a ``run`` that stops mid-round ends a round there, with its discriminator
+    updates: chunks of 750 steps trained the discriminator 6 times in 3000 steps, not 3."""
     print(f"\n## speed: env steps/s in {env_id}, AIRL loop vs SAC on the true reward (interleaved)\n")
     demos = demonstrations(env_id)
     settings = AdversarialOptions().loop_settings(TrainConfig())
+    chunk_steps = settings.round_steps
     spec = RewardSpec(kind="airl", observation_dim=demos.observations.shape[1], action=action_spec(env_id))
     runners: dict[str, Any] = {}
     for source in ("env", "discriminator"):
@@ -194,24 +197,31 @@ def speed(env_id: str, chunks: int = 4, chunk_steps: int = 750) -> None:
     if sb3 is not None:
         sb3.learn(settings.random_steps)
         runners["stable-baselines3"] = sb3
-    spent = dict.fromkeys(runners, 0.0)
+    wall, cpu = dict.fromkeys(runners, 0.0), dict.fromkeys(runners, 0.0)
     for k in range(chunks):
         for name, runner in runners.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             if name == "stable-baselines3":
                 runner.learn(chunk_steps, reset_num_timesteps=False)
             else:
                 advance(runner, settings.random_steps + (k + 1) * chunk_steps)
-            spent[name] += time.perf_counter() - t
-    rate = {name: chunks * chunk_steps / s for name, s in spent.items()}
+            wall[name] += time.perf_counter() - t
+            cpu[name] += time.process_time() - c
+    steps = chunks * chunk_steps
     sac = settings.sac
-    print(f"SAC on the true reward: {rate['env']:.0f} env steps/s; AIRL: {rate['discriminator']:.0f} "
-          f"env steps/s; ratio {rate['discriminator'] / rate['env']:.2f}x (1 update per step, batch "
-          f"{sac.batch_size}, networks {list(sac.hidden_dims)}, {settings.disc_updates} discriminator "
-          f"updates per {settings.round_steps} steps)")
-    if "stable-baselines3" in rate:
-        print(f"stable-baselines3 SAC, same sizes, true reward: {rate['stable-baselines3']:.0f} env steps/s; "
-              f"ours {rate['env'] / rate['stable-baselines3']:.2f}x of it")
+    print(f"{steps} steps each, 1 SAC update per step, batch {sac.batch_size}, networks "
+          f"{list(sac.hidden_dims)}, {settings.disc_updates} discriminator updates per "
+          f"{settings.round_steps} steps. CPU time is this process's (torch threads as set): on a "
+          "loaded machine it is the fairer clock.\n")
+    print("| learner | env steps/s (wall) | env steps/s (CPU) | ratio to SAC, wall | ratio to SAC, CPU |")
+    print("|---|---|---|---|---|")
+    for name in runners:
+        label = LEARNERS.get(name, f"{name} SAC, true reward")
+        print(f"| {label} | {steps / wall[name]:.1f} | {steps / cpu[name]:.1f} | "
+              f"{wall['env'] / wall[name]:.2f}x | {cpu['env'] / cpu[name]:.2f}x |")
+
+
+LEARNERS = {"env": "SAC, true reward", "discriminator": "AIRL loop"}
 
 
 def advance(loop: AdversarialLoop, until: int) -> None:

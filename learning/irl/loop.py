@@ -212,27 +212,26 @@ class AdversarialLoop:
         """``disc_updates`` steps of logistic loss (demonstrations 1, learner 0) plus the
         gradient penalty on interpolated rows; figures of the last step."""
         assert self.net is not None and self.demos is not None and self.disc_opt is not None
-        loss_value = accuracy = 0.0
+        n = self.settings.demo_batch
+        labels = torch.cat([torch.ones(n), torch.zeros(n)])
+        loss = logits = torch.zeros(0)
         for _ in range(self.settings.disc_updates):
-            expert = self.demos.sample(self.rng, self.settings.demo_batch)
-            learner = self.buffer.sample(self.rng, self.settings.demo_batch)
-            logits, inputs = [], []
-            for batch in (expert, learner):
-                state = self.net.state(batch["observations"], batch["absorbing"])
-                next_state = self.net.state(batch["next_observations"], batch["next_absorbing"])
-                actions = self.sac.to_env_tensor(batch["actions"])
-                logits.append(self.net.logits(state, actions, next_state))
-                inputs.append((state, actions, next_state))
-            labels = torch.cat([torch.ones(len(logits[0])), torch.zeros(len(logits[1]))])
-            all_logits = torch.cat(logits)
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(all_logits, labels)
+            expert = self.demos.sample(self.rng, n)
+            learner = self.buffer.sample(self.rng, n)
+            both = {k: torch.cat([expert[k], learner[k]]) for k in expert}  # one pass for both
+            state = self.net.state(both["observations"], both["absorbing"])
+            next_state = self.net.state(both["next_observations"], both["next_absorbing"])
+            actions = self.sac.to_env_tensor(both["actions"])
+            logits = self.net.logits(state, actions, next_state)
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, labels)
             if self.settings.gradient_penalty > 0:
-                loss = loss + self.settings.gradient_penalty * self._penalty(*inputs)
+                inputs = (state, actions, next_state)
+                penalty = self._penalty(tuple(t[:n] for t in inputs), tuple(t[n:] for t in inputs))
+                loss = loss + self.settings.gradient_penalty * penalty
             loss.backward()
             self.disc_opt.step()
-            loss_value = float(loss.detach())
-            accuracy = float(((all_logits.detach() > 0) == labels.bool()).float().mean())
-        return {"disc_loss": loss_value, "disc_accuracy": accuracy}
+        accuracy = float(((logits.detach() > 0) == labels.bool()).float().mean())
+        return {"disc_loss": float(loss.detach()), "disc_accuracy": accuracy}
 
     def _penalty(self, expert: tuple[Tensor, ...], learner: tuple[Tensor, ...]) -> Tensor:
         """(||grad of the logit at a random interpolation of the two batches|| - 1)^2, the

@@ -164,7 +164,7 @@ class RewardNet(nn.Module):
     def shaped(self, state: Tensor, actions: Tensor | None, next_state: Tensor) -> Tensor:
         """AIRL's f(s, a, s') (the reward the policy was trained on), (N,)."""
         assert self.h is not None
-        h, h_next = self.h(state).squeeze(-1), self.h(next_state).squeeze(-1)
+        h, h_next = self.h(torch.cat([state, next_state])).squeeze(-1).split(len(state))
         return self.reward(state, actions) + self.spec.gamma * h_next - h
 
 
