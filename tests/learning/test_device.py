@@ -30,6 +30,7 @@ from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.models import diffusion, mlp
 from learning.models.base import Batch
 from learning.runtime import DeviceUnavailable, resolve_device
+from learning.serving.policy import Policy
 from learning.train import preparation
 from learning.train.config import TrainConfig
 from learning.train.loop import Trainer
@@ -288,3 +289,75 @@ class TestResolveDevice:
     def test_the_default_setting_is_auto(self, monkeypatch):
         monkeypatch.delenv("BCSERVE_DEVICE", raising=False)
         assert Settings().device == "auto"
+
+
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the meta audit stands in")
+
+
+@CUDA
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_on_cuda_every_family_trains_and_its_artifact_serves_on_the_cpu(name):
+    """Not run where this was written (no GPU): the audit's cases for real on ``cuda``."""
+    trains_and_serves_on_the_cpu(name, "cuda")
+
+
+@CUDA
+@pytest.mark.parametrize("name", ["mlp", "act-camera"])
+def test_on_cuda_a_checkpoint_resumes_on_cuda_and_on_the_cpu(name):
+    """Not run where this was written (no GPU)."""
+    resumes_here_and_on_the_cpu(name, "cuda")
+
+
+def trains_and_serves_on_the_cpu(name: str, device: str) -> None:
+    """Trained on ``device``: noted, the policy on the CPU, its stored artifact predicts the same."""
+    config, data = case_config(name)
+    result = train_bc(config, data, device=device)
+    assert any(note.startswith(f"trained on {device}") for note in result.notes), result.notes
+    assert all(t.device.type == "cpu" for t in result.policy.model.state_dict().values())
+    served = Policy.from_files(*result.policy.to_files())
+    obs = data.observations[:5]
+    images = {cam: frames[:5] for cam, frames in data.images.items()} or None
+    history = image_history = None
+    if length := result.policy.model.history:
+        history = np.repeat(obs[:, None], length, axis=1)
+        if images:
+            image_history = {cam: np.repeat(f[:, None], length, axis=1) for cam, f in images.items()}
+    a, b = (
+        p.predict(obs, history=history, images=images, image_history=image_history, seed=0).actions
+        for p in (served, result.policy)
+    )
+    assert np.array_equal(a, b)
+
+
+def resumes_here_and_on_the_cpu(name: str, device: str) -> None:
+    """A checkpoint of ``device`` (CPU tensors) resumes there to the uninterrupted run's weights
+    (within float tolerance: CUDA kernels need not be deterministic) and on a CPU worker."""
+    config, data = case_config(name)
+    config = TrainConfig.from_dict({**config.to_dict(), "max_steps": None, "epochs": 3})
+    full = train_bc(config, data, device=device)
+    saved: dict = {}
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(metrics, state) -> None:  # type: ignore[no-untyped-def]
+        if metrics.epoch == 2:
+            saved["bytes"] = state.to_bytes()
+            raise Stop
+
+    with pytest.raises(Stop):
+        train_bc(config, data, device=device, on_epoch=stop_after_two)
+    resumed = train_bc(config, data, device=device, resume=saved["bytes"])
+    expected = full.policy.model.state_dict()
+    for key, value in resumed.policy.model.state_dict().items():
+        torch.testing.assert_close(value, expected[key], rtol=1e-4, atol=1e-5)
+    on_cpu = train_bc(config, data, device="cpu", resume=saved["bytes"])
+    assert on_cpu.steps == full.steps and "trained on cpu" in on_cpu.notes
+
+
+@pytest.mark.parametrize("name", ["mlp", "act-camera", "diffusion-camera"])
+def test_the_cuda_checks_pass_on_the_cpu(name):
+    """What the CUDA tests check, run here on the CPU (so that they are known to be right)."""
+    trains_and_serves_on_the_cpu(name, "cpu")
+    if name != "diffusion-camera":
+        resumes_here_and_on_the_cpu(name, "cpu")
