@@ -3,9 +3,10 @@
 Every expert is batched: ``act`` maps observations (B, obs_dim) to actions, (B,) int64
 for discrete envs or (B, act_dim) float32 clipped to the action box. A pixel env's expert
 (``learning.envs.pixels``) is its underlying env's, acting on the privileged full
-observation: ``act`` takes that, and ``act_observed`` picks it out of a rollout step. Array code sticks
-to element-wise products and row sums so a row's action does not depend on the batch
-it came in (BLAS kernels may round differently for different batch sizes).
+observation: ``act`` takes that, and ``act_observed`` picks it out of a rollout step; where the
+pixel task has a ``demonstration_noise`` it is a ``NoisyDemonstrations`` (DART collection).
+Array code sticks to element-wise products and row sums so a row's action does not depend on
+the batch it came in (BLAS kernels may round differently for different batch sizes).
 """
 
 from __future__ import annotations
@@ -368,11 +369,35 @@ _BUILDERS: dict[str, Callable[[], Expert]] = {
 }
 
 
+@dataclass(frozen=True, eq=False)
+class NoisyDemonstrations(Expert):
+    """An expert demonstrated under executed-action noise (DART, Laskey et al. 2017).
+
+    ``act`` is the expert's own (evaluations, DAgger labels); ``learning.envs.rollout.collect``
+    gives the env that action plus Gaussian noise of std ``demonstration_noise`` and records the
+    clean one. The episodes then wander around the expert's path, where a cloned policy's own
+    errors take it, each state labelled with the expert's correction: a controller that holds
+    its task still (the InvertedPendulum LQR: action std 0.002 over an episode) otherwise shows
+    the same state a thousand times and never a recovery.
+    """
+
+    expert: Expert
+    demonstration_noise: float
+    """Std of the noise on the executed actions, in action units."""
+    env_id: str
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        return self.expert.act(observations)
 
 
 def _pixel_expert(env_id: str) -> Expert:
-    """A pixel env's expert: its underlying env's, acting on the privileged observation."""
-    return dataclasses.replace(get_expert(PIXEL_TASKS[env_id].base_id), env_id=env_id)  # type: ignore[type-var]
+    """A pixel env's expert: its underlying env's, acting on the privileged observation, and
+    demonstrated under the task's ``demonstration_noise`` where it has one."""
+    task = PIXEL_TASKS[env_id]
+    expert = dataclasses.replace(get_expert(task.base_id), env_id=env_id)  # type: ignore[type-var]
+    if task.demonstration_noise > 0:
+        return NoisyDemonstrations(expert, task.demonstration_noise, env_id)
+    return expert
 
 
 _BUILDERS.update(

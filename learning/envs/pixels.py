@@ -15,7 +15,10 @@ never shown to a policy. Rewards, termination and time limits are the underlying
   the success distance) and pure red so it spans ~12 pixels; its size is a rendering change
   only (the target has no collision and never moves within an episode).
 - ``bcserve/InvertedPendulumPixels-v0``: InvertedPendulum-v5; no state; camera ``side``,
-  64 x 64 RGB along the y axis, the whole rail (+-1 m) and the pole in view.
+  64 x 64 RGB along the y axis, the whole rail (+-1 m) and the pole in view. Its expert's
+  demonstrations are collected under executed-action noise (``demonstration_noise`` 0.5, DART:
+  ``learning.envs.experts.NoisyDemonstrations``): the clean LQR holds the pole so still that
+  its frames never show a recovery.
 
 Frames come from ``mujoco.Renderer`` on a copy of the env's model (so visual changes leave
 the physics alone), rendered at twice the size without MSAA and averaged 2 x 2: the same
@@ -81,6 +84,13 @@ class PixelTask:
     cameras: dict[str, Camera]
     restyle: Callable[[mujoco.MjModel], None] = field(default=lambda model: None)
     """Visual-only changes to the rendering copy of the model."""
+    demonstration_noise: float = 0.0
+    """Std of the noise on the executed actions when the built-in expert's demonstrations are
+    collected (``learning.envs.experts.NoisyDemonstrations``: DART); 0: none. The pendulum's
+    0.5 (1/12 of its action range) is about the most its LQR takes: 30 of 30 InvertedPendulum-v5
+    episodes still balanced 1000 steps, the pole angle spread 0.047 rad (0.0005 without noise),
+    at 0.6 5 of 30 fell. act with history 1 (5 such episodes, 1500 steps of 64) scored a mean
+    return of 826 of 1000 on 5 evaluation episodes at 0.5, 133 at 0.3 and 25 without noise."""
 
 
 def _bright(model: mujoco.MjModel) -> None:
@@ -116,6 +126,7 @@ PIXEL_TASKS: dict[str, PixelTask] = {
             state_indices=(),
             cameras={"side": Camera(lookat=(0.0, 0.0, 0.25), distance=2.8, azimuth=90.0, elevation=0.0)},
             restyle=_bright,
+            demonstration_noise=0.5,
         ),
     )
 }

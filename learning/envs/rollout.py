@@ -67,7 +67,8 @@ class Episode:
     observations: np.ndarray
     """(L, obs_dim) float32: the states (a pixel env's state part)."""
     actions: np.ndarray
-    """(L,) int64 or (L, act_dim) float32: what the env was given (clipped to the box)."""
+    """(L,) int64 or (L, act_dim) float32: what the env was given (clipped to the box), or
+    under collection noise (``demonstration_noise``) the demonstrator's clean actions."""
     rewards: np.ndarray
     """(L,) float64."""
     next_observations: np.ndarray
@@ -210,6 +211,9 @@ def collect(
     (and a pixel env's frames, ``images``).
 
     An episodic demonstrator (``act_episodes``, ``learning.envs.demonstrators``) is used per episode.
+    A demonstrator with a ``demonstration_noise`` (``learning.envs.experts.NoisyDemonstrations``)
+    is collected the DART way: the env is given its action plus Gaussian noise of that std (episode
+    ``i``'s from a generator seeded with ``seed + i``), the episode records the clean action.
     ``frames_dir`` stages a pixel env's frames in files there as the episodes finish, so
     memory holds about ``num_envs`` episodes of frames instead of all of them; ``images``
     are then read-only maps of unlinked files (``learning.data.frames.FrameFile``).
@@ -238,6 +242,7 @@ def collect(
             max_steps=max_steps,
             num_envs=num_envs,
             on_episode=_with_progress(staged.add, episodes, on_progress),
+            perturb=demonstration_noise(expert_or_act, spec, seed),
         )
         return demonstrations(staged.episodes, spec, images=staged.finish())
 
@@ -295,8 +300,36 @@ def collect_episodes(
         max_steps=max_steps,
         num_envs=num_envs,
         on_episode=_with_progress(keep, episodes, on_progress),
+        perturb=demonstration_noise(act, action_spec(env_id), seed),
     )
     return [e for e in finished if e is not None]
+
+
+Perturbation = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""(episode_ids (n,), actions (n, dim) float32) -> the actions the envs are given."""
+NOISE_STREAM = 0xDA27
+"""Mixed into the seeds of the collection noise generators (apart from other per-episode draws)."""
+
+
+def demonstration_noise(demonstrator: Any, spec: ActionSpec, seed: int) -> Perturbation | None:
+    """The perturbation of ``demonstrator``'s executed actions during collection (DART): Gaussian
+    noise of its ``demonstration_noise`` std, clipped to the action box; None without one."""
+    std = float(getattr(demonstrator, "demonstration_noise", 0.0) or 0.0)
+    if std <= 0.0:
+        return None
+    if spec.type != "continuous":
+        raise ValueError(f"demonstration_noise needs continuous actions, not {spec.type}")
+    generators: dict[int, np.random.Generator] = {}
+
+    def perturb(episode_ids: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        noise = np.empty_like(actions)
+        for row, i in enumerate(episode_ids.tolist()):
+            if i not in generators:
+                generators[i] = np.random.default_rng([NOISE_STREAM, seed + i])
+            noise[row] = generators[i].normal(0.0, std, size=actions.shape[1:])
+        return np.clip(actions + noise, spec.low, spec.high).astype(np.float32)
+
+    return perturb
 
 
 def run_episodes(
@@ -310,11 +343,13 @@ def run_episodes(
     on_episode: Callable[[Episode], None],
     keep_images: bool = True,
     frames: bool = True,
+    perturb: Perturbation | None = None,
 ) -> None:
     """The lock-step batch loop; calls ``on_episode`` as each episode finishes.
 
     ``keep_images`` False keeps only each env's current frames (the episodes come without);
-    ``frames`` False renders none (black frames: for a policy that never looks at them).
+    ``frames`` False renders none (black frames: for a policy that never looks at them);
+    ``perturb`` changes the actions the envs are given, the episodes keep the policy's.
     """
     _check_positive(episodes=episodes, num_envs=num_envs)
     if max_steps is not None:
@@ -327,12 +362,15 @@ def run_episodes(
         running = [_Running.start(env, i, seed, keep_images) for i, env in enumerate(envs)]
         next_index = len(running)
         while running:
-            actions = _env_actions(policy(_observed(running)), len(running), spec)
+            observed = _observed(running)
+            actions = _env_actions(policy(observed), len(running), spec)
+            executed = actions if perturb is None else perturb(observed.episode_ids, actions)
             # Python ints pass Discrete.contains' fast path; Box actions stay (dim,) arrays
             per_env = actions.tolist() if spec.type == "discrete" else list(actions)
+            given = per_env if perturb is None else list(executed)
             still_running = []
-            for run, action in zip(running, per_env, strict=True):
-                episode = run.step(action)
+            for run, action, label in zip(running, given, per_env, strict=True):
+                episode = run.step(action, label)
                 if episode is None:
                     still_running.append(run)
                     continue
@@ -394,11 +432,12 @@ class _Running:
                 frames.clear()
             frames.append(frame)
 
-    def step(self, action: int | np.ndarray) -> Episode | None:
-        """Step the env; the finished ``Episode`` when this step ended it, else None."""
+    def step(self, action: int | np.ndarray, label: int | np.ndarray) -> Episode | None:
+        """Step the env with ``action``, record ``label`` (the same but under collection
+        noise); the finished ``Episode`` when this step ended it, else None."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._observe(obs, info)
-        self.actions.append(action)
+        self.actions.append(label)
         self.rewards.append(float(reward))
         if not (terminated or truncated):
             return None

@@ -17,12 +17,12 @@ from learning.data.errors import DataError
 from learning.envs.chunk_execution import ChunkExecutor, Execution
 from learning.envs.compatibility import fit_demonstrations
 from learning.envs.demonstrators import BimodalReacher, pausing_reacher
-from learning.envs.experts import get_expert, has_expert
+from learning.envs.experts import NoisyDemonstrations, get_expert, has_expert
 from learning.envs.interactive import aggregate
 from learning.envs.observed import Observed
 from learning.envs.pixels import PIXEL_TASKS, PRIVILEGED
 from learning.envs.registry import describe_env, make_env, supported_env_ids
-from learning.envs.rollout import collect, evaluate
+from learning.envs.rollout import collect, collect_episodes, evaluate
 from learning.serving.actor import policy_actor
 from learning.train.config import TrainConfig
 
@@ -177,6 +177,34 @@ class TestCollect:
     def test_pendulum_has_no_state(self):
         demos = collect(get_expert(PENDULUM), PENDULUM, episodes=1, seed=0, max_steps=5)
         assert demos.observations.shape == (5, 0) and demos.images["side"].shape == (5, 64, 64, 3)
+
+    def test_pendulum_demonstrations_are_perturbed_and_labelled_with_the_clean_action(self, tmp_path):
+        expert = get_expert(PENDULUM)
+        assert isinstance(expert, NoisyDemonstrations) and expert.demonstration_noise > 0
+        (first, *_) = episodes = collect_episodes(
+            expert, PENDULUM, episodes=3, seed=0, max_steps=40, num_envs=2
+        )
+        assert [len(e.rewards) for e in episodes] == [40, 40, 40]
+        full = first.privileged_observations
+        assert full is not None and first.privileged_next_observations is not None
+        labels = get_expert("InvertedPendulum-v5").act(full)
+        np.testing.assert_array_equal(first.actions, labels)  # recorded: the expert's clean action
+        env = make_env("InvertedPendulum-v5")
+        try:  # executed: not that action (the same reset, the clean action: another next state)
+            env.reset(seed=0)
+            clean_next, *_ = env.step(labels[0])
+        finally:
+            env.close()
+        assert np.abs(clean_next - first.privileged_next_observations[0]).max() > 1e-4
+        clean = collect_episodes(expert.expert, PENDULUM, episodes=1, seed=0, max_steps=40)[0]
+        assert first.actions.std() > 10 * clean.actions.std()  # the noise shows recoveries
+        again = collect(expert, PENDULUM, episodes=3, seed=0, max_steps=40, num_envs=3, frames_dir=tmp_path)
+        np.testing.assert_array_equal(again.actions, np.concatenate([e.actions for e in episodes]))
+        np.testing.assert_array_equal(
+            again.images["side"], np.concatenate([e.images["side"] for e in episodes])
+        )
+        evaluated = evaluate(expert, PENDULUM, episodes=1, seed=0, max_steps=40)
+        assert evaluated.returns == [float(clean.rewards.sum())]  # evaluations act cleanly
 
     def test_fits_its_env_and_no_other(self, reacher_demos):
         assert fit_demonstrations(reacher_demos, REACHER).dim == 2
