@@ -180,14 +180,18 @@ class CameraEncoders(nn.Module):
         return torch.cat(features, dim=-1)
 
 
-def random_shift(frames: Tensor, pad: int, generator: torch.Generator) -> Tensor:
+def random_shift(frames: Tensor, pad: int, generator: torch.Generator, group: int = 1) -> Tensor:
     """(N, H, W, C) uint8 -> the same frames shifted by up to ``pad`` pixels each way, one
-    random offset per frame, the border replicated (DrQ's pad-and-crop without the copy)."""
+    random offset per frame, the border replicated (DrQ's pad-and-crop without the copy).
+    ``group`` consecutive frames share an offset: the frames of one history window, so that what
+    moves between them is the scene and not the crop (DrQ shifts a frame stack as one image)."""
     if pad == 0:
         return frames
     n, h, w, c = frames.shape
     device = frames.device  # ``generator`` is a stream on it
-    dy, dx = torch.randint(-pad, pad + 1, (2, n, 1), generator=generator, device=device)  # (N, 1) each
+    dy, dx = torch.randint(-pad, pad + 1, (2, n // group, 1), generator=generator, device=device)
+    if group > 1:
+        dy, dx = dy.repeat_interleave(group, dim=0), dx.repeat_interleave(group, dim=0)  # (N, 1) each
     rows = (torch.arange(h, device=device) + dy).clamp_(0, h - 1)  # (N, H)
     cols = (torch.arange(w, device=device) + dx).clamp_(0, w - 1)  # (N, W)
     first = torch.arange(0, n * h * w, h * w, device=device)[:, None, None]  # each frame's pixel 0

@@ -17,6 +17,8 @@ Activation = Literal["relu", "tanh", "elu"]
 ImageEncoder = Literal["conv", "resnet18"]
 MAX_LAYER_WIDTH = 8192
 MAX_LAYERS = 16
+CAMERA_MAX_STEPS = 1000
+"""Default ``camera_max_steps``."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,10 @@ class TrainConfig:
     random_shift: int = bounded(4, 0, 32)
     """Camera frames are shifted by up to this many pixels each way per training sample
     (DrQ's random shift, border replicated); 0 turns it off; ignored without cameras."""
+    camera_max_steps: int | None = field(default=CAMERA_MAX_STEPS, metadata={"ge": 1})
+    """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
+    second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it
+    (null) when the request sets epochs or max_steps; ignored without cameras."""
     policy_type: str = DEFAULT_POLICY_TYPE
     """The policy family (``learning.models.registry``): mlp, ..."""
     options: Any = None
@@ -143,6 +149,9 @@ class TrainConfig:
                     "null when val_split is 0 (nothing to watch)",
                     self.early_stopping_patience,
                 )
+        cap = self.camera_max_steps
+        if cap is not None and (not isinstance(cap, int) or isinstance(cap, bool) or cap < 1):
+            _fail("camera_max_steps", "an integer >= 1 or null", cap)
         if self.image_encoder not in IMAGE_ENCODERS:
             _fail("image_encoder", " | ".join(IMAGE_ENCODERS), self.image_encoder)
         get_family(self.policy_type).check_common(
@@ -169,6 +178,8 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"{unknown[0]}: unknown config key (allowed: {', '.join(sorted(names))})")
         options = family.config.PRESETS.get(preset, {}) | {k: d.pop(k) for k in set(d) - common}
+        if {"epochs", "max_steps"} & set(d) and "camera_max_steps" not in d:
+            d["camera_max_steps"] = None  # the request chose a length (a family's own is capped)
         d = _training_defaults(family.config.TRAINING, d)
         if "augmentation" in d:
             d["augmentation"] = Augmentation.from_dict(d["augmentation"], base.augmentation)
@@ -182,6 +193,16 @@ class TrainConfig:
         d["observation_mask"] = list(self.observation_mask)
         d["augmentation"] = self.augmentation.to_dict()
         return d | self.family_options.to_dict()
+
+    def total_steps(self, steps_per_epoch: int, cameras: bool) -> int:
+        """Gradient steps to train: ``max_steps``, else ``epochs`` of ``steps_per_epoch``, at
+        most ``camera_max_steps`` on a dataset with ``cameras``."""
+        if self.max_steps is not None:
+            return self.max_steps
+        steps = self.epochs * steps_per_epoch
+        if cameras and self.camera_max_steps is not None:
+            return min(steps, self.camera_max_steps)
+        return steps
 
     @property
     def family_options(self) -> FamilyConfig:

@@ -142,7 +142,7 @@ class Trainer:
         n = data.train_x.shape[0]
         self.batch = min(config.batch_size, n)
         self.steps_per_epoch = n // self.batch
-        self.total_steps = config.max_steps or config.epochs * self.steps_per_epoch
+        self.total_steps = config.total_steps(self.steps_per_epoch, cameras=data.frames is not None)
         named = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
         self.names = [name for name, _ in named]
         self.params = [p for _, p in named]
@@ -223,6 +223,9 @@ class Trainer:
             )
         elif config.max_steps is not None:
             self.stopped, why = "max_steps", f"the step budget (max_steps {config.max_steps})"
+        elif self.total_steps < config.epochs * self.steps_per_epoch:
+            self.stopped = "max_steps"
+            why = f"the step budget of camera data (camera_max_steps {config.camera_max_steps})"
         else:
             self.stopped, why = "epochs", f"all {config.epochs} epochs"
         kept = f"epoch {self.best_epoch}" if config.keep_best else "the last epoch (keep_best false)"
@@ -302,8 +305,9 @@ class Trainer:
         out = {}
         for cam, frames in self.data.frames.items():
             picked = self._to_device(frames.index_select(0, flat))  # (N, H, W, C), copied as uint8
-            if shift:
-                picked = random_shift(picked, self.config.random_shift, self.step_generator)
+            if shift:  # a window's frames (the last axis of rows) share one offset
+                window = rows.shape[-1] if rows.dim() == 3 else 1
+                picked = random_shift(picked, self.config.random_shift, self.step_generator, window)
             out[cam] = picked.view(*rows.shape, *frames.shape[1:])
         return out
 

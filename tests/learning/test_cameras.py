@@ -1,6 +1,7 @@
 """Camera observations through the policy core: every family learns from frames, resumes
 bit for bit, serves frames, and refuses the wrong ones by name."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -11,7 +12,9 @@ from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.models.vision import random_shift
 from learning.serving.policy import Policy
-from learning.train.config import TrainConfig
+from learning.train.config import CAMERA_MAX_STEPS, TrainConfig
+from learning.train.loop import Trainer
+from learning.train.preparation import prepare
 
 SIDE = 24
 FAMILIES = {
@@ -92,6 +95,44 @@ class TestLearnsFromFrames:
         assert not torch.allclose(w0, w1)
 
 
+class TestCameraTrainingLength:
+    def test_a_length_the_request_sets_replaces_the_camera_cap(self):
+        assert TrainConfig.from_dict({}).camera_max_steps == CAMERA_MAX_STEPS
+        steps = {
+            json.dumps(d): (
+                TrainConfig.from_dict(d).total_steps(20, True),
+                TrainConfig.from_dict(d).total_steps(20, False),
+            )
+            for d in (
+                {},
+                {"policy_type": "gmm"},
+                {"epochs": 300},
+                {"max_steps": 5000},
+                {"camera_max_steps": None},
+                {"epochs": 300, "camera_max_steps": 10},
+            )
+        }
+        assert list(steps.values()) == [
+            (CAMERA_MAX_STEPS, 2000),
+            (CAMERA_MAX_STEPS, 4000),
+            (6000, 6000),
+            (5000, 5000),
+            (2000, 2000),
+            (10, 6000),
+        ]
+
+    def test_camera_data_stops_at_the_cap_and_says_so_state_data_trains_its_epochs(self):
+        demos = dot_demos(n_episodes=4)  # 40 rows: 5 batches of 8 an epoch
+        cfg = TrainConfig.from_dict(
+            {"hidden_dims": [8], "batch_size": 8, "val_split": 0, "camera_max_steps": 7}
+        )
+        capped = train_bc(cfg, demos)
+        assert capped.steps == 7 and len(capped.history) == 2
+        assert "camera data (camera_max_steps 7)" in capped.notes[-1]
+        state_only = train_bc(cfg, dataclasses.replace(demos, images={}))
+        assert state_only.steps == 100 * 5 and "all 100 epochs" in state_only.notes[-1]
+
+
 class TestResume:
     @pytest.mark.parametrize("policy_type", ["mlp", "act"])
     def test_resume_is_bit_identical(self, policy_type):
@@ -157,6 +198,33 @@ def test_random_shift_moves_frames_within_the_pad():
     assert all(2 <= r <= 6 and 2 <= c <= 6 for r, c in where)
     assert len(set(where)) > 10  # offsets vary per frame
     assert torch.equal(random_shift(frames, 0, torch.Generator()), frames)
+
+
+def test_random_shift_gives_a_group_one_offset():
+    frames = torch.zeros(64, 9, 9, 1, dtype=torch.uint8)
+    frames[:, 4, 4] = 255
+    shifted = random_shift(frames, 2, torch.Generator().manual_seed(0), group=2)
+    where = [tuple(np.argwhere(f[..., 0].numpy() == 255)[0]) for f in shifted]
+    assert where[0::2] == where[1::2]  # each pair moved alike
+    assert len(set(where)) > 10
+
+
+def test_the_frames_of_a_history_window_are_shifted_alike():
+    """A velocity is the motion between a window's frames: one crop offset for the whole window
+    (independent offsets of up to 4 pixels drowned a pendulum's 0.3-pixel motion)."""
+    demos = dot_demos(n_episodes=4, state_dim=0)
+    cfg = config("act", history=1)
+    generator = torch.Generator().manual_seed(0)
+    _, model, data = prepare(cfg, demos, (), generator)
+    trainer = Trainer(cfg, model, data, generator, "")
+    rows = torch.arange(8).repeat_interleave(2).view(1, 8, 2)  # each window: one frame twice
+    frames = trainer._images(rows, shift=True)["top"]  # (1, 8, 2, H, W, C)
+    assert torch.equal(frames[:, :, 0], frames[:, :, 1])
+    assert not torch.equal(frames[0, :, 0], demos_frames(demos, 8))  # shifted
+
+
+def demos_frames(demos: Demonstrations, n: int) -> torch.Tensor:
+    return torch.from_numpy(demos.images["top"][:n])
 
 
 def test_resnet18_trunk_has_torchvisions_shape():
