@@ -1,6 +1,7 @@
 """Learning quality of every policy family in real rollouts, where plain MSE cloning fails.
 
 Run: ``python benchmarks/families_quality.py [--only bimodal,pausing,unimodal,pixels] [--families mlp,act]
+[--envs bcserve/InvertedPendulumPixels-v0]
 [--episodes 20] [--train-seeds 0,1,2] [--family-options JSON] [--also-executed JSON] [--threads 1]
 [--jobs 1]``
 
@@ -24,9 +25,12 @@ Demonstration sets, made by the project's own experts (``learning.envs.demonstra
   ``mlp`` learns: the continuous families are left out of its rows);
 - ``pixels``: the built-in experts of the camera envs (``learning.envs.pixels``), acting on
   the privileged state: ReacherPixels-v0 (arm state + a 64x64 top camera, the target only in
-  the picture) and InvertedPendulumPixels-v0 (a 64x64 side camera, no state). Camera
-  policies train on frames and state; ``mlp state only`` is plain BC on the same episodes
-  without their frames (where there is a state), to show what the camera adds.
+  the picture) and InvertedPendulumPixels-v0 (a 64x64 side camera, no state; its expert is
+  demonstrated under executed-action noise, DART: ``PixelTask.demonstration_noise``; act and
+  diffusion see ``history`` 1 past frame there, rows ``act h1``: one frame shows no velocity).
+  Camera policies train on frames and state (at most ``camera_max_steps`` steps by default);
+  ``mlp state only`` is plain BC on the same episodes without their frames (where there is a
+  state), to show what the camera adds.
 
 Each family trains through ``learning.algos.bc.train_bc`` (the one training loop) with the
 service's defaults only (``FAMILIES``: each family's own training length, ``FamilyConfig.TRAINING``,
@@ -90,6 +94,9 @@ class Case:
     demos: int
     demonstrator: Callable[[], Any]
     """A fresh demonstrator (episodic ones count steps, so one per collection)."""
+    history: int | None = None
+    """Past observations given to the families that take a ``history`` (act, diffusion), as the
+    task asks (a camera-only pendulum: a velocity needs two frames); None: their defaults."""
 
 
 CASES = {
@@ -105,7 +112,7 @@ CASES = {
         Case("pixels", "bcserve/ReacherPixels-v0", 100, lambda: get_expert("bcserve/ReacherPixels-v0")),
         Case(
             "pixels", "bcserve/InvertedPendulumPixels-v0", 10,
-            lambda: get_expert("bcserve/InvertedPendulumPixels-v0"),
+            lambda: get_expert("bcserve/InvertedPendulumPixels-v0"), history=1,
         ),
     ],
 }
@@ -148,8 +155,12 @@ def run_case(case: Case, plan: Plan) -> list[Row]:
     for family, overrides in plan.families.items():
         if discrete and not get_family(overrides.get("policy_type", "mlp")).discrete:
             continue  # continuous actions only
+        label = family
+        takes_history = "history" in get_family(overrides.get("policy_type", "mlp")).config.option_names()
+        if case.history is not None and takes_history:
+            overrides, label = {"history": case.history, **overrides}, f"{family} h{case.history}"
         for seed in plan.train_seeds:
-            name = family if len(plan.train_seeds) == 1 else f"{family} s{seed}"
+            name = label if len(plan.train_seeds) == 1 else f"{label} s{seed}"
             started = time.perf_counter()
             trained = train_bc(TrainConfig.from_dict({**overrides, "seed": seed}), demos)
             seconds = time.perf_counter() - started
@@ -176,6 +187,8 @@ def _length(overrides: dict[str, Any]) -> str:
     """The training length and default execution a family's config resolves to."""
     config = TrainConfig.from_dict(overrides)
     length = f"max_steps {config.max_steps}" if config.max_steps else f"{config.epochs} epochs"
+    if config.camera_max_steps is not None:
+        length += f" (camera data: at most {config.camera_max_steps} steps)"
     if config.early_stopping_patience is not None:
         length += f", patience {config.early_stopping_patience}"
     options = config.family_options.to_dict()
@@ -266,9 +279,12 @@ def _run_indexed(
     return [(r.policy, r.result, r.train_s) for r in run_case(CASES[set_name][index], plan)]
 
 
-def run_all(sets: list[str], plan: Plan, jobs: int, threads: int) -> list[Row]:
-    """Every case of ``sets``, ``jobs`` at a time in worker processes (1: in this one), in order."""
-    named = [(name, i) for name in sets for i in range(len(CASES[name]))]
+def run_all(sets: list[str], plan: Plan, jobs: int, threads: int, envs: set[str] | None = None) -> list[Row]:
+    """Every case of ``sets`` (of ``envs`` only, when given), ``jobs`` at a time in worker
+    processes (1: in this one), in order."""
+    named = [
+        (name, i) for name in sets for i, c in enumerate(CASES[name]) if envs is None or c.env_id in envs
+    ]
     if jobs == 1:
         return [row for name, i in named for row in run_case(CASES[name][i], plan)]
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -323,6 +339,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="bimodal,pausing,unimodal", help="comma-separated sets to run")
     parser.add_argument("--families", default=None, help="comma-separated families (default: all)")
+    parser.add_argument("--envs", default=None, help="comma-separated env ids: only their cases")
     parser.add_argument("--episodes", type=int, default=EVAL_EPISODES, help="evaluation episodes")
     parser.add_argument("--train-seeds", default="0", help="comma-separated training seeds (default 0)")
     parser.add_argument("--family-options", default="{}", help="JSON: config overrides per family")
@@ -341,7 +358,10 @@ def main() -> None:
         raise SystemExit(f"--jobs: must be >= 1, got {args.jobs}")
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    rows = run_all(sets, plan, args.jobs, args.threads)
+    envs = set(args.envs.split(",")) if args.envs else None
+    rows = run_all(sets, plan, args.jobs, args.threads, envs)
+    if not rows:
+        raise SystemExit(f"--envs: no case of {args.only} runs in {args.envs}")
     print(
         f"Policy families in rollouts: demos on reset seeds {DEMO_SEED}..N-1, evaluation on "
         f"{plan.episodes} episodes, seeds {EVAL_SEED}..{EVAL_SEED + plan.episodes - 1}; "
