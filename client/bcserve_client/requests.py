@@ -333,18 +333,22 @@ class ActTrainConfig(TypedDict, total=False):
     Training seed 0, 10 episodes: bimodal Reacher success 0.5 / 0.7 re-planning every step /
     every 2 (one chunk: 0.4 / 0.5), Pendulum-v1 1.006 normalised (one chunk: 0.959). Range [1,
     8]. Default 2."""
-    execute_steps: int
-    """Default receding horizon of evaluations: actions of a chunk executed before re-planning.
-    Executing 4 did a little better on one training seed (10 episodes, the same policies):
-    pausing Reacher success 0.4 against 0.2, Pendulum-v1 0.982 normalised against 0.959,
-    InvertedPendulum-v5 1.000 for both; 1 stays the default (a default above a small chunk_size
-    would refuse it). Range [1, inf). Default 1."""
+    execute_steps: int | None
+    """Default receding horizon of evaluations: actions of a chunk executed before re-planning. null
+    (the default, with temporal_ensemble null): chosen from the data at the end of training and
+    stored in the version's spec (``learning.train.execution``): ACT's temporal ensembling 0.01
+    where the first action's validation error is at least 0.4 of the demonstrated actions'
+    variance (demonstrations that act several ways or pause: bimodal / pausing Reacher 0.59 /
+    0.77), else 1, re-planning every step (precise state feedback: Pendulum-v1 0.10,
+    InvertedPendulum-v5 0.0001, Reacher-v5 0.04; training seed 0). Temporal ensembling 0.01 on
+    every set: bimodal / pausing Reacher success 0.93 / 0.92 against 0.78 / 0.80 re-planning
+    every step, but Pendulum-v1 0.57 and InvertedPendulum-v5 0.08 normalised against 0.94 / 1.00
+    (mean of 3 training seeds). A number sets it (and no choice is made). Range [1, inf)."""
     temporal_ensemble: float | None
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's 0.01
-    averages chunks predicted up to chunk_size steps ago: it helps where demonstrations pause
-    (pausing Reacher success 0.7 against 0.2 re-planning every step) but lags behind a fast
-    feedback task (Pendulum-v1 0.57 normalised against 0.96), so it is not the default. Range
-    [0.0, 10.0]."""
+    averages chunks predicted up to chunk_size steps ago: it helps where demonstrations pause or
+    act several ways but lags behind a fast feedback task; with execute_steps null too, training
+    chooses (see execute_steps). A number sets it (and no choice is made). Range [0.0, 10.0]."""
 
 
 class DiffusionTrainConfig(TypedDict, total=False):
@@ -445,13 +449,20 @@ class DiffusionTrainConfig(TypedDict, total=False):
     num_samples: int
     """Chunks drawn per observation at predict time; their spread is the uncertainty. Presets:
     conservative 2, aggressive 8. Range [1, 64]. Default 4."""
-    execute_steps: int
-    """Default receding horizon of evaluations: actions of a chunk executed before re-planning. 1
-    re-plans every step (Pendulum-v1: 1.01 normalised, 0.87 executing 4 open-loop); an evaluation
-    may choose more (Diffusion Policy executes 8 of 16). Range [1, inf). Default 1."""
+    execute_steps: int | None
+    """Default receding horizon of evaluations: actions of a chunk executed before re-planning. null
+    (the default, with temporal_ensemble null): chosen from the data at the end of training and
+    stored in the version's spec (``learning.train.execution``): 4 where the sampled first
+    action's validation error is at least 0.4 of the demonstrated actions' variance
+    (demonstrations that act several ways or pause: bimodal / pausing Reacher 0.54 / 0.85), else
+    1, re-planning every step (precise state feedback: Pendulum-v1 0.30, InvertedPendulum-v5
+    0.004, Reacher-v5 0.02; training seed 0). Executing 4 on every set: bimodal / pausing Reacher
+    success 0.88 / 0.88 against 0.78 / 0.83, but Pendulum-v1 0.86 and InvertedPendulum-v5 0.81
+    normalised against 0.999 / 0.946 (mean of 3 training seeds). A number sets it (and no choice
+    is made). Range [1, inf)."""
     temporal_ensemble: float | None
-    """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps. Range
-    [0.0, 10.0]."""
+    """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps (a
+    number sets it, and no choice is made). Range [0.0, 10.0]."""
 
 
 class BcOptions(TypedDict, total=False):

@@ -20,6 +20,7 @@ from learning.runtime import describe_device
 from learning.serving.policy import Policy
 from learning.train import checkpoints
 from learning.train.config import TrainConfig
+from learning.train.execution import choose_execution
 from learning.train.loop import EpochMetrics, Trainer, TrainState
 from learning.train.preparation import check_inputs, prepare
 
@@ -84,8 +85,13 @@ def train_bc(
         trainer.restore(resume)
     trainer.run(on_epoch, checkpoint_every)
     trainer.load_best()
+    execution = choose_execution(config, trainer)  # a chunked family's default, unless the request set it
     model.to("cpu")  # served (and stored as safetensors) from CPU tensors
-    notes = (*data.notes, f"trained on {describe_device(trainer.device)}", *trainer.notes)
+    if execution is not None:
+        spec = replace(spec, options={**spec.options, **execution.options})
+    chosen = () if execution is None or execution.note is None else (execution.note,)
+    # why training stopped stays the last note
+    notes = (*data.notes, f"trained on {describe_device(trainer.device)}", *chosen, *trainer.notes)
     return TrainResult(
         policy=Policy(replace(spec, extra={"train_config": config.to_dict()}), model),
         history=list(trainer.history),

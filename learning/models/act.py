@@ -99,17 +99,22 @@ class ACTConfig(FamilyConfig):
     two chunks instead of their average; 1 is ACT's single chunk (versions stored before this
     option). Training seed 0, 10 episodes: bimodal Reacher success 0.5 / 0.7 re-planning every
     step / every 2 (one chunk: 0.4 / 0.5), Pendulum-v1 1.006 normalised (one chunk: 0.959)."""
-    execute_steps: int = field(default=1, metadata={"ge": 1})  # at most chunk_size: checked below
+    execute_steps: int | None = field(default=None, metadata={"ge": 1})  # at most chunk_size
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning.
-    Executing 4 did a little better on one training seed (10 episodes, the same policies):
-    pausing Reacher success 0.4 against 0.2, Pendulum-v1 0.982 normalised against 0.959,
-    InvertedPendulum-v5 1.000 for both; 1 stays the default (a default above a small
-    chunk_size would refuse it)."""
+    null (the default, with temporal_ensemble null): chosen from the data at the end of training
+    and stored in the version's spec (``learning.train.execution``): ACT's temporal ensembling
+    0.01 where the first action's validation error is at least 0.4 of the demonstrated
+    actions' variance (demonstrations that act several ways or pause: bimodal / pausing
+    Reacher 0.59 / 0.77), else 1, re-planning every step (precise state feedback: Pendulum-v1
+    0.10, InvertedPendulum-v5 0.0001, Reacher-v5 0.04; training seed 0). Temporal ensembling
+    0.01 on every set: bimodal / pausing Reacher success 0.93 / 0.92 against 0.78 / 0.80
+    re-planning every step, but Pendulum-v1 0.57 and InvertedPendulum-v5 0.08 normalised
+    against 0.94 / 1.00 (mean of 3 training seeds). A number sets it (and no choice is made)."""
     temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's
     0.01 averages chunks predicted up to chunk_size steps ago: it helps where demonstrations
-    pause (pausing Reacher success 0.7 against 0.2 re-planning every step) but lags behind a
-    fast feedback task (Pendulum-v1 0.57 normalised against 0.96), so it is not the default."""
+    pause or act several ways but lags behind a fast feedback task; with execute_steps null
+    too, training chooses (see execute_steps). A number sets it (and no choice is made)."""
 
     TRAINING: ClassVar[dict[str, Any]] = {"keep_best": False, "ema_decay": 0.99}
     """The standard 100 epochs, the moving average of the weights (decay 0.99) kept: the
@@ -120,6 +125,7 @@ class ACTConfig(FamilyConfig):
         "aggressive": {"d_model": 64, "num_layers": 2, "num_heads": 4, "feedforward_dim": 128},
     }
     STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"direct_head": False, "num_modes": 1}
+    SMOOTHED_EXECUTION: ClassVar[dict[str, Any] | None] = {"temporal_ensemble": 0.01}
 
     def __post_init__(self) -> None:
         check_bounds(self)
@@ -128,7 +134,8 @@ class ACTConfig(FamilyConfig):
         check_bool("cvae", self.cvae)
         check_choice("loss", self.loss, ("mse", "l1"))
         check_bool("direct_head", self.direct_head)
-        check_int("execute_steps", self.execute_steps, 1, self.chunk_size)
+        if self.execute_steps is not None:
+            check_int("execute_steps", self.execute_steps, 1, self.chunk_size)
 
 
 class ACTModel(PolicyModel):
@@ -254,6 +261,12 @@ class ACTModel(PolicyModel):
             servable = (log_p >= math.log(SELECTION_FLOOR)) | (log_p == log_p.amax(dim=-1, keepdim=True))
             err = err.masked_fill(~servable, math.inf)
         return err.amin(dim=1).mean().detach()
+
+    def served_chunks(self, window: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """(B, H+1, in) normalised windows -> (B, C, A) standardised chunks as ``serve`` answers
+        them (the prior's mean latent, the most likely hypothesis); ``generator`` is unused."""
+        latent = torch.zeros(window.shape[0], self.latent_dim, device=window.device) if self.cvae else None
+        return self.decode(window, latent)
 
     def serve(
         self,

@@ -88,6 +88,10 @@ class FamilyConfig:
     STORED_DEFAULTS: ClassVar[dict[str, Any]] = {}
     """Options added after versions were stored, with the value that rebuilds those versions
     as they were trained (``from_stored``), where it differs from the field's default."""
+    SMOOTHED_EXECUTION: ClassVar[dict[str, Any] | None] = None
+    """A chunked family's default execution for demonstrations that are not a precise function
+    of the state (``learning.train.execution``: chosen at the end of training unless the request
+    set ``execute_steps`` or ``temporal_ensemble``); None: the family has no choice to make."""
 
     @classmethod
     def from_stored(cls, d: dict[str, Any]) -> Self:

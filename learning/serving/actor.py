@@ -26,7 +26,7 @@ from learning.envs.observed import Observed
 def default_execution(options: dict[str, Any]) -> Execution:
     """The policy's stored default: its ``execute_steps`` and ``temporal_ensemble`` options."""
     return Execution(
-        execute_steps=int(options.get("execute_steps", 1)),
+        execute_steps=int(options.get("execute_steps") or 1),  # null: a spec training did not resolve
         temporal_ensemble=options.get("temporal_ensemble"),
     )
 
