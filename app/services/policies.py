@@ -119,7 +119,7 @@ def add_trained_version(
         dataset_id=None if dataset is None else dataset.id,
         dataset_arrays_sha256=None if dataset is None else dataset.arrays_sha256,
         algorithm=params.algorithm,
-        config={**params.config.to_dict(), "preset": params.preset},
+        config={**params.config.to_dict(), **_stored_execution(policy), "preset": params.preset},
         observation_dim=policy.spec.observation_dim if dataset is None else dataset.observation_dim,
         action=policy.spec.action.to_dict(),
         goal_dims=list(policy.spec.goal_dims if dataset is None else dataset.goal_dims),
@@ -130,6 +130,14 @@ def add_trained_version(
         config_sha256=store.put_bytes(config_json.encode()),
         **reward_files(store, reward),
     )
+
+
+def _stored_execution(policy: LoadedPolicy) -> dict[str, Any]:
+    """The default execution the trained spec stores (``execute_steps``, ``temporal_ensemble``):
+    a chunked family chooses it at the end of training where the request left it null, and the
+    version's config says what evaluations execute and what ``RemotePolicy`` reads."""
+    options = policy.spec.options
+    return {k: options[k] for k in ("execute_steps", "temporal_ensemble") if k in options}
 
 
 def add_evaluation(
