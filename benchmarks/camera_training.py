@@ -4,7 +4,9 @@ Both train the same network (``learning.models.vision``'s per-camera encoder + a
 batch 256, AdamW, MSE) on the same uint8 frames with the same random shift:
 
 - **engine**: ``learning.algos.bc.train_bc`` (frames gathered as uint8 per batch, shifted
-  in one indexing op, scaled per batch; fused AdamW);
+  in one gather, scaled per chunk of at most 4 MiB of activations - glibc page-faults a
+  256-frame batch's 32 MiB activations in afresh on every pass - the convs in bfloat16 where
+  the CPU has it natively (``learning.models.vision.CPU_BF16``); fused AdamW);
 - **naive**: what a torchvision-style script does: a map-style ``Dataset`` whose
   ``__getitem__`` turns one frame into a float CHW tensor (``ToTensor``) and pads and crops
   it at random (``RandomCrop(padding, padding_mode="edge")``), a ``DataLoader`` (shuffle,
@@ -12,14 +14,16 @@ batch 256, AdamW, MSE) on the same uint8 frames with the same random shift:
   ``nn.Module`` and ``torch.optim.AdamW``.
 
 Prints frames/s of each by the process's CPU time (all its threads; other processes on a
-shared box do not count) and by wall clock, their ratio, and each loop's peak extra memory.
+shared box do not count) and by wall clock, their ratio, each loop's peak extra memory and
+the load average before and after. ``--threads`` defaults to the worker's ``torch_threads``.
 
-    python benchmarks/camera_training.py [--frames 2000] [--steps 30] [--side 64]
+    python benchmarks/camera_training.py [--frames 2000] [--steps 30] [--side 64] [--threads 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import sys
 import time
@@ -33,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from learning.algos.bc import train_bc
 from learning.data.demonstrations import ActionSpec, Demonstrations
-from learning.models.vision import ImageEncoder
+from learning.models.vision import CPU_BF16, ImageEncoder
 from learning.runtime import configure_torch
 from learning.train.config import TrainConfig
 
@@ -109,6 +113,10 @@ def naive(data: Demonstrations, steps: int, side: int) -> tuple[float, float]:
     return steps * BATCH / (time.process_time() - cpu), steps * BATCH / (time.perf_counter() - wall)
 
 
+def load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
 def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -120,12 +128,13 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=2000)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--side", type=int, default=64)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)  # app.config torch_threads
     args = parser.parse_args()
     configure_torch(args.threads)
     data = demos(args.frames, args.side)
     print(f"{args.frames} frames {args.side}x{args.side}x3, batch {BATCH}, {args.steps} steps, "
-          f"{args.threads} threads; frame bytes {data.images['top'].nbytes / 2**20:.1f} MiB")  # fmt: skip
+          f"{args.threads} threads; frame bytes {data.images['top'].nbytes / 2**20:.1f} MiB; "
+          f"engine convs in {'bfloat16' if CPU_BF16 else 'float32'}; load {load()}")  # fmt: skip
     base = peak_mb()
     ours = engine(data, args.steps)
     ours_peak = peak_mb() - base
@@ -134,7 +143,8 @@ def main() -> None:
     print(f"engine: {ours[0]:6.0f} frames/s CPU, {ours[1]:6.0f} wall; peak RSS +{ours_peak:.0f} MiB")
     more = max(theirs_peak, 0)
     print(f"naive : {theirs[0]:6.0f} frames/s CPU, {theirs[1]:6.0f} wall; peak RSS +{more:.0f} MiB more")
-    print(f"ratio : {ours[0] / theirs[0]:.2f}x CPU, {ours[1] / theirs[1]:.2f}x wall (engine / naive)")
+    ratio = f"{ours[0] / theirs[0]:.2f}x CPU, {ours[1] / theirs[1]:.2f}x wall"
+    print(f"ratio : {ratio} (engine / naive); load after {load()}")
 
 
 if __name__ == "__main__":

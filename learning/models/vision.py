@@ -31,6 +31,13 @@ each, which glibc's malloc serves with fresh ``mmap`` pages (its threshold tops 
 32 MiB), so every pass page-faults all of them in again: 3x the time of the same
 arithmetic in chunks that stay in the heap and in cache (``benchmarks/camera_training.py``).
 Each frame is encoded on its own (GroupNorm is per frame): chunks compute the same function."""
+CPU_BF16 = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+"""Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX): there training runs
+the trunk's convs after the first in bfloat16 (float32 accumulation; the weights, the first
+conv, GroupNorm and the read-out in float32: mixed precision as CUDA training does it): 23%
+off an encoder's forward and backward on an AMD EPYC (conv 130 -> 100 ms, resnet18 1.7 ->
+1.3 s for 256 64x64 frames, 1 thread). Where bfloat16 is emulated it would cost more than
+it saves, so it stays off."""
 
 
 class SpatialSoftmax(nn.Module):
@@ -64,8 +71,26 @@ class SpatialSoftmax(nn.Module):
         return xy.reshape(n, -1)  # (N, 2, K) -> (N, 2K): every x, then every y
 
 
+class _GroupNorm(nn.GroupNorm):
+    """GroupNorm in float32 under bfloat16 autocast (the statistics need the precision, and the
+    CPU's bfloat16 GroupNorm backward is 4x slower than its float one); otherwise nn's."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.float())
+
+
 def _group_norm(channels: int) -> nn.GroupNorm:
-    return nn.GroupNorm(min(8, channels // 4) or 1, channels)
+    return _GroupNorm(min(8, channels // 4) or 1, channels)
+
+
+class _InputConv2d(nn.Conv2d):
+    """A trunk's first conv, on the frames themselves: float32 under bfloat16 autocast too (it
+    costs nothing measurable, and the pixels keep their precision; mixed precision usually
+    keeps the first layer in full precision)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        with torch.autocast("cpu", enabled=False):
+            return super().forward(x.float())
 
 
 def _conv_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
@@ -73,7 +98,7 @@ def _conv_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
     the keypoints are read from half-resolution maps (see ``benchmarks/families_quality.py``'s
     pixels set: stride 4 left ReacherPixels' fingertip 2-3 cm from the target)."""
     layers = nn.Sequential(
-        nn.Conv2d(in_channels, 32, kernel_size=3, stride=2, padding=1),
+        _InputConv2d(in_channels, 32, kernel_size=3, stride=2, padding=1),
         _group_norm(32),
         nn.ReLU(),
         nn.Conv2d(32, 32, kernel_size=3, stride=1, padding=1),
@@ -111,7 +136,7 @@ def _resnet18_trunk(in_channels: int) -> tuple[nn.Module, int, int]:
         stages += [_BasicBlock(channels, width, stride), _BasicBlock(width, width, 1)]
         channels = width
     trunk = nn.Sequential(
-        nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False),
+        _InputConv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False),
         _group_norm(64),
         nn.ReLU(),
         nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
@@ -140,6 +165,9 @@ class ImageEncoder(nn.Module):
         )
         self.chunk_frames = max(1, CHUNK_BYTES // (4 * widest))
         """Frames a CPU pass encodes at once (``CHUNK_BYTES``)."""
+        self.bf16_convs = CPU_BF16
+        """Whether passes that will be backpropagated run the trunk's convs in bfloat16 on the
+        CPU (``CPU_BF16``); predictions and validation always run in float32."""
 
     def forward(self, frames: Tensor) -> Tensor:
         n = frames.shape[0]
@@ -150,7 +178,10 @@ class ImageEncoder(nn.Module):
     def _encode(self, frames: Tensor) -> Tensor:
         # (N, C, H, W) in [-1, 1], kept channels-last (the frames' own layout: faster convs)
         x = frames.permute(0, 3, 1, 2).float().mul_(2 / 255).sub_(1)
-        return self.pool(self.trunk(x))
+        bf16 = self.bf16_convs and frames.device.type == "cpu" and torch.is_grad_enabled()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # GroupNorm stays float
+            maps = self.trunk(x)
+        return self.pool(maps.float())
 
 
 class CameraEncoders(nn.Module):

@@ -21,6 +21,7 @@ def encoder(kind="conv", side=64):
     with torch.no_grad():
         enc.pool.log_temperature.fill_(-0.5)
         enc.pool.keypoints.bias.uniform_(-3, 3)  # a softmax over positions ignores it
+    enc.bf16_convs = False  # float32 on every CPU (test_bf16_convs_... turns it on)
     return enc
 
 
@@ -56,3 +57,22 @@ def test_chunks_change_no_result(kind):
         assert (a is None) == (b is None), name
         if a is not None:
             assert (a - b).norm() <= 1e-4 * b.norm(), name  # the batch sums in another order
+
+
+def test_bf16_convs_only_where_gradients_flow():
+    """Training passes run the convs in bfloat16 (where the CPU has it natively), with
+    GroupNorm and the read-out in float32; predictions and validation (no grad) stay float32."""
+    enc = encoder()
+    frames = torch.randint(0, 256, (8, 64, 64, 3), dtype=torch.uint8)
+    plain = enc(frames)
+    with torch.no_grad():
+        enc.bf16_convs = True
+        assert torch.equal(enc(frames), plain)  # no grad: float32 as before
+    mixed = enc(frames)
+    assert mixed.dtype == torch.float32 and not torch.equal(mixed, plain)
+    torch.testing.assert_close(mixed, plain, rtol=0, atol=3e-3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert enc.trunk[1](torch.randn(2, 32, 4, 4, dtype=torch.bfloat16)).dtype == torch.float32
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # the first conv sees the pixels in float32
+        assert enc.trunk[0](torch.randn(2, 3, 8, 8)).dtype == torch.float32
+        assert enc.trunk[3](torch.randn(2, 32, 8, 8)).dtype == torch.bfloat16
