@@ -337,11 +337,11 @@ class ActTrainConfig(TypedDict, total=False):
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning. null
     (the default, with temporal_ensemble null): chosen from the data at the end of training and
     stored in the version's spec (``learning.train.execution``): ACT's temporal ensembling 0.01
-    where the first action's validation error is at least 0.4 of the demonstrated actions'
-    variance (demonstrations that act several ways or pause: bimodal / pausing Reacher 0.59 /
-    0.77), else 1, re-planning every step (precise state feedback: Pendulum-v1 0.10,
-    InvertedPendulum-v5 0.0001, Reacher-v5 0.04; training seed 0). Temporal ensembling 0.01 on
-    every set: bimodal / pausing Reacher success 0.93 / 0.92 against 0.78 / 0.80 re-planning
+    where the served first action's validation error is at least 0.3 of the demonstrated actions'
+    variance (demonstrations that act several ways or pause: bimodal / pausing Reacher 0.39-0.80
+    over training seeds 0-2), else 1, re-planning every step (precise state feedback: Pendulum-v1
+    0.10-0.21, InvertedPendulum-v5 0.0001-0.08, Reacher-v5 0.04-0.05). Temporal ensembling 0.01
+    on every set: bimodal / pausing Reacher success 0.93 / 0.92 against 0.78 / 0.80 re-planning
     every step, but Pendulum-v1 0.57 and InvertedPendulum-v5 0.08 normalised against 0.94 / 1.00
     (mean of 3 training seeds). A number sets it (and no choice is made). Range [1, inf)."""
     temporal_ensemble: float | None
@@ -449,20 +449,19 @@ class DiffusionTrainConfig(TypedDict, total=False):
     num_samples: int
     """Chunks drawn per observation at predict time; their spread is the uncertainty. Presets:
     conservative 2, aggressive 8. Range [1, 64]. Default 4."""
-    execute_steps: int | None
-    """Default receding horizon of evaluations: actions of a chunk executed before re-planning. null
-    (the default, with temporal_ensemble null): chosen from the data at the end of training and
-    stored in the version's spec (``learning.train.execution``): 4 where the sampled first
-    action's validation error is at least 0.4 of the demonstrated actions' variance
-    (demonstrations that act several ways or pause: bimodal / pausing Reacher 0.54 / 0.85), else
-    1, re-planning every step (precise state feedback: Pendulum-v1 0.30, InvertedPendulum-v5
-    0.004, Reacher-v5 0.02; training seed 0). Executing 4 on every set: bimodal / pausing Reacher
-    success 0.88 / 0.88 against 0.78 / 0.83, but Pendulum-v1 0.86 and InvertedPendulum-v5 0.81
-    normalised against 0.999 / 0.946 (mean of 3 training seeds). A number sets it (and no choice
-    is made). Range [1, inf)."""
+    execute_steps: int
+    """Default receding horizon of evaluations: actions of a chunk executed before re-planning. 1
+    re-plans every step (Pendulum-v1: 0.999 normalised, 0.857 executing 4 open-loop;
+    InvertedPendulum-v5 0.946 against 0.808); executing 4 does better where demonstrations act
+    several ways or pause (bimodal / pausing Reacher success 0.88 / 0.88 against 0.78 / 0.83;
+    mean of 3 training seeds), and an evaluation may choose it. Not chosen from the data as act's
+    is: the statistic act chooses by (``learning.train.execution``), measured on the sampled
+    first action, was 0.30 / 0.63 / 0.60 on Pendulum-v1 by training seed against 0.56 / 0.64 /
+    0.39 on bimodal Reacher, so it does not tell them apart for diffusion. Range [1, inf).
+    Default 1."""
     temporal_ensemble: float | None
-    """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps (a
-    number sets it, and no choice is made). Range [0.0, 10.0]."""
+    """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps. Range
+    [0.0, 10.0]."""
 
 
 class BcOptions(TypedDict, total=False):

@@ -103,13 +103,14 @@ class ACTConfig(FamilyConfig):
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning.
     null (the default, with temporal_ensemble null): chosen from the data at the end of training
     and stored in the version's spec (``learning.train.execution``): ACT's temporal ensembling
-    0.01 where the first action's validation error is at least 0.4 of the demonstrated
-    actions' variance (demonstrations that act several ways or pause: bimodal / pausing
-    Reacher 0.59 / 0.77), else 1, re-planning every step (precise state feedback: Pendulum-v1
-    0.10, InvertedPendulum-v5 0.0001, Reacher-v5 0.04; training seed 0). Temporal ensembling
-    0.01 on every set: bimodal / pausing Reacher success 0.93 / 0.92 against 0.78 / 0.80
-    re-planning every step, but Pendulum-v1 0.57 and InvertedPendulum-v5 0.08 normalised
-    against 0.94 / 1.00 (mean of 3 training seeds). A number sets it (and no choice is made)."""
+    0.01 where the served first action's validation error is at least 0.3 of the demonstrated
+    actions' variance (demonstrations that act several ways or pause: bimodal / pausing Reacher
+    0.39-0.80 over training seeds 0-2), else 1, re-planning every step (precise state feedback:
+    Pendulum-v1 0.10-0.21, InvertedPendulum-v5 0.0001-0.08, Reacher-v5 0.04-0.05). Temporal
+    ensembling 0.01 on every set: bimodal / pausing Reacher success 0.93 / 0.92 against
+    0.78 / 0.80 re-planning every step, but Pendulum-v1 0.57 and InvertedPendulum-v5 0.08
+    normalised against 0.94 / 1.00 (mean of 3 training seeds). A number sets it (and no choice
+    is made)."""
     temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's
     0.01 averages chunks predicted up to chunk_size steps ago: it helps where demonstrations

@@ -66,20 +66,17 @@ class DiffusionConfig(FamilyConfig):
     """DDIM steps at predict time (at most diffusion_steps)."""
     num_samples: int = bounded(4, 1, 64)
     """Chunks drawn per observation at predict time; their spread is the uncertainty."""
-    execute_steps: int | None = field(default=None, metadata={"ge": 1})  # at most horizon
+    execute_steps: int = field(default=1, metadata={"ge": 1})  # at most horizon: checked below
     """Default receding horizon of evaluations: actions of a chunk executed before re-planning.
-    null (the default, with temporal_ensemble null): chosen from the data at the end of training
-    and stored in the version's spec (``learning.train.execution``): 4 where the sampled first
-    action's validation error is at least 0.4 of the demonstrated actions' variance
-    (demonstrations that act several ways or pause: bimodal / pausing Reacher 0.54 / 0.85),
-    else 1, re-planning every step (precise state feedback: Pendulum-v1 0.30,
-    InvertedPendulum-v5 0.004, Reacher-v5 0.02; training seed 0). Executing 4 on every set:
-    bimodal / pausing Reacher success 0.88 / 0.88 against 0.78 / 0.83, but Pendulum-v1 0.86 and
-    InvertedPendulum-v5 0.81 normalised against 0.999 / 0.946 (mean of 3 training seeds). A
-    number sets it (and no choice is made)."""
+    1 re-plans every step (Pendulum-v1: 0.999 normalised, 0.857 executing 4 open-loop;
+    InvertedPendulum-v5 0.946 against 0.808); executing 4 does better where demonstrations act
+    several ways or pause (bimodal / pausing Reacher success 0.88 / 0.88 against 0.78 / 0.83;
+    mean of 3 training seeds), and an evaluation may choose it. Not chosen from the data as
+    act's is: the statistic act chooses by (``learning.train.execution``), measured on the
+    sampled first action, was 0.30 / 0.63 / 0.60 on Pendulum-v1 by training seed against
+    0.56 / 0.64 / 0.39 on bimodal Reacher, so it does not tell them apart for diffusion."""
     temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
-    """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps (a
-    number sets it, and no choice is made)."""
+    """Default ACT-style temporal-ensembling weight of evaluations; null uses execute_steps."""
 
     TRAINING: ClassVar[dict[str, Any]] = {"epochs": 300, "keep_best": False}
     """300 epochs, the last weights kept. A moving average of the weights (ema_decay 0.999,
@@ -98,15 +95,12 @@ class DiffusionConfig(FamilyConfig):
         "conservative": {"sampling_steps": 5, "num_samples": 2},
         "aggressive": {"horizon": 16, "sampling_steps": 16, "num_samples": 8},
     }
-    SMOOTHED_EXECUTION: ClassVar[dict[str, Any] | None] = {"execute_steps": 4}
-    """At most ``horizon`` (``learning.train.execution`` caps it)."""
 
     def __post_init__(self) -> None:
         check_bounds(self)
         if self.sampling_steps > self.diffusion_steps:
             fail("sampling_steps", f"at most diffusion_steps ({self.diffusion_steps})", self.sampling_steps)
-        if self.execute_steps is not None:
-            check_int("execute_steps", self.execute_steps, 1, self.horizon)
+        check_int("execute_steps", self.execute_steps, 1, self.horizon)
 
 
 def squared_cosine_alphas_cumprod(steps: int, s: float = 0.008) -> Tensor:

@@ -1,26 +1,28 @@
 """A chunked policy's default execution, chosen at the end of training from its data.
 
-ACT's temporal ensembling (and Diffusion Policy's several actions per chunk) execute actions
-that chunks predicted some steps ago agree on. That pays where the demonstrations are not a
-precise function of the current state (they act several ways in one state, pause for a
-random while, are noisy: ACT's human teleoperation) and costs where the task needs the
-current state's precise feedback (a balance task: the old chunks lag behind a disturbance).
-Over 3 training seeds (``benchmarks/families_quality.py``), act with temporal ensembling 0.01
-against re-planning every step: bimodal / pausing Reacher success 0.93 / 0.92 against
-0.78 / 0.80, Pendulum-v1 0.57 against 0.94 and InvertedPendulum-v5 0.08 against 1.00
-normalised; diffusion executing 4 per chunk behaves the same way.
+ACT's temporal ensembling executes the action that chunks predicted over the last steps agree
+on. That pays where the demonstrations are not a precise function of the current state (they
+act several ways in one state, pause for a random while, are noisy: ACT's human
+teleoperation) and costs where the task needs the current state's precise feedback (a balance
+task: the old chunks lag behind a disturbance). Over 3 training seeds
+(``benchmarks/families_quality.py``), act with temporal ensembling 0.01 against re-planning
+every step: bimodal / pausing Reacher success 0.93 / 0.92 against 0.78 / 0.80, Pendulum-v1
+0.57 against 0.94 and InvertedPendulum-v5 0.08 against 1.00 normalised.
 
 ``choose_execution`` tells the two apart with the statistic ``residual``: the served first
 action's mean squared error on the validation windows over the variance of the demonstrated
 first actions there (1 - R^2, averaged over action dimensions). At or above
-``SMOOTHING_THRESHOLD`` (0.4) the family's ``SMOOTHED_EXECUTION`` is stored as its default,
-below it ``execute_steps`` 1. Defaults, training seed 0, act / diffusion: bimodal Reacher
-0.59 / 0.54, pausing Reacher 0.77 / 0.85; Pendulum-v1 0.10 / 0.30, InvertedPendulum-v5
-0.0001 / 0.004, Reacher-v5's expert 0.04 / 0.02. The error of the chunk's later steps relative
-to its first, the statistic first tried, does not separate them: act 0.22 / 0.95 on the
-Reacher sets, 4.9 on Pendulum-v1 but 0.20 on InvertedPendulum-v5, whose demonstrations settle
-and are as predictable open-loop as closed-loop (what fails there is the lag behind a
-disturbance, which demonstrations without disturbances do not show).
+``SMOOTHING_THRESHOLD`` (0.3) the family's ``SMOOTHED_EXECUTION`` is stored as its default,
+below it ``execute_steps`` 1. act with its defaults, training seeds 0 / 1 / 2: bimodal
+Reacher 0.61 / 0.80 / 0.39, pausing Reacher 0.79 / 0.73 / 0.55; Pendulum-v1 0.10 / 0.21 /
+0.17, InvertedPendulum-v5 0.0001 / 0.08 / 0.0001, Reacher-v5's expert 0.05 / 0.04 / 0.04.
+
+What did not separate them: the error of the chunk's later steps relative to its first (act,
+seed 0: 0.22 / 0.95 on the Reacher sets, 4.9 on Pendulum-v1 but 0.20 on InvertedPendulum-v5,
+whose demonstrations settle and are as predictable open-loop as closed-loop: what fails there
+is the lag behind a disturbance, which demonstrations without disturbances do not show), and
+this statistic on diffusion's sampled first action (Pendulum-v1 0.30 / 0.63 / 0.60 against
+bimodal Reacher 0.56 / 0.64 / 0.39), so diffusion keeps re-planning every step by default.
 
 A request that sets ``execute_steps`` or ``temporal_ensemble`` keeps what it set; without
 validation episodes (``val_split`` 0) nothing is measured and the policy re-plans every step.
@@ -40,7 +42,7 @@ from learning.runtime import device_generator
 from learning.train.config import TrainConfig
 from learning.train.loop import Trainer
 
-SMOOTHING_THRESHOLD = 0.4
+SMOOTHING_THRESHOLD = 0.3
 """``residual`` at or above which chunks are smoothed (the family's ``SMOOTHED_EXECUTION``)."""
 MAX_ROWS = 4096
 """Validation rows scored (evenly strided): one forward pass (diffusion: one DDIM sampling)."""
@@ -56,23 +58,24 @@ class ExecutionChoice:
     residual: float | None
     """The statistic measured (None: nothing was measured)."""
     note: str | None
-    """What was chosen and the figure it was chosen by, for the training notes (None: the
-    request set the execution)."""
+    """What was chosen and the figure it was chosen by, for the training notes (None: nothing
+    was chosen: the request's or the family's fixed default)."""
 
 
 def choose_execution(config: TrainConfig, trainer: Trainer) -> ExecutionChoice | None:
     """The default execution of the policy ``trainer`` trained (its kept weights loaded, still on
     its device), or None for a family that predicts single actions."""
     family = config.family_options
-    smoothed = type(family).SMOOTHED_EXECUTION
     model = trainer.model
-    if smoothed is None or model.discrete:
+    if model.discrete or "execute_steps" not in family.option_names():
         return None
-    steps, ensemble = getattr(family, "execute_steps", None), getattr(family, "temporal_ensemble", None)
-    if steps is not None or ensemble is not None:  # the request's own
+    options = family.to_dict()
+    steps, ensemble = options["execute_steps"], options.get("temporal_ensemble")
+    if steps is not None or ensemble is not None:  # the request's own (or the family's fixed default)
         return ExecutionChoice({"execute_steps": steps or 1, "temporal_ensemble": ensemble}, None, None)
-    if model.chunk_size == 1:
-        return ExecutionChoice(dict(RECEDING), None, None)  # one action per chunk: nothing to choose
+    smoothed = type(family).SMOOTHED_EXECUTION
+    if smoothed is None or model.chunk_size == 1:  # nothing to choose
+        return ExecutionChoice(dict(RECEDING), None, None)
     residual = first_action_residual(trainer, config.seed)
     if residual is None:
         note = "execution: re-plans every step (execute_steps 1): no validation episodes to choose by"

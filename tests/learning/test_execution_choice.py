@@ -16,6 +16,7 @@ SMALL = {
     "act": {"chunk_size": 4, "d_model": 16, "feedforward_dim": 32},
     "diffusion": {"horizon": 4, "sampling_steps": 4, "diffusion_steps": 20},
 }
+"""Small sizes: a few seconds of training."""
 
 
 def demos(*, precise: bool) -> Demonstrations:
@@ -55,9 +56,8 @@ def chosen_note(result):
     return note
 
 
-@pytest.mark.parametrize("policy_type", ["act", "diffusion"])
-def test_precise_demonstrations_replan_every_step(policy_type, precise):
-    result = train(policy_type, precise)
+def test_precise_demonstrations_replan_every_step(precise):
+    result = train("act", precise)
     options = result.policy.spec.options
     assert (options["execute_steps"], options["temporal_ensemble"]) == (1, None)
     note = chosen_note(result)
@@ -66,20 +66,33 @@ def test_precise_demonstrations_replan_every_step(policy_type, precise):
     assert result.policy.spec.extra["train_config"]["execute_steps"] is None  # the request's
 
 
-@pytest.mark.parametrize(("policy_type", "expected"), [("act", (1, 0.01)), ("diffusion", (4, None))])
-def test_demonstrations_the_state_does_not_tell_get_smoothed_chunks(policy_type, expected, noisy):
-    result = train(policy_type, noisy)
+def test_demonstrations_the_state_does_not_tell_get_temporal_ensembling(noisy):
+    result = train("act", noisy)
     spec = result.policy.spec
-    assert (spec.options["execute_steps"], spec.options["temporal_ensemble"]) == expected
+    assert (spec.options["execute_steps"], spec.options["temporal_ensemble"]) == (1, 0.01)
     assert f"(>= {SMOOTHING_THRESHOLD}" in chosen_note(result)
     loaded = Policy.from_files(*result.policy.to_files())  # stored in the artifact's spec
     execution = default_execution(loaded.spec.options)
-    assert (execution.execute_steps, execution.temporal_ensemble) == expected
+    assert (execution.execute_steps, execution.temporal_ensemble) == (1, 0.01)
 
 
-def test_diffusion_executes_at_most_its_horizon(noisy):
-    spec = train("diffusion", noisy, horizon=2).policy.spec
-    assert spec.options["execute_steps"] == 2
+def test_residual_is_one_minus_r2_of_the_served_first_action(precise, noisy):
+    """Near 0 where the state tells the action, near 1 or more where it does not."""
+    values = {}
+    for name, data in (("precise", precise), ("noisy", noisy)):
+        [note] = [n for n in train("act", data).notes if n.startswith("execution:")]
+        values[name] = float(note.split("validation error is ")[1].split()[0])
+    assert values["precise"] < 0.05 and values["noisy"] > 0.8
+
+
+@pytest.mark.parametrize("data", ["precise", "noisy"])
+def test_diffusion_keeps_its_fixed_default(data, request):
+    result = train("diffusion", request.getfixturevalue(data))
+    assert (result.policy.spec.options["execute_steps"], result.policy.spec.options["temporal_ensemble"]) == (
+        1,
+        None,
+    )
+    assert not [n for n in result.notes if n.startswith("execution:")]
 
 
 @pytest.mark.parametrize(
