@@ -36,7 +36,9 @@ Each family trains through ``learning.algos.bc.train_bc`` (the one training loop
 service's defaults only (``FAMILIES``: each family's own training length, ``FamilyConfig.TRAINING``,
 else the standard preset's 100 epochs); every policy is
 evaluated on ``--episodes`` (20) episodes on reset seeds disjoint from the demos', chunked
-families executing chunks by their stored default (both re-plan every step), and once more
+families executing chunks by their stored default (act's chosen at the end of training from
+the data, ``learning.train.execution``, and printed with the training time; diffusion re-plans
+every step), and once more
 with the execution of ``ALSO_EXECUTED`` (``act te0.01``: ACT's temporal ensembling;
 ``diffusion x4``: 4 steps per chunk). Printed per row: mean +- std return, success rate
 (Reacher: final fingertip distance < 2 cm), normalised score (policy - random) /
@@ -174,6 +176,8 @@ def run_case(case: Case, plan: Plan) -> list[Row]:
                 label = execution_label(family, execution)
                 rows.append(Row(case, label if len(plan.train_seeds) == 1 else f"{label} s{seed}", again))
             line = f"  {case.name:<9} {case.env_id:<33} {name:<10} trained in {seconds:5.1f} s"
+            chosen = [n for n in trained.notes if n.startswith("execution:")]
+            line += "".join(f"; {n}" for n in chosen)  # the default execution act chose from the data
             print(line, file=sys.stderr, flush=True)
     if demos.images and demos.observation_dim:  # the same episodes without their frames
         started = time.perf_counter()
@@ -194,8 +198,10 @@ def _length(overrides: dict[str, Any]) -> str:
     options = config.family_options.to_dict()
     if options.get("temporal_ensemble") is not None:
         length += f", executes te{options['temporal_ensemble']:g}"
-    elif "execute_steps" in options:
+    elif options.get("execute_steps") is not None:
         length += f", executes x{options['execute_steps']}"
+    elif "execute_steps" in options:
+        length += ", executes as chosen at the end of training"
     return length
 
 
