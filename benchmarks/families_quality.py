@@ -173,8 +173,8 @@ def run_case(case: Case, plan: Plan) -> list[Row]:
                 execution = plan.also_executed[family]
                 actor = policy_actor(trained.policy, execution=execution, seed=EVAL_SEED)
                 again = evaluate(actor, case.env_id, episodes=episodes, seed=EVAL_SEED)
-                label = execution_label(family, execution)
-                rows.append(Row(case, label if len(plan.train_seeds) == 1 else f"{label} s{seed}", again))
+                other = execution_label(family, execution)  # not ``label``: the next seeds' rows keep it
+                rows.append(Row(case, other if len(plan.train_seeds) == 1 else f"{other} s{seed}", again))
             line = f"  {case.name:<9} {case.env_id:<33} {name:<10} trained in {seconds:5.1f} s"
             chosen = [n for n in trained.notes if n.startswith("execution:")]
             line += "".join(f"; {n}" for n in chosen)  # the default execution act chose from the data
