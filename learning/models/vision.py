@@ -31,13 +31,14 @@ each, which glibc's malloc serves with fresh ``mmap`` pages (its threshold tops 
 32 MiB), so every pass page-faults all of them in again: 3x the time of the same
 arithmetic in chunks that stay in the heap and in cache (``benchmarks/camera_training.py``).
 Each frame is encoded on its own (GroupNorm is per frame): chunks compute the same function."""
-CPU_BF16 = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+_BF16_PROBES = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # private: absent = no
+CPU_BF16 = any(getattr(torch.cpu, probe, lambda: False)() for probe in _BF16_PROBES)
 """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX): there training runs
 the trunk's convs after the first in bfloat16 (float32 accumulation; the weights, the first
 conv, GroupNorm and the read-out in float32: mixed precision as CUDA training does it): 23%
 off an encoder's forward and backward on an AMD EPYC (conv 130 -> 100 ms, resnet18 1.7 ->
-1.3 s for 256 64x64 frames, 1 thread). Where bfloat16 is emulated it would cost more than
-it saves, so it stays off."""
+1.3 s for 256 64x64 frames, 1 thread). Elsewhere it stays off (oneDNN would emulate
+bfloat16 there; not measured)."""
 
 
 class SpatialSoftmax(nn.Module):
