@@ -109,8 +109,8 @@ class ACTConfig(FamilyConfig):
     Pendulum-v1 0.10-0.21, InvertedPendulum-v5 0.0001-0.08, Reacher-v5 0.04-0.05). Temporal
     ensembling 0.01 on every set: bimodal / pausing Reacher success 0.93 / 0.92 against
     0.78 / 0.80 re-planning every step, but Pendulum-v1 0.57 and InvertedPendulum-v5 0.08
-    normalised against 0.94 / 1.00 (mean of 3 training seeds). A number sets it (and no choice
-    is made)."""
+    normalised against 0.94 / 1.00 (mean of 3 training seeds). Camera datasets re-plan every
+    step (not measured there). A number sets it (and no choice is made)."""
     temporal_ensemble: float | None = bounded(None, 0.0, 10.0)
     """Default ACT temporal-ensembling weight of evaluations; null uses execute_steps. ACT's
     0.01 averages chunks predicted up to chunk_size steps ago: it helps where demonstrations

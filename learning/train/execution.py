@@ -25,7 +25,10 @@ this statistic on diffusion's sampled first action (Pendulum-v1 0.30 / 0.63 / 0.
 bimodal Reacher 0.56 / 0.64 / 0.39), so diffusion keeps re-planning every step by default.
 
 A request that sets ``execute_steps`` or ``temporal_ensemble`` keeps what it set; without
-validation episodes (``val_split`` 0) nothing is measured and the policy re-plans every step.
+validation episodes (``val_split`` 0), and on datasets with cameras, nothing is measured and
+the policy re-plans every step: the statistic was not measured on camera data, where a
+1000-step act policy of InvertedPendulumPixels-v0 (history 1) scored 1.000 normalised
+re-planning every step and 0.025 with temporal ensembling 0.01.
 """
 
 from __future__ import annotations
@@ -76,6 +79,9 @@ def choose_execution(config: TrainConfig, trainer: Trainer) -> ExecutionChoice |
     smoothed = type(family).SMOOTHED_EXECUTION
     if smoothed is None or model.chunk_size == 1:  # nothing to choose
         return ExecutionChoice(dict(RECEDING), None, None)
+    if trainer.data.frames is not None:
+        note = "execution: re-plans every step (execute_steps 1): not chosen from camera data (unmeasured)"
+        return ExecutionChoice(dict(RECEDING), None, note)
     residual = first_action_residual(trainer, config.seed)
     if residual is None:
         note = "execution: re-plans every step (execute_steps 1): no validation episodes to choose by"

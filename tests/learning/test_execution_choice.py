@@ -2,6 +2,8 @@
 smoothed where the demonstrations are not a function of the state, re-planning every step where
 they are, the request's own setting kept, and the choice stored in the spec and the notes."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -117,3 +119,14 @@ def test_single_action_families_choose_nothing(noisy):
     result = train_bc(TrainConfig.from_dict({"max_steps": 20}), noisy)
     assert "execute_steps" not in result.policy.spec.options
     assert not [n for n in result.notes if n.startswith("execution:")]
+
+
+def test_camera_data_replans_every_step(noisy):
+    """The statistic was not measured on camera data: a pixel pendulum needs re-planning."""
+    frames = np.random.default_rng(1).integers(0, 255, (1000, 8, 8, 3), dtype=np.uint8)
+    result = train("act", replace(noisy, images={"cam": frames}), max_steps=10)
+    assert (result.policy.spec.options["execute_steps"], result.policy.spec.options["temporal_ensemble"]) == (
+        1,
+        None,
+    )
+    assert "camera data" in chosen_note(result)
