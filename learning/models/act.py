@@ -58,9 +58,10 @@ class ACTConfig(FamilyConfig):
     """Options of ``act``; the observation encoder takes the common hidden_dims and activation.
     The default sizes train the standard 100 epochs in 5-22 s on the benchmark sets (2 shared
     CPU cores) and predict in a few milliseconds; presets change the common options only.
-    For pauses and several ways of acting (pausing Reacher success 0.80, bimodal 0.78, 0.92 /
-    0.93 with temporal_ensemble 0.01; InvertedPendulum-v5 1.00 normalised, Pendulum-v1 0.82-1.00
-    by training seed; mean of 3 training seeds, ``benchmarks/families_quality.py``)."""
+    For pauses and several ways of acting, with the execution training chooses from the data
+    (see execute_steps): pausing Reacher success 0.92, bimodal 0.93 (0.80 / 0.78 re-planning
+    every step); InvertedPendulum-v5 1.00 normalised, Pendulum-v1 0.82-1.00 by training seed
+    (both re-plan every step); mean of 3 training seeds, ``benchmarks/families_quality.py``."""
 
     chunk_size: int = bounded(10, 1, MAX_CHUNK)
     """Future actions predicted per observation."""
