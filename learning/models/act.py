@@ -107,7 +107,7 @@ class ACTConfig(FamilyConfig):
     0.01 where the served first action's validation error is at least 0.3 of the demonstrated
     actions' variance (demonstrations that act several ways or pause: bimodal / pausing Reacher
     0.39-0.80 over training seeds 0-2), else 1, re-planning every step (precise state feedback:
-    Pendulum-v1 0.10-0.21, InvertedPendulum-v5 0.0001-0.08, Reacher-v5 0.04-0.05). Temporal
+    Pendulum-v1 0.10-0.21, InvertedPendulum-v5 0.0001-0.08, Reacher-v5 0.04-0.09). Temporal
     ensembling 0.01 on every set: bimodal / pausing Reacher success 0.93 / 0.92 against
     0.78 / 0.80 re-planning every step, but Pendulum-v1 0.57 and InvertedPendulum-v5 0.08
     normalised against 0.94 / 1.00 (mean of 3 training seeds). Camera datasets re-plan every

@@ -15,7 +15,7 @@ first actions there (1 - R^2, averaged over action dimensions). At or above
 ``SMOOTHING_THRESHOLD`` (0.3) the family's ``SMOOTHED_EXECUTION`` is stored as its default,
 below it ``execute_steps`` 1. act with its defaults, training seeds 0 / 1 / 2: bimodal
 Reacher 0.61 / 0.80 / 0.39, pausing Reacher 0.79 / 0.73 / 0.55; Pendulum-v1 0.10 / 0.21 /
-0.17, InvertedPendulum-v5 0.0001 / 0.08 / 0.0001, Reacher-v5's expert 0.05 / 0.04 / 0.04.
+0.17, InvertedPendulum-v5 0.0001 / 0.08 / 0.0001, Reacher-v5's expert 0.05 / 0.04 / 0.09.
 
 What did not separate them: the error of the chunk's later steps relative to its first (act,
 seed 0: 0.22 / 0.95 on the Reacher sets, 4.9 on Pendulum-v1 but 0.20 on InvertedPendulum-v5,
