@@ -106,7 +106,7 @@ class MlpTrainConfig(TypedDict, total=False):
     """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
     second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
     when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    1000."""
+    2000."""
     policy_type: Literal["mlp"]
     """The policy family: mlp for these options (others: gmm, act, diffusion). The default. Default
     "mlp"."""
@@ -193,7 +193,7 @@ class GmmTrainConfig(TypedDict, total=False):
     """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
     second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
     when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    1000."""
+    2000."""
     policy_type: Required[Literal["gmm"]]
     """The policy family: gmm for these options (others: mlp, act, diffusion)."""
     num_modes: int
@@ -292,7 +292,7 @@ class ActTrainConfig(TypedDict, total=False):
     """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
     second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
     when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    1000."""
+    2000."""
     policy_type: Required[Literal["act"]]
     """The policy family: act for these options (others: mlp, gmm, diffusion)."""
     chunk_size: int
@@ -435,7 +435,7 @@ class DiffusionTrainConfig(TypedDict, total=False):
     """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
     second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
     when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    1000."""
+    2000."""
     policy_type: Required[Literal["diffusion"]]
     """The policy family: diffusion for these options (others: mlp, gmm, act)."""
     horizon: int

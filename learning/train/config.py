@@ -17,8 +17,12 @@ Activation = Literal["relu", "tanh", "elu"]
 ImageEncoder = Literal["conv", "resnet18"]
 MAX_LAYER_WIDTH = 8192
 MAX_LAYERS = 16
-CAMERA_MAX_STEPS = 1000
-"""Default ``camera_max_steps``."""
+CAMERA_MAX_STEPS = 2000
+"""Default ``camera_max_steps``: ReacherPixels' 100 expert episodes train their 100 epochs (1,700
+steps of 256), InvertedPendulumPixels' 10 train 2000 of their 3,500. act with history 1 there,
+training seed 1: a mean return of 928 of 1000 after 1000 steps (the cart ran into the end of
+the rail), 1000 on 8 of 8 episodes after 2000; seeds 0 and 2: 1.000 normalised after 1000 steps and after
+2000 (20 episodes, 13 min each at load 3-4), seed 3: 1.000 after 1000."""
 
 
 @dataclass(frozen=True)

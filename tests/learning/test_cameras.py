@@ -100,8 +100,8 @@ class TestCameraTrainingLength:
         assert TrainConfig.from_dict({}).camera_max_steps == CAMERA_MAX_STEPS
         steps = {
             json.dumps(d): (
-                TrainConfig.from_dict(d).total_steps(20, True),
-                TrainConfig.from_dict(d).total_steps(20, False),
+                TrainConfig.from_dict(d).total_steps(30, True),
+                TrainConfig.from_dict(d).total_steps(30, False),
             )
             for d in (
                 {},
@@ -112,13 +112,14 @@ class TestCameraTrainingLength:
                 {"epochs": 300, "camera_max_steps": 10},
             )
         }
+        assert CAMERA_MAX_STEPS < 100 * 30
         assert list(steps.values()) == [
-            (CAMERA_MAX_STEPS, 2000),
-            (CAMERA_MAX_STEPS, 4000),
-            (6000, 6000),
+            (CAMERA_MAX_STEPS, 3000),
+            (CAMERA_MAX_STEPS, 6000),
+            (9000, 9000),
             (5000, 5000),
-            (2000, 2000),
-            (10, 6000),
+            (3000, 3000),
+            (10, 9000),
         ]
 
     def test_camera_data_stops_at_the_cap_and_says_so_state_data_trains_its_epochs(self):
