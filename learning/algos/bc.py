@@ -107,7 +107,7 @@ def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
     assert inputs.demos is not None  # the route checked
     return train_bc(
         inputs.config, inputs.demos, goal_dims=inputs.goal_dims,
-        on_epoch=EpochReporter(hooks, inputs.config), resume=hooks.load_checkpoint(),
+        on_epoch=EpochReporter(hooks), resume=hooks.load_checkpoint(),
         device=inputs.device,
     )
 

@@ -252,7 +252,7 @@ def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
     assert inputs.demos is not None and inputs.env_id is not None  # the route checked
     return train_bco(
         inputs.config, inputs.demos, inputs.env_id, inputs.options, seed=inputs.config.seed,
-        on_epoch=EpochReporter(hooks, inputs.config), resume=hooks.load_checkpoint(), device=inputs.device,
+        on_epoch=EpochReporter(hooks), resume=hooks.load_checkpoint(), device=inputs.device,
     )
 
 

@@ -222,7 +222,7 @@ def run(inputs: RunInputs, hooks: JobHooks) -> TrainResult:
     scratch) and resumed after the last finished one."""
     assert inputs.demos is not None and inputs.env_id is not None  # the route checked
     options: DaggerOptions = inputs.options
-    reporter = EpochReporter(hooks, inputs.config)
+    reporter = EpochReporter(hooks)
     reporter.rounds, reporter.checkpointing = options.iterations, False
     resume = hooks.load_checkpoint()
     if resume is not None:

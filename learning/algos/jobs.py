@@ -95,13 +95,15 @@ class Algorithm:
     """The job kind (and Celery task name) a request creates."""
 
 
+SCALAR_METRICS = ("epoch", "step", "total_steps", "best_val_loss", "best_epoch", "samples_per_s")
+"""Epoch figures kept as the latest value, not as a series."""
+
+
 class EpochReporter:
     """Turns ``train_bc``'s per-epoch numbers into job metrics, progress and periodic checkpoints."""
 
-    def __init__(self, hooks: JobHooks, config: TrainConfig) -> None:
+    def __init__(self, hooks: JobHooks) -> None:
         self.hooks = hooks
-        self.by_steps = config.max_steps is not None
-        self.planned = config.max_steps or config.epochs
         self.round, self.rounds = 0, 1  # DAgger iterations: each trains all epochs again
         self.checkpointing = True
         self.first_epoch: int | None = None
@@ -113,7 +115,7 @@ class EpochReporter:
             if self.first_epoch > 1 and self.rounds == 1:  # continued from a checkpoint
                 metrics.setdefault("resumed_at_epoch", []).append(self.first_epoch)
         for key, value in row.items():
-            if key in ("epoch", "step", "best_val_loss", "best_epoch", "samples_per_s") or value is None:
+            if key in SCALAR_METRICS or value is None:
                 continue
             series = metrics.setdefault(key, [])
             del series[row["epoch"] - 1 :]  # after a resume, replace the replayed epochs
@@ -125,8 +127,7 @@ class EpochReporter:
             best_epoch=row.get("best_epoch"),
             samples_per_s=row.get("samples_per_s"),
         )
-        done = row.get("step", 0) if self.by_steps else row["epoch"]
-        fraction = (self.round + min(done / max(self.planned, 1), 1.0)) / self.rounds
+        fraction = (self.round + min(row["step"] / max(row["total_steps"], 1), 1.0)) / self.rounds
         checkpoint = self.checkpointing and self.hooks.checkpoint_due()
         # Metrics are stored before the checkpoint, so they never lag behind what a resume replays.
         self.hooks.report(0.98 * fraction, force=checkpoint)

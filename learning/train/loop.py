@@ -77,6 +77,9 @@ class EpochMetrics:
     val_selection: float | None = None
     """The validation ``"selection"`` metric of families that report one (what the kept weights
     minimise, e.g. the served first action's error); None otherwise."""
+    total_steps: int = 0
+    """Gradient steps the run takes in all (``max_steps``, ``epochs`` or camera data's cap):
+    the job's progress is ``step / total_steps``."""
     terms: dict[str, float] = field(default_factory=dict)
     """Any other metric the family reports (training means), stored as ``train_<name>``."""
 
@@ -387,6 +390,7 @@ class Trainer:
             val_accuracy=val_metrics.get("accuracy"),
             best_epoch=self.best_epoch,
             val_selection=val_metrics.get("selection"),
+            total_steps=self.total_steps,
             terms=train,
         )
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from learning.algos.bc import train_bc
+from learning.algos.jobs import EpochReporter
 from learning.data.demonstrations import ActionSpec, Demonstrations
 from learning.models.vision import random_shift
 from learning.serving.policy import Policy
@@ -130,8 +131,29 @@ class TestCameraTrainingLength:
         capped = train_bc(cfg, demos)
         assert capped.steps == 7 and len(capped.history) == 2
         assert "camera data (camera_max_steps 7)" in capped.notes[-1]
+        # the job's progress counts steps of the capped length, not epochs of 100
+        assert [(row["step"], row["total_steps"]) for row in capped.history] == [(5, 7), (7, 7)]
+        assert progress_of(cfg, demos) == pytest.approx([0.98 * 5 / 7, 0.98])
         state_only = train_bc(cfg, dataclasses.replace(demos, images={}))
         assert state_only.steps == 100 * 5 and "all 100 epochs" in state_only.notes[-1]
+
+
+def progress_of(config, demos):
+    """The progress a job reports after each epoch of training on ``demos`` (``EpochReporter``)."""
+
+    class Hooks:  # the job's side of JobHooks that the reporter uses
+        metrics: dict = {}
+        reported: list = []
+
+        def report(self, fraction, force=False):
+            self.reported.append(fraction)
+
+        def checkpoint_due(self):
+            return False
+
+    hooks = Hooks()
+    train_bc(config, demos, on_epoch=EpochReporter(hooks))
+    return hooks.reported
 
 
 class TestResume:
