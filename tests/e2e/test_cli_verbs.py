@@ -386,6 +386,9 @@ def test_ctrl_c_leaves_the_job_running_and_cancel_stops_it(world, tmp_path):
             stdout=subprocess.PIPE,
             stderr=stderr,
             text=True,
+            # as from a terminal: a suite started in the background (bash, no job control)
+            # ignores SIGINT, and a child would inherit that and never see the Ctrl-C
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         )
     try:
         deadline = time.monotonic() + 90
@@ -393,7 +396,7 @@ def test_ctrl_c_leaves_the_job_running_and_cancel_stops_it(world, tmp_path):
             assert proc.poll() is None and time.monotonic() < deadline, err.read_text()
             time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(60) == 130  # 20 s was once too short in a CI run at load 8-9 on 2 cores
+        assert proc.wait(20) == 130
     finally:
         if proc.poll() is None:
             proc.kill()
