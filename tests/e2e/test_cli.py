@@ -216,10 +216,21 @@ def test_up_fails_loudly_when_the_api_cannot_start(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        r = run_cli("up", "--port", str(port), "--data-dir", str(tmp_path / "var"), timeout=120)
-    assert r.returncode == 1, r.stderr[-3000:]
-    assert "the API (code" in r.stderr and "exited on its own" in r.stderr
-    assert "Warm shutdown" in r.stdout + r.stderr  # the worker was stopped, not left behind
+        proc = subprocess.Popen(
+            [*CLI, "up", "--port", str(port), "--data-dir", str(tmp_path / "var")], cwd=ROOT, env=clean_env(),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        )  # fmt: skip
+        try:
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1, stderr[-3000:]
+    assert "the API (code" in stderr and "exited on its own; stopped the rest" in stderr
+    # the worker was stopped, not left behind: nothing is left in up's process group (the
+    # worker and its pool are in it; whether it got as far as "Warm shutdown" is timing)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)
 
 
 def test_worker_refuses_an_unmigrated_database(tmp_path):
