@@ -103,10 +103,10 @@ class MlpTrainConfig(TypedDict, total=False):
     random shift, border replicated); 0 turns it off; ignored without cameras. Range [0, 32].
     Default 4."""
     camera_max_steps: int | None
-    """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
-    second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
-    when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    2000."""
+    """Cap on gradient steps for a dataset with cameras, where frames train at about 2,000 a second
+    on one CPU thread (a few hundred before the chunked encoder: 100 epochs of 5,000 64x64 frames
+    took 36 min); ``from_dict`` drops it (null) when the request sets epochs or max_steps;
+    ignored without cameras. Range [1, inf). Default 2000."""
     policy_type: Literal["mlp"]
     """The policy family: mlp for these options (others: gmm, act, diffusion). The default. Default
     "mlp"."""
@@ -190,10 +190,10 @@ class GmmTrainConfig(TypedDict, total=False):
     random shift, border replicated); 0 turns it off; ignored without cameras. Range [0, 32].
     Default 4."""
     camera_max_steps: int | None
-    """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
-    second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
-    when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    2000."""
+    """Cap on gradient steps for a dataset with cameras, where frames train at about 2,000 a second
+    on one CPU thread (a few hundred before the chunked encoder: 100 epochs of 5,000 64x64 frames
+    took 36 min); ``from_dict`` drops it (null) when the request sets epochs or max_steps;
+    ignored without cameras. Range [1, inf). Default 2000."""
     policy_type: Required[Literal["gmm"]]
     """The policy family: gmm for these options (others: mlp, act, diffusion)."""
     num_modes: int
@@ -289,10 +289,10 @@ class ActTrainConfig(TypedDict, total=False):
     random shift, border replicated); 0 turns it off; ignored without cameras. Range [0, 32].
     Default 4."""
     camera_max_steps: int | None
-    """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
-    second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
-    when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    2000."""
+    """Cap on gradient steps for a dataset with cameras, where frames train at about 2,000 a second
+    on one CPU thread (a few hundred before the chunked encoder: 100 epochs of 5,000 64x64 frames
+    took 36 min); ``from_dict`` drops it (null) when the request sets epochs or max_steps;
+    ignored without cameras. Range [1, inf). Default 2000."""
     policy_type: Required[Literal["act"]]
     """The policy family: act for these options (others: mlp, gmm, diffusion)."""
     chunk_size: int
@@ -432,10 +432,10 @@ class DiffusionTrainConfig(TypedDict, total=False):
     random shift, border replicated); 0 turns it off; ignored without cameras. Range [0, 32].
     Default 4."""
     camera_max_steps: int | None
-    """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
-    second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it (null)
-    when the request sets epochs or max_steps; ignored without cameras. Range [1, inf). Default
-    2000."""
+    """Cap on gradient steps for a dataset with cameras, where frames train at about 2,000 a second
+    on one CPU thread (a few hundred before the chunked encoder: 100 epochs of 5,000 64x64 frames
+    took 36 min); ``from_dict`` drops it (null) when the request sets epochs or max_steps;
+    ignored without cameras. Range [1, inf). Default 2000."""
     policy_type: Required[Literal["diffusion"]]
     """The policy family: diffusion for these options (others: mlp, gmm, act)."""
     horizon: int

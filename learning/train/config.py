@@ -111,9 +111,10 @@ class TrainConfig:
     """Camera frames are shifted by up to this many pixels each way per training sample
     (DrQ's random shift, border replicated); 0 turns it off; ignored without cameras."""
     camera_max_steps: int | None = field(default=CAMERA_MAX_STEPS, metadata={"ge": 1})
-    """Cap on gradient steps for a dataset with cameras, where frames train at a few hundred a
-    second on a CPU (100 epochs of 5,000 64x64 frames took 36 min); ``from_dict`` drops it
-    (null) when the request sets epochs or max_steps; ignored without cameras."""
+    """Cap on gradient steps for a dataset with cameras, where frames train at about 2,000 a
+    second on one CPU thread (a few hundred before the chunked encoder: 100 epochs of 5,000
+    64x64 frames took 36 min); ``from_dict`` drops it (null) when the request sets epochs or
+    max_steps; ignored without cameras."""
     policy_type: str = DEFAULT_POLICY_TYPE
     """The policy family (``learning.models.registry``): mlp, ..."""
     options: Any = None
