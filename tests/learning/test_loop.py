@@ -163,6 +163,20 @@ def window_family(monkeypatch):
     monkeypatch.setitem(registry.FAMILIES, "window", registry.Family(WindowConfig, WindowModel))
 
 
+def interrupted_and_resumed(config, demos, epoch=2):
+    """Training stopped after ``epoch`` (by an exception), then resumed from its last checkpoint."""
+    saved = []
+
+    def stop(metrics, state):
+        saved.append(state.to_bytes())
+        if metrics.epoch == epoch:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train_bc(config, demos, on_epoch=stop)
+    return train_bc(config, demos, resume=saved[-1])
+
+
 class TestAFamilyThroughTheLoop:
     def test_windows_reach_the_loss_and_the_family_learns(self, window_family):
         demos = make_demos("continuous", episodes=6, steps=40)
@@ -198,16 +212,7 @@ class TestAFamilyThroughTheLoop:
         demos = make_demos("continuous", episodes=4, steps=30)
         config = TrainConfig.from_dict({"policy_type": "window", "epochs": 4, "hidden_dims": [4]})
         full = train_bc(config, demos)
-        saved = []
-
-        def stop(metrics, state):
-            saved.append(state.to_bytes())
-            if metrics.epoch == 2:
-                raise KeyboardInterrupt
-
-        with pytest.raises(KeyboardInterrupt):
-            train_bc(config, demos, on_epoch=stop)
-        resumed = train_bc(config, demos, resume=saved[-1])
+        resumed = interrupted_and_resumed(config, demos)
         for a, b in zip(full.policy.model.parameters(), resumed.policy.model.parameters(), strict=True):
             assert torch.equal(a, b)
 
@@ -293,16 +298,8 @@ class TestWeightAverage:
         for a, b in zip(raw.policy.model.parameters(), same.policy.model.parameters(), strict=True):
             assert torch.equal(a, b)  # decay 0: the average is the weights themselves
         config = replace(base, ema_decay=0.9)
-        full, saved = train_bc(config, demos), []
-
-        def stop(metrics, state):
-            saved.append(state.to_bytes())
-            if metrics.epoch == 2:
-                raise KeyboardInterrupt
-
-        with pytest.raises(KeyboardInterrupt):
-            train_bc(config, demos, on_epoch=stop)
-        resumed = train_bc(config, demos, resume=saved[-1])
+        full = train_bc(config, demos)
+        resumed = interrupted_and_resumed(config, demos)
         for a, b, r in zip(
             full.policy.model.parameters(),
             resumed.policy.model.parameters(),
